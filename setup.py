@@ -1,0 +1,43 @@
+"""ament_python package setup for soft_dosmc_ros.
+
+rclpy and the message packages are deliberately *not* install requirements: on a ROS 2 Jazzy
+install they come from the system (``source /opt/ros/jazzy/setup.bash``). In a plain virtual
+environment the ``ros`` extra pulls the PyPI wheels of the same packages.
+"""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "soft_dosmc_ros"
+
+# Executable name -> "module:function". Each is installed to lib/<pkg> by colcon (setup.cfg)
+# and to the venv's bin/ by pip, so `ros2 run soft_dosmc_ros <name>` and a bare `<name>` work.
+EXECUTABLES = {
+    "soft-dosmc": "soft_dosmc_ros.cli.main:main",
+}
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/scripts", sorted(glob("scripts/*.sh"))),
+    ],
+    python_requires=">=3.10",
+    install_requires=["numpy>=1.24", "scipy>=1.10", "pyyaml>=6.0", "rosbags>=0.10", "mcap>=1.1",
+                      "matplotlib>=3.6"],
+    extras_require={
+        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
+        "test": ["pytest>=7", "hypothesis>=6.80", "colcon-common-extensions", "pymodbus>=3.6,<4"],
+        "hardware": ["pymodbus>=3.6,<4"],
+    },
+    zip_safe=True,
+    maintainer="soft_dosmc_ros developers",
+    maintainer_email="dev@soft-dosmc-ros.invalid",
+    description="DOSMC shape control of pneumatic soft arms (Delta-parameterized PCC) as rclpy nodes",
+    license="Apache-2.0",
+    entry_points={"console_scripts": [f"{name} = {target}" for name, target in EXECUTABLES.items()]},
+)

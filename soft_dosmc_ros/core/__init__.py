@@ -1,0 +1,1 @@
+"""The numerical core: numpy and scipy only (never rclpy, rosbags or message packages)."""
