@@ -1,0 +1,444 @@
+"""A chain of Delta-parameterized PCC segments: kinematics, inverse kinematics, dynamics.
+
+Dynamics from the distributed mass. Each segment's mass ``m`` is spread uniformly along the
+arc fraction ``sigma`` (so an extensible segment keeps its mass as it stretches), and each
+cross-section is a uniform disc of radius ``r`` perpendicular to the backbone. The kinetic
+energy of a rigid disc depends only on its mass, centre and second moment, so
+
+    T = 1/2 sum_k w_k |d/dt p_k|^2,
+
+summed over Gauss-Legendre nodes ``sigma_k`` of every segment and over three *tracked vectors*
+per node: the backbone point ``t`` (weight ``m w_k``) and the first two columns of the
+cross-section rotation ``R e_x``, ``R e_y`` (weight ``m r^2/4 w_k``, the disc's in-plane
+second moment). With ``J_k`` the Jacobian of a tracked vector,
+
+    B = sum w J^T J,    C(q, qd) = sum w J^T dJ/dt,    C qd = sum w J^T (d2p/dt2 at qdd = 0),
+    G = -sum m_k J_t^T g,
+
+which is exactly the Christoffel-symbol ``C`` (so ``dB/dt - 2C`` is skew-symmetric). The
+Jacobians and second derivatives are analytic (see :mod:`.pcc`) and propagated along the chain
+by the product rule; nothing is differentiated numerically.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from numpy.polynomial.legendre import leggauss
+from scipy.linalg import cho_factor, cho_solve
+
+from ..errors import DimensionError
+from .pcc import _entry_jets, local_jets, local_transform
+from .terms import ModelTerms
+
+_TRACKED_ALL = [0, 1, 3]   # columns of the 4x4 transform: R e_x, R e_y, position
+
+
+@dataclass(frozen=True)
+class ChamberSpec:
+    """Chamber layout of a pneumatically actuated segment (SI units)."""
+
+    count: int
+    radius_m: float
+    first_azimuth_rad: float
+    area_m2: float
+    p_max_pa: np.ndarray
+    p_min_pa: np.ndarray
+
+    @property
+    def azimuths_rad(self) -> np.ndarray:
+        return self.first_azimuth_rad + 2.0 * np.pi * np.arange(self.count) / self.count
+
+
+@dataclass(frozen=True)
+class SegmentSpec:
+    """One PCC segment. ``stiffness``/``damping`` are per coordinate, shape (k,)."""
+
+    name: str
+    length_m: float
+    reference_radius_m: float
+    mass_kg: float
+    cross_section_radius_m: float
+    extensible: bool
+    stiffness: np.ndarray
+    damping: np.ndarray
+    actuation: str = "passive"                   # "direct" | "chambers" | "passive"
+    tau_max: np.ndarray | None = None            # direct actuation limits, (k,)
+    chambers: ChamberSpec | None = None
+    rigid_body: str = ""
+    marker_in_tip: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @property
+    def k(self) -> int:
+        return 3 if self.extensible else 2
+
+    @property
+    def coordinate_names(self) -> tuple[str, ...]:
+        suffix = ("dx", "dy", "dl")[: self.k]
+        return tuple(f"{self.name}_{s}" for s in suffix)
+
+
+class IKResult(NamedTuple):
+    """``q`` (n,) and per-segment ``residual`` (n_segments,): the weighted pose misfit
+    (position error relative to the segment length plus rotation error in rad, combined
+    in quadrature). Zero on the PCC manifold."""
+
+    q: np.ndarray
+    residual: np.ndarray
+
+
+def rotation_rpy(rpy) -> np.ndarray:
+    """Rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` from roll, pitch, yaw in rad."""
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def rigid_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of homogeneous transforms ``(..., 4, 4)`` (rotation transposed)."""
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+class Arm:
+    """A serial chain of PCC segments in the Delta parameterization.
+
+    Parameters
+    ----------
+    segments : the segments from base to tip.
+    gravity_base : (3,) gravitational acceleration in the arm base frame, m/s^2. The base
+        frame has ``z`` along the straight backbone; ``[0, 0, 9.81]`` hangs the arm down.
+    base_in_world : (4, 4) pose of the base frame in the motion-capture world frame.
+    quadrature_points : Gauss-Legendre nodes per segment for the mass integrals.
+    """
+
+    def __init__(self, segments: list[SegmentSpec], *, gravity_base, base_in_world=None,
+                 quadrature_points: int = 8) -> None:
+        if not segments:
+            raise ValueError("arm.segments: expected at least one segment, got none")
+        self.segments = tuple(segments)
+        self.gravity_base = np.asarray(gravity_base, dtype=float).reshape(3)
+        self.base_in_world = np.eye(4) if base_in_world is None else np.asarray(base_in_world, float)
+        self.segment_names = tuple(s.name for s in segments)
+        names: list[str] = []
+        slices = []
+        for seg in segments:
+            slices.append(slice(len(names), len(names) + seg.k))
+            names.extend(seg.coordinate_names)
+        self.coordinate_names = tuple(names)
+        self.slices = tuple(slices)
+        self.n = len(names)
+        self.K = np.concatenate([s.stiffness for s in segments])
+        self.D = np.concatenate([s.damping for s in segments])
+        self._setup_quadrature(quadrature_points)
+        self._actuation = None
+
+    # ------------------------------------------------------------------ setup
+    def _setup_quadrature(self, n_points: int) -> None:
+        x, w = leggauss(n_points)
+        self._sigma = np.concatenate([(x + 1.0) / 2.0, [1.0]])   # last node = segment tip
+        self._nq = n_points
+        gw = w / 2.0
+        tracked = _TRACKED_ALL if any(s.cross_section_radius_m > 0 for s in self.segments) else [3]
+        self._cols = tracked
+        weights = []
+        for seg in self.segments:
+            rot = seg.mass_kg * seg.cross_section_radius_m ** 2 / 4.0
+            per_col = {0: rot, 1: rot, 3: seg.mass_kg}
+            weights.append(np.outer(gw, [per_col[c] for c in tracked]))
+        self._w = np.concatenate(weights)                           # (N_total, n_cols)
+        self._sqrt_w = np.sqrt(self._w)[:, None, None, :]          # for (N, n, 3, cols)
+        pos = tracked.index(3)
+        self._pos_col = pos
+        mass_w = self._w[:, pos]
+        self._grav_w = mass_w[:, None] * self.gravity_base[None, :]  # (N_total, 3)
+        # Segments sharing extensibility are evaluated in one vectorised call.
+        self._groups = []
+        for ext in (False, True):
+            idx = [i for i, s in enumerate(self.segments) if s.extensible == ext]
+            if idx:
+                self._groups.append((ext, idx,
+                                     np.array([self.segments[i].length_m for i in idx]),
+                                     np.array([self.segments[i].reference_radius_m for i in idx])))
+
+    @property
+    def actuation(self):
+        """The :class:`~soft_dosmc_ros.core.actuation.ActuatorMap` of this arm."""
+        if self._actuation is None:
+            from ..actuation import actuator_map_for_arm
+            self._actuation = actuator_map_for_arm(self)
+        return self._actuation
+
+    @property
+    def A(self) -> np.ndarray:
+        """(n, m) constant actuation matrix: actuator inputs -> generalized forces."""
+        return self.actuation.A
+
+    def subarm(self, segment_names) -> "Arm":
+        """A standalone arm of some segments (e.g. the actuated one of the experiment), with
+        the same base frame and gravity. Coordinate names are kept."""
+        chosen = [s for s in self.segments if s.name in set(segment_names)]
+        missing = set(segment_names) - {s.name for s in chosen}
+        if missing:
+            raise ValueError(f"subarm: unknown segment(s) {sorted(missing)}; "
+                             f"the arm has {list(self.segment_names)}")
+        return Arm(chosen, gravity_base=self.gravity_base, base_in_world=self.base_in_world,
+                   quadrature_points=self._nq)
+
+    def _check(self, name: str, value, batch: bool = False) -> np.ndarray:
+        arr = np.asarray(value, dtype=float)
+        if arr.shape[-1:] != (self.n,) or (not batch and arr.ndim != 1):
+            raise DimensionError(f"{name}: expected shape ({'M, ' if batch else ''}{self.n},), "
+                                 f"got {arr.shape}")
+        return arr
+
+    # ------------------------------------------------------------------ kinematics
+    def _local_q(self, q: np.ndarray, i: int) -> tuple:
+        seg = self.segments[i]
+        sl = self.slices[i]
+        dx, dy = q[..., sl.start], q[..., sl.start + 1]
+        dl = q[..., sl.start + 2] if seg.extensible else np.zeros_like(dx)
+        return dx, dy, dl, seg.length_m, seg.reference_radius_m
+
+    def frames(self, q, sigma) -> np.ndarray:
+        """Backbone frames at arc fractions ``sigma`` (m,) of every segment, in the base frame:
+        shape ``(..., n_segments, m, 4, 4)``. Use it to draw the arm."""
+        q = np.asarray(q, dtype=float)
+        sigma = np.atleast_1d(np.asarray(sigma, dtype=float))
+        X = np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4))
+        out = []
+        for i in range(len(self.segments)):
+            dx, dy, dl, L0, d = self._local_q(q, i)
+            Lloc = local_transform(dx[..., None], dy[..., None], dl[..., None], sigma, L0, d)
+            out.append(X[..., None, :, :] @ Lloc)
+            Ltip = local_transform(dx, dy, dl, 1.0, L0, d)
+            X = X @ Ltip
+        return np.stack(out, axis=-4)
+
+    def forward_kinematics(self, q) -> np.ndarray:
+        """Tip frame of every segment in the base frame: ``(..., n_segments, 4, 4)``."""
+        q = self._check("q", q, batch=True)
+        return self.frames(q, [1.0])[..., 0, :, :]
+
+    def backbone_points(self, q, points_per_segment: int = 20) -> np.ndarray:
+        """Backbone positions from base to tip, shape ``(n_segments * m + 1, 3)``."""
+        sigma = np.linspace(0.0, 1.0, points_per_segment + 1)[1:]
+        F = self.frames(self._check("q", q), sigma)
+        return np.concatenate([np.zeros((1, 3)), F[..., :3, 3].reshape(-1, 3)])
+
+    def inverse_kinematics(self, tip_frames, *, iterations: int = 2) -> IKResult:
+        """Configuration from measured tip frames ``(n_segments, 4, 4)`` in the base frame.
+
+        Each segment is solved in the *measured* frame of the previous tip
+        (``T_{i-1}^-1 T_i``), which keeps model errors of one segment out of the next. A
+        closed-form start (bending from the rotation, length by least squares on the
+        position) is refined by ``iterations`` Gauss-Newton steps on the weighted pose misfit,
+        so a pose off the PCC manifold yields the least-squares consistent ``q``.
+        """
+        T = np.asarray(tip_frames, dtype=float)
+        nseg = len(self.segments)
+        if T.shape != (nseg, 4, 4):
+            raise DimensionError(f"tip_frames: expected shape ({nseg}, 4, 4), got {T.shape}")
+        prev = np.concatenate([np.eye(4)[None], T[:-1]])
+        rel = rigid_inverse(prev) @ T
+        q = np.zeros(self.n)
+        residual = np.zeros(nseg)
+        for ext, idx, L0, d in self._groups:
+            qi, ri = _local_ik(rel[idx], L0, d, ext, iterations)
+            for j, i in enumerate(idx):
+                q[self.slices[i]] = qi[j]
+                residual[i] = ri[j]
+        return IKResult(q, residual)
+
+    # --------------------------------------------------------------- mocap frames
+    def tip_frames_from_mocap(self, poses_world) -> np.ndarray:
+        """Rigid-body poses in the mocap world ``(n_segments, 4, 4)`` -> tip frames in the base."""
+        P = np.asarray(poses_world, dtype=float)
+        world_to_base = rigid_inverse(self.base_in_world)
+        marker = np.stack([s.marker_in_tip for s in self.segments])
+        return world_to_base @ P @ rigid_inverse(marker)
+
+    def mocap_from_tip_frames(self, tip_frames) -> np.ndarray:
+        """Inverse of :meth:`tip_frames_from_mocap` (used by the emulated motion capture)."""
+        marker = np.stack([s.marker_in_tip for s in self.segments])
+        return self.base_in_world @ np.asarray(tip_frames, dtype=float) @ marker
+
+    # ------------------------------------------------------------------ dynamics
+    def _chain(self, q: np.ndarray, qd: np.ndarray, jdot: bool = False):
+        """Tracked vectors at the quadrature nodes for a batch ``q, qd`` of shape (M, n).
+
+        Returns ``V (M, N, 3, c)``, ``J (M, N, n, 3, c)``, ``Acc (M, N, 3, c)`` (second time
+        derivative at zero acceleration) and, if ``jdot``, ``Jd (M, N, n, 3, c)``.
+        """
+        M = q.shape[0]
+        n, nq = self.n, self._nq
+        local = [None] * len(self.segments)
+        for ext, idx, L0, d in self._groups:
+            cols = [self.slices[i] for i in idx]
+            ql = np.stack([q[:, c] for c in cols], axis=1)      # (M, g, k)
+            qdl = np.stack([qd[:, c] for c in cols], axis=1)
+            L, dL, dLd = local_jets(ql, qdl, self._sigma, L0, d, ext)
+            for j, i in enumerate(idx):
+                local[i] = (L[:, j], dL[:, j], dLd[:, j], qdl[:, j])
+        X = np.broadcast_to(np.eye(4), (M, 4, 4))
+        dX = np.zeros((M, n, 4, 4))
+        Xd = np.zeros((M, 4, 4))
+        Xdd = np.zeros((M, 4, 4))
+        dXd = np.zeros((M, n, 4, 4)) if jdot else None
+        cols = self._cols
+        Vs, Js, As, Jds = [], [], [], []
+        for i, (L, dL, dLd, qdl) in enumerate(local):
+            sl = self.slices[i]
+            Ld = np.einsum("mNkab,mk->mNab", dL, qdl)
+            Ldd = np.einsum("mNkab,mk->mNab", dLd, qdl)
+            Xb = X[:, None]
+            T = Xb @ L
+            dT = dX[:, None] @ L[:, :, None]
+            dT[:, :, sl] = Xb[:, :, None] @ dL
+            XdL = Xd[:, None] @ L
+            Td = XdL + Xb @ Ld
+            Tdd = Xdd[:, None] @ L + 2.0 * (Xd[:, None] @ Ld) + Xb @ Ldd
+            if jdot:
+                dTd = dXd[:, None] @ L[:, :, None] + dX[:, None] @ Ld[:, :, None]
+                dTd[:, :, sl] = Xd[:, None, None] @ dL + Xb[:, :, None] @ dLd
+                Jds.append(dTd[:, :nq, :, :3][..., cols])
+                dXd = dTd[:, nq]
+            Vs.append(T[:, :nq, :3][..., cols])
+            Js.append(dT[:, :nq, :, :3][..., cols])
+            As.append(Tdd[:, :nq, :3][..., cols])
+            X, dX, Xd, Xdd = T[:, nq], dT[:, nq], Td[:, nq], Tdd[:, nq]
+        V = np.concatenate(Vs, axis=1)
+        J = np.concatenate(Js, axis=1)
+        A = np.concatenate(As, axis=1)
+        Jd = np.concatenate(Jds, axis=1) if jdot else None
+        return V, J, A, Jd
+
+    def _terms_batch(self, q: np.ndarray, qd: np.ndarray):
+        _, J, Acc, _ = self._chain(q, qd)
+        M = q.shape[0]
+        Jw = J * self._sqrt_w                                        # (M, N, n, 3, c)
+        Jf = np.moveaxis(Jw, 2, 1).reshape(M, self.n, -1)
+        B = Jf @ np.swapaxes(Jf, 1, 2)
+        Aw = (Acc * self._sqrt_w[:, 0]).reshape(M, -1, 1)
+        Cqd = (Jf @ Aw)[..., 0]
+        G = -np.einsum("mNir,Nr->mi", J[..., self._pos_col], self._grav_w)
+        return B, Cqd, G
+
+    def dynamics_batch(self, q, qd):
+        """``B (M, n, n)``, ``Cqd (M, n)``, ``G (M, n)`` for a batch of states ``(M, n)``."""
+        q = self._check("q", q, batch=True).reshape(-1, self.n)
+        qd = self._check("qd", qd, batch=True).reshape(-1, self.n)
+        return self._terms_batch(q, qd)
+
+    def terms(self, q, qd) -> ModelTerms:
+        """All terms of (1) and the drift ``F`` of (3) at one state; ``B`` Cholesky-factored."""
+        q = self._check("q", q)
+        qd = self._check("qd", qd)
+        B, Cqd, G = self._terms_batch(q[None], qd[None])
+        B, Cqd, G = B[0], Cqd[0], G[0]
+        Kq = self.K * q
+        Dqd = self.D * qd
+        chol = cho_factor(B, lower=True, check_finite=False)
+        F = -cho_solve(chol, Cqd + G + Kq + Dqd, check_finite=False)
+        return ModelTerms(B=B, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, chol=chol, F=F)
+
+    def F(self, q, qd) -> np.ndarray:
+        """Drift of the state form (3): ``-B^-1 (C qd + G + K q + D qd)``."""
+        return self.terms(q, qd).F
+
+    def forward_dynamics(self, q, qd, tau_q) -> np.ndarray:
+        """``qdd`` under generalized forces ``tau_q`` (n,)."""
+        terms = self.terms(q, qd)
+        return terms.F + terms.solve(np.asarray(tau_q, dtype=float))
+
+    def mass_matrix(self, q) -> np.ndarray:
+        q = self._check("q", q)
+        return self._terms_batch(q[None], np.zeros((1, self.n)))[0][0]
+
+    def gravity(self, q) -> np.ndarray:
+        q = self._check("q", q)
+        return self._terms_batch(q[None], np.zeros((1, self.n)))[2][0]
+
+    def coriolis_matrix(self, q, qd) -> np.ndarray:
+        """The Christoffel-symbol ``C(q, qd)`` (n, n); ``C qd`` equals ``terms().Cqd``."""
+        q = self._check("q", q)
+        qd = self._check("qd", qd)
+        _, J, _, Jd = self._chain(q[None], qd[None], jdot=True)
+        w = self._w[None, :, None, None, :]
+        return np.einsum("mNirc,mNjrc->mij", J * w, Jd)[0]
+
+    def dynamics(self, q, qd) -> dict:
+        """``B, C, G, K, D, A`` of equation (1) as a dict (``K``, ``D`` diagonal matrices)."""
+        terms = self.terms(q, qd)
+        return {"B": terms.B, "C": self.coriolis_matrix(q, qd), "G": terms.G,
+                "K": np.diag(self.K), "D": np.diag(self.D), "A": self.A}
+
+    def gravitational_energy(self, q) -> np.ndarray:
+        """Potential of gravity ``-sum m g . p`` (J); batched over leading axes of ``q``."""
+        q = np.asarray(q, dtype=float)
+        flat = q.reshape(-1, self.n)
+        V, _, _, _ = self._chain(flat, np.zeros_like(flat))
+        U = -np.einsum("mNr,Nr->m", V[..., self._pos_col], self._grav_w)
+        return U.reshape(q.shape[:-1])
+
+    def energy(self, q, qd) -> float:
+        """Total mechanical energy: kinetic + gravitational + elastic (J)."""
+        q = self._check("q", q)
+        qd = self._check("qd", qd)
+        B = self.mass_matrix(q)
+        return float(0.5 * qd @ B @ qd + self.gravitational_energy(q) + 0.5 * q @ (self.K * q))
+
+
+# ----------------------------------------------------------------------- local IK
+def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, iterations: int):
+    """Segment-local IK for a group ``rel (g, 4, 4)``; returns ``q (g, k)``, residual (g,)."""
+    R = rel[:, :3, :3]
+    t = rel[:, :3, 3]
+    # Bending direction and angle from the rotation (averaging the two antisymmetric pairs
+    # keeps the estimate consistent when the measured rotation is slightly off the manifold).
+    v = 0.5 * (R[:, 0:2, 2] - R[:, 2, 0:2])               # (Dx, Dy)/D sin(theta)
+    s = np.hypot(v[:, 0], v[:, 1])
+    c = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0)
+    theta = np.arctan2(s, c)
+    ratio = np.where(s > 1e-9, theta / np.where(s > 1e-9, s, 1.0), 1.0 + theta ** 2 / 6.0)
+    dxy = d[:, None] * ratio[:, None] * v
+    k = 3 if extensible else 2
+    q = np.zeros((len(rel), k))
+    q[:, :2] = dxy
+    if extensible:
+        q[:, 2] = _length_ls(q[:, :2], t, d) - L0
+    for _ in range(iterations):
+        r, Jr = _pose_residual(q, R, t, L0, d, extensible)
+        JtJ = np.einsum("gei,gej->gij", Jr, Jr)
+        Jtr = np.einsum("gei,ge->gi", Jr, r)
+        q = q - np.linalg.solve(JtJ + 1e-14 * np.eye(k), Jtr[..., None])[..., 0]
+    r, _ = _pose_residual(q, R, t, L0, d, extensible)
+    return q, np.sqrt(np.einsum("ge,ge->g", r, r))
+
+
+def _length_ls(dxy: np.ndarray, t: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Arc length that best explains the tip position ``t`` given the bending ``dxy``."""
+    E = _entry_jets(dxy[:, 0], dxy[:, 1], d)[0]
+    w = d[:, None] * E[:, [3, 7, 11]]                      # tip position per unit length
+    return np.einsum("gi,gi->g", w, t) / np.einsum("gi,gi->g", w, w)
+
+
+def _pose_residual(q, R, t, L0, d, extensible):
+    """Weighted residual (position / L0, rotation / sqrt 2) and its Jacobian, per segment."""
+    g, k = q.shape
+    zeros = np.zeros((g, k))
+    L, dL, _ = local_jets(q, zeros, np.ones(1), L0, d, extensible)
+    L, dL = L[:, 0], dL[:, 0]
+    wp = (1.0 / L0)[:, None]
+    wr = 1.0 / np.sqrt(2.0)
+    r = np.concatenate([(L[:, :3, 3] - t) * wp, (L[:, :3, :3] - R).reshape(g, 9) * wr], axis=1)
+    Jr = np.concatenate([dL[:, :, :3, 3] * wp[:, None], dL[:, :, :3, :3].reshape(g, k, 9) * wr],
+                        axis=2)
+    return r, np.swapaxes(Jr, 1, 2)
