@@ -1,0 +1,205 @@
+"""CommandGuard: what may reach the valves. Pure logic; time is always an argument.
+
+The caller passes a steady-clock time ``t`` (s) to every method. Pressures are Pa, shape
+``(n_channels,)``.
+
+Rules
+-----
+* The output is always inside ``[0, max_pressure_pa]`` per channel, whatever arrives.
+* A command that is not finite, has the wrong length, comes with a time earlier than the
+  previous one, or changes faster than ``max_rate_pa_per_s`` from the previous command
+  latches a fault.
+* ``tick(t)``: more than ``watchdog_timeout_s`` since the last command latches a fault. The
+  watchdog runs from the first command (before any command the output is zero anyway).
+* While latched, the output is zero (vent) until :meth:`CommandGuard.rearm` succeeds; rearm
+  needs the link up and the last command fresh (or no command ever). After a rearm the output
+  stays zero until the next accepted command: pressure never comes back by itself.
+* :meth:`connection_lost` latches; :meth:`connection_restored` only records that the link is
+  back - the guard stays latched until rearmed.
+* Commands received while latched are still validated and recorded (time and value, used for
+  freshness and the rate check) but never output.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from soft_dosmc_ros.core.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class GuardDecision:
+    """Result of ``accept`` / ``tick``.
+
+    ``output_pa``: what to send, ``(n,)`` Pa, within limits (zeros when latched).
+    ``accepted``: the command was valid (``accept`` only; ``tick`` reports False).
+    ``latched``/``reason``: fault state after this call, reason of the latch (else None).
+    ``clamped``: some channel of this command was outside ``[0, max]`` and was clamped.
+    """
+
+    output_pa: np.ndarray
+    accepted: bool
+    latched: bool
+    reason: str | None
+    clamped: bool = False
+
+
+@dataclass(frozen=True)
+class RearmResult:
+    ok: bool
+    reason: str
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+
+class CommandGuard:
+    """Watchdog, validity, rate and range guard for ``n_channels`` pressure channels.
+
+    ``max_pressure_pa``: scalar or ``(n_channels,)``, > 0.
+    ``watchdog_timeout_s``: allowed silence between commands (default 0.1 s).
+    ``max_rate_pa_per_s``: allowed ``|p_k - p_{k-1}| / (t_k - t_{k-1})`` per channel (after
+    clamping); ``math.inf`` disables the check.
+    """
+
+    def __init__(self, n_channels: int, max_pressure_pa, *, watchdog_timeout_s: float = 0.1,
+                 max_rate_pa_per_s: float = math.inf):
+        if isinstance(n_channels, bool) or not isinstance(n_channels, int) or n_channels < 1:
+            raise ConfigError(f"n_channels: expected a positive int, got {n_channels!r}")
+        pmax = np.array(max_pressure_pa, dtype=float)
+        if pmax.ndim == 0:
+            pmax = np.full(n_channels, float(pmax))
+        if pmax.shape != (n_channels,):
+            raise ConfigError(f"max_pressure_pa: expected a scalar or {n_channels} values, "
+                              f"got shape {pmax.shape}")
+        if not (np.all(np.isfinite(pmax)) and np.all(pmax > 0)):
+            raise ConfigError(f"max_pressure_pa: expected positive finite values, got {pmax.tolist()}")
+        if not (math.isfinite(watchdog_timeout_s) and watchdog_timeout_s > 0):
+            raise ConfigError(f"watchdog_timeout_s: expected a positive float, got {watchdog_timeout_s}")
+        if not max_rate_pa_per_s > 0:
+            raise ConfigError(f"max_rate_pa_per_s: expected a positive float, got {max_rate_pa_per_s}")
+        self.n = n_channels
+        self.max_pressure_pa = pmax
+        self.watchdog_timeout_s = float(watchdog_timeout_s)
+        self.max_rate_pa_per_s = float(max_rate_pa_per_s)
+        self._zero = np.zeros(n_channels)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the initial state: armed, connected, no command, zero output."""
+        self._latched_reason: str | None = None
+        self._latched_at: float | None = None
+        self._connected = True
+        self._last_cmd_t: float | None = None     # time of the last valid command
+        self._last_cmd: np.ndarray | None = None  # its clamped value
+        self._output = self._zero.copy()
+        self._faults = 0
+
+    # --- state -------------------------------------------------------------------------
+
+    @property
+    def latched(self) -> bool:
+        return self._latched_reason is not None
+
+    @property
+    def reason(self) -> str | None:
+        return self._latched_reason
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    @property
+    def output_pa(self) -> np.ndarray:
+        return self._output.copy()
+
+    def status(self) -> dict:
+        return {
+            "state": "latched" if self.latched else "armed",
+            "latched_reason": self._latched_reason,
+            "latched_at": self._latched_at,
+            "connected": self._connected,
+            "last_command_t": self._last_cmd_t,
+            "faults": self._faults,
+        }
+
+    def _decision(self, accepted: bool, clamped: bool = False) -> GuardDecision:
+        out = self._output.copy()
+        out.setflags(write=False)
+        return GuardDecision(out, accepted, self.latched, self._latched_reason, clamped)
+
+    def latch(self, t: float, reason: str) -> GuardDecision:
+        """Latch a fault (keeps the first reason if already latched); output zeros."""
+        if self._latched_reason is None:
+            self._latched_reason = reason
+            self._latched_at = float(t)
+            self._faults += 1
+        self._output = self._zero.copy()
+        return self._decision(False)
+
+    # --- inputs ------------------------------------------------------------------------
+
+    def accept(self, t: float, pressures_pa: Sequence[float]) -> GuardDecision:
+        """Validate one command at time ``t``; -> what to send now."""
+        try:
+            p = np.asarray(pressures_pa, dtype=float)
+        except (TypeError, ValueError):
+            return self.latch(t, f"command: expected {self.n} numbers, got {pressures_pa!r}")
+        if p.shape != (self.n,):
+            return self.latch(t, f"command: expected {self.n} values, got shape {p.shape}")
+        if not np.all(np.isfinite(p)):
+            bad = [i for i in range(self.n) if not math.isfinite(p[i])]
+            return self.latch(t, f"command: non-finite value in channel(s) {bad}")
+        if not math.isfinite(t):
+            return self.latch(t, f"command: non-finite time {t}")
+        clamped_p = np.clip(p, 0.0, self.max_pressure_pa)
+        clamped = bool(np.any(clamped_p != p))
+        prev_t, prev = self._last_cmd_t, self._last_cmd
+        if prev_t is not None:
+            dt = t - prev_t
+            if dt < 0:
+                return self.latch(t, f"command: time went backwards ({t} < {prev_t})")
+            step = np.abs(clamped_p - prev)
+            if math.isfinite(self.max_rate_pa_per_s) and np.any(step > self.max_rate_pa_per_s * dt):
+                i = int(np.argmax(step))
+                rate = math.inf if dt == 0 else step[i] / dt
+                self._last_cmd_t, self._last_cmd = float(t), clamped_p
+                return self.latch(t, f"command: channel {i} changed {step[i]:.1f} Pa in {dt:.4f} s "
+                                     f"({rate:.1f} Pa/s > max {self.max_rate_pa_per_s:.1f} Pa/s)")
+        self._last_cmd_t, self._last_cmd = float(t), clamped_p
+        if self.latched:
+            return self._decision(True, clamped)
+        self._output = clamped_p.copy()
+        return self._decision(True, clamped)
+
+    def tick(self, t: float) -> GuardDecision:
+        """Watchdog check at time ``t``; -> what to send now."""
+        if (not self.latched and self._last_cmd_t is not None
+                and t - self._last_cmd_t > self.watchdog_timeout_s):
+            return self.latch(t, f"watchdog: no command for {t - self._last_cmd_t:.3f} s "
+                                 f"(> {self.watchdog_timeout_s:.3f} s)")
+        return self._decision(False)
+
+    def connection_lost(self, t: float, detail: str = "") -> GuardDecision:
+        self._connected = False
+        return self.latch(t, "connection lost" + (f": {detail}" if detail else ""))
+
+    def connection_restored(self, t: float) -> None:
+        """The link is back; stay latched (the operator or supervisor must rearm)."""
+        self._connected = True
+
+    def rearm(self, t: float) -> RearmResult:
+        """Clear a latched fault if it is safe to; -> ok and why (not)."""
+        if not self._connected:
+            return RearmResult(False, "connection is down")
+        if self._last_cmd_t is not None and t - self._last_cmd_t > self.watchdog_timeout_s:
+            return RearmResult(False, f"last command is stale ({t - self._last_cmd_t:.3f} s old "
+                                      f"> {self.watchdog_timeout_s:.3f} s)")
+        was = self._latched_reason
+        self._latched_reason = None
+        self._latched_at = None
+        self._output = self._zero.copy()   # resume only with the next accepted command
+        return RearmResult(True, f"rearmed (was: {was})" if was else "already armed")
