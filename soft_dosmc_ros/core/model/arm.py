@@ -79,6 +79,19 @@ class SegmentSpec:
         return tuple(f"{self.name}_{s}" for s in suffix)
 
 
+class NodeKinematics(NamedTuple):
+    """Tracked vectors at the quadrature nodes of all segments, for one state.
+
+    ``V (N, 3, c)`` the vectors (columns: ``R e_x``, ``R e_y``, position, or only the position
+    when no segment has rotational inertia), ``J (N, n, 3, c)`` their Jacobians and
+    ``acc (N, 3, c)`` their second time derivative at zero acceleration (``dJ/dt qd``).
+    """
+
+    V: np.ndarray
+    J: np.ndarray
+    acc: np.ndarray
+
+
 class IKResult(NamedTuple):
     """``q`` (n,) and per-segment ``residual`` (n_segments,): the weighted pose misfit
     (position error relative to the segment length plus rotation error in rad, combined
@@ -241,6 +254,8 @@ class Arm:
         closed-form start (bending from the rotation, length by least squares on the
         position) is refined by ``iterations`` Gauss-Newton steps on the weighted pose misfit,
         so a pose off the PCC manifold yields the least-squares consistent ``q``.
+        Bending angles must stay below pi: past half a turn the same pose is also reached by
+        bending the other way, and the solver returns that (equally exact) configuration.
         """
         T = np.asarray(tip_frames, dtype=float)
         nseg = len(self.segments)
@@ -319,6 +334,13 @@ class Arm:
         A = np.concatenate(As, axis=1)
         Jd = np.concatenate(Jds, axis=1) if jdot else None
         return V, J, A, Jd
+
+    def node_kinematics(self, q, qd) -> NodeKinematics:
+        """Tracked vectors, Jacobians and velocity-product accelerations at the nodes."""
+        q = self._check("q", q)
+        qd = self._check("qd", qd)
+        V, J, A, _ = self._chain(q[None], qd[None])
+        return NodeKinematics(V[0], J[0], A[0])
 
     def _terms_batch(self, q: np.ndarray, qd: np.ndarray):
         _, J, Acc, _ = self._chain(q, qd)

@@ -191,6 +191,112 @@ def local_transform(dx, dy, dl, sigma, length, d) -> np.ndarray:
     return out
 
 
+# --- local jets by a precomputed feature matrix ----------------------------------------------
+# Every entry of [R | t] and each of its partial derivatives in (a, b, l) is a polynomial in
+# (a, b, l) times one of F, G, dF, dG and their u-derivatives (or the constant 1). The
+# differentiation is done once, symbolically, at import: at run time a node's jets are one
+# matrix product of its feature vector with a constant coefficient matrix.
+#
+# A term is a key (i, j, l, fam, order) -> coefficient, meaning a^i b^j l^l Phi_fam^(order)
+# with fam 0: constant 1, 1: F, 2: G, 3: d F, 4: d G.
+
+_DERIVS = ("a", "b", "l", "aa", "ab", "bb", "al", "bl")
+
+
+def _d_term(expr: dict, var: str) -> dict:
+    out: dict = {}
+    for (i, j, l, fam, order), coef in expr.items():
+        if var == "l":
+            if l:
+                key = (i, j, l - 1, fam, order)
+                out[key] = out.get(key, 0.0) + coef * l
+            continue
+        pw = i if var == "a" else j
+        if pw:
+            key = (i - 1, j, l, fam, order) if var == "a" else (i, j - 1, l, fam, order)
+            out[key] = out.get(key, 0.0) + coef * pw
+        if fam:            # d/da Phi(u) = 2 a Phi'(u)
+            key = (i + 1, j, l, fam, order + 1) if var == "a" else (i, j + 1, l, fam, order + 1)
+            out[key] = out.get(key, 0.0) + 2.0 * coef
+    return {k: v for k, v in out.items() if v != 0.0}
+
+
+def _entry_exprs() -> list:
+    one = {(0, 0, 0, 0, 0): 1.0}
+
+    def t(i, j, l, fam, c=1.0):
+        return {(i, j, l, fam, 0): c}
+
+    def add(*exprs):
+        out: dict = {}
+        for e in exprs:
+            for k, v in e.items():
+                out[k] = out.get(k, 0.0) + v
+        return out
+
+    return [add(one, t(2, 0, 0, 1)), t(1, 1, 0, 1), t(1, 0, 0, 2), t(1, 0, 1, 3, -1.0),
+            t(1, 1, 0, 1), add(one, t(0, 2, 0, 1)), t(0, 1, 0, 2), t(0, 1, 1, 3, -1.0),
+            t(1, 0, 0, 2, -1.0), t(0, 1, 0, 2, -1.0), add(one, t(2, 0, 0, 1), t(0, 2, 0, 1)),
+            t(0, 0, 1, 4)]
+
+
+def _build_feature_matrix():
+    entries = _entry_exprs()
+    blocks = [entries]
+    for name in _DERIVS:
+        exprs = entries
+        for var in name:
+            exprs = [_d_term(e, var) for e in exprs]
+        blocks.append(exprs)
+    keys = sorted({k for block in blocks for e in block for k in e})
+    index = {k: m for m, k in enumerate(keys)}
+    C = np.zeros((len(keys), 12 * len(blocks)))
+    for b, block in enumerate(blocks):
+        for e_idx, expr in enumerate(block):
+            for k, v in expr.items():
+                C[index[k], 12 * b + e_idx] = v
+    k_arr = np.array(keys)
+    # Flat index into the outer product (a^i)(b^j)(l^l)(phi) of shapes (5, 5, 2, 13).
+    phi_col = np.where(k_arr[:, 3] == 0, 0, 1 + 3 * (k_arr[:, 3] - 1) + k_arr[:, 4])
+    flat = ((k_arr[:, 0] * 5 + k_arr[:, 1]) * 2 + k_arr[:, 2]) * 13 + phi_col
+    return C, flat
+
+
+_FEATURES, _FLAT = _build_feature_matrix()
+_N_FIRST = 12 * 4                       # value + (a, b, l) first derivatives
+_FEATURES_FIRST = _FEATURES[:, :_N_FIRST]
+_POW = np.arange(5.0)
+
+
+def _jets(a, b, ell, d, first_only: bool = False) -> np.ndarray:
+    """Jets of the 12 entries of ``[R | t]``: shape ``(..., 9, 12)`` (or ``(..., 4, 12)``)
+    ordered value, d/da, d/db, d/dl, d2/da2, d2/dadb, d2/db2, d2/dadl, d2/dbdl."""
+    x = (a * a + b * b) / (d * d)
+    fx = bend_functions(x)                                     # (6, ...)
+    inv_d2 = 1.0 / (d * d)
+    scale = np.stack([-inv_d2, -inv_d2 ** 2, -inv_d2 ** 3,
+                      1.0 / d, inv_d2 / d, inv_d2 ** 2 / d])    # (6, ...)
+    phi = np.moveaxis(fx * scale, 0, -1)                        # F, F', F'', G, G', G''
+    d_ = d[..., None] if np.ndim(d) else d
+    feats = np.concatenate([np.ones(phi.shape[:-1] + (1,)), phi, phi * d_], axis=-1)
+    ap = a[..., None] ** _POW
+    bp = b[..., None] ** _POW
+    lp = np.stack([np.ones_like(ell), ell], axis=-1)
+    outer = (ap[..., :, None, None, None] * bp[..., None, :, None, None]
+             * lp[..., None, None, :, None] * feats[..., None, None, None, :])
+    f = outer.reshape(outer.shape[:-4] + (-1,))[..., _FLAT]
+    if first_only:
+        return (f @ _FEATURES_FIRST).reshape(f.shape[:-1] + (4, 12))
+    return (f @ _FEATURES).reshape(f.shape[:-1] + (9, 12))
+
+
+def _mat(block: np.ndarray, bottom: float) -> np.ndarray:
+    out = np.zeros(block.shape[:-1] + (4, 4))
+    out[..., :3, :] = block.reshape(block.shape[:-1] + (3, 4))
+    out[..., 3, 3] = bottom
+    return out
+
+
 def local_jets(q_local: np.ndarray, qd_local: np.ndarray, sigma: np.ndarray, length: np.ndarray,
                d: np.ndarray, extensible: bool):
     """Local transforms and their derivatives for one or more segments.
@@ -208,45 +314,32 @@ def local_jets(q_local: np.ndarray, qd_local: np.ndarray, sigma: np.ndarray, len
     ``L'' (at zero acceleration) = sum_j dLd_j qd_j``.
     """
     k = 3 if extensible else 2
-    sig = sigma
     length = np.asarray(length, dtype=float)[..., None]
-    d = np.asarray(d, dtype=float)[..., None]
-    a = q_local[..., 0:1] * sig
-    b = q_local[..., 1:2] * sig
-    ell = sig * (length + (q_local[..., 2:3] if extensible else 0.0))
-    alpha = qd_local[..., 0:1] * sig          # rates of a and b
-    beta = qd_local[..., 1:2] * sig
-    E = _entry_jets(a, b, d)                 # (6, ..., N, 12)
-    # Multiply the translation entries by d*l (value and (a, b) derivatives).
-    scale = np.ones(a.shape + (12,))
-    dell = d * ell
-    scale[..., 3] = dell
-    scale[..., 7] = dell
-    scale[..., 11] = dell
-    P_t = E[:3, ..., _T_ENTRIES]              # jets without d*l: value, d/da, d/db
-    E = E * scale
-    sig_ = np.broadcast_to(sig, a.shape)[..., None]
-    al, be = alpha[..., None], beta[..., None]
-    L = _as_matrices(E[0], True)
-    dparts = [sig_ * E[1], sig_ * E[2]]
-    dd_x = sig_ * (al * E[3] + be * E[4])
-    dd_y = sig_ * (al * E[4] + be * E[5])
-    dd_parts = [dd_x, dd_y]
-    if extensible:
-        gamma = (qd_local[..., 2:3] * sig)[..., None]
-        sd = sig_[..., 0] * d                                 # d(l)/d(dL) times d
-        dl_part = np.zeros(a.shape + (12,))
-        dl_part[..., _T_ENTRIES] = sd[..., None] * P_t[0]
-        dparts.append(dl_part)
-        # Cross terms between the length and the bending coordinates (translation only).
-        d3 = d[..., None]
-        cross_a = d3 * P_t[1]                                 # d * dP/da
-        cross_b = d3 * P_t[2]
-        dd_x[..., _T_ENTRIES] += sig_ * gamma * cross_a
-        dd_y[..., _T_ENTRIES] += sig_ * gamma * cross_b
-        dd_l = np.zeros(a.shape + (12,))
-        dd_l[..., _T_ENTRIES] = sig_ * (al * cross_a + be * cross_b)
-        dd_parts.append(dd_l)
-    dL = _as_matrices(np.stack(dparts, axis=-2), False)
-    dLd = _as_matrices(np.stack(dd_parts, axis=-2), False)
+    d = np.broadcast_to(np.asarray(d, dtype=float)[..., None], q_local.shape[:-1] + sigma.shape)
+    a = q_local[..., 0:1] * sigma
+    b = q_local[..., 1:2] * sigma
+    ell = sigma * (length + (q_local[..., 2:3] if extensible else 0.0))
+    E = _jets(a, b, ell, d)                                     # (..., N, 9, 12)
+    rates = qd_local[..., None, :] * sigma[:, None]             # (..., N, k): rates of a, b, l
+    # Hessian in (a, b, l): rows/cols a, b, l; d2/dl2 = 0.
+    Hs = E[..., 4:, :]
+    zero = np.zeros_like(Hs[..., 0, :])
+    H = np.stack([Hs[..., 0, :], Hs[..., 1, :], Hs[..., 3, :],
+                  Hs[..., 1, :], Hs[..., 2, :], Hs[..., 4, :],
+                  Hs[..., 3, :], Hs[..., 4, :], zero], axis=-2)
+    H = H.reshape(H.shape[:-2] + (3, 3, 12))[..., :k, :k, :]
+    s_ = sigma[:, None, None]
+    dd = s_ * np.einsum("...jmc,...m->...jc", H, rates)         # (..., N, k, 12)
+    L = _mat(E[..., 0, :], 1.0)
+    dL = _mat(s_ * E[..., 1:1 + k, :], 0.0)
+    dLd = _mat(dd, 0.0)
     return L, dL, dLd
+
+
+def local_jets_first(q_local: np.ndarray, length: np.ndarray, d: np.ndarray, extensible: bool):
+    """Tip transform ``(..., 4, 4)`` and its partials ``(..., k, 4, 4)`` (sigma = 1)."""
+    k = 3 if extensible else 2
+    length = np.asarray(length, dtype=float)
+    ell = length + (q_local[..., 2] if extensible else 0.0)
+    E = _jets(q_local[..., 0], q_local[..., 1], ell, np.broadcast_to(d, ell.shape), True)
+    return _mat(E[..., 0, :], 1.0), _mat(E[..., 1:1 + k, :], 0.0)

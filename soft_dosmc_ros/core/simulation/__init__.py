@@ -1,0 +1,1 @@
+"""True plant, disturbances, emulated mocap, reference schedules, scenarios and the offline closed loop."""
