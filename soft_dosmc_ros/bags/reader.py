@@ -1,0 +1,863 @@
+"""Read rosbag2 bags (MCAP or sqlite3 storage) without ROS.
+
+:func:`open_bag` accepts a rosbag2 directory (with ``metadata.yaml``), a bare ``.mcap`` file or
+a bare ``.db3`` file and returns a :class:`Bag`: topics with types and counts, raw messages
+``(topic, msgtype, recv_ns, pub_ns, data)`` in receive-time order, and decoding into rosbags
+message objects.
+
+How a bag is read:
+
+- A closed bag (``metadata.yaml`` present and every MCAP file has its footer, or a complete bare
+  file) is opened with ``rosbags.highlevel.AnyReader``: it lists the connections and builds the
+  typestore from the message definitions stored in the bag (MCAP schema records, sqlite3
+  ``message_definitions`` table), checking the stored type hashes. So a type that is not part
+  of Jazzy, e.g. ``mocap4r2_msgs/msg/RigidBodies``, decodes when the bag carries its definition.
+  Standard Jazzy types are added for connections whose definition is missing. (The
+  typestore is rebuilt from the same stored definitions AnyReader uses, skipping *empty*
+  definitions: rosbags registers a field-less type for those, which "decodes" any bytes.)
+  AnyReader only yields the receive time; for MCAP storage the messages are therefore iterated
+  with the ``mcap`` library, which also gives the publish time (``pub_ns``). sqlite3 storage has
+  no publish time on Jazzy: ``pub_ns`` is ``None``.
+- A bag left behind by a killed writer (``metadata.yaml`` missing and/or an MCAP file without
+  footer/summary) is recovered: each MCAP file is read sequentially with
+  ``mcap.stream_reader.StreamReader`` (CRCs checked) up to the first incomplete record; the
+  schemas read on the way give the typestore. Whatever was in the writer's unflushed chunk is
+  lost. :attr:`Bag.warnings` then says ``bag ... was not closed cleanly (...): recovered N
+  messages``; ``open_bag(path, recover=False)`` raises instead. Recovered messages are held in
+  memory.
+
+Every failure is a :class:`~soft_dosmc_ros.bags.errors.BagError` naming the bag (and topic).
+
+:func:`read_mocap` turns pose topics into a :class:`MocapSeries` of homogeneous transforms.
+"""
+
+from __future__ import annotations
+
+import heapq
+import warnings as _warnings
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from os import PathLike
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+from rosbags.highlevel import AnyReader
+from rosbags.interfaces import MessageDefinitionFormat, QosReliability
+from rosbags.rosbag2.metadata import parse_qos
+from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+from ruamel.yaml import YAML
+
+from .errors import BagError, bag_error
+
+if TYPE_CHECKING:
+    from rosbags.typesys.store import Typestore
+
+__all__ = [
+    "Bag",
+    "MocapSeries",
+    "MocapSource",
+    "RawMessage",
+    "TopicSummary",
+    "open_bag",
+    "read_mocap",
+]
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_IDL_SEPARATOR = "=" * 80 + "\n"
+
+
+class RawMessage(NamedTuple):
+    """One stored message, undecoded. Times are integer nanoseconds."""
+
+    topic: str
+    msgtype: str
+    recv_ns: int
+    pub_ns: int | None
+    data: bytes
+
+
+@dataclass(frozen=True)
+class TopicSummary:
+    """A topic of a bag."""
+
+    name: str
+    msgtype: str
+    count: int
+    reliability: str | None = None  # offered QoS: "reliable", "best_effort", ... or None
+    has_definition: bool = True  # the bag carries the message definition
+
+
+# ------------------------------------------------------------------------------------------
+# typestore helpers
+
+
+def _types_from_definition(name: str, encoding: str, text: str) -> dict[str, Any]:
+    if not text:
+        return {}
+    if encoding == "ros2msg":
+        return dict(get_types_from_msg(text, name))
+    types: dict[str, Any] = {}
+    if text.startswith(_IDL_SEPARATOR + "IDL: "):
+        for part in text.split(_IDL_SEPARATOR)[1:]:
+            types.update(get_types_from_idl(part.split("\n", 1)[1]))
+    else:
+        types.update(get_types_from_idl(text))
+    return types
+
+
+def _has_text(msgdef: Any) -> bool:
+    return msgdef.format != MessageDefinitionFormat.NONE and bool(str(msgdef.data).strip())
+
+
+def _typestore_of(connections: Iterable[Any]) -> Typestore:
+    """Types from the definitions stored with the connections; empty definitions are skipped
+    (rosbags would register a field-less type for them, which "decodes" anything)."""
+    types: dict[str, Any] = {}
+    for conn in connections:
+        if _has_text(conn.msgdef) and conn.msgtype not in types:
+            encoding = "ros2msg" if conn.msgdef.format == MessageDefinitionFormat.MSG else "idl"
+            types.update(_types_from_definition(conn.msgtype, encoding, conn.msgdef.data))
+    store = get_typestore(Stores.EMPTY)
+    store.register(types)
+    return store
+
+
+def _add_jazzy_defaults(store: Typestore, needed: Iterable[str]) -> None:
+    """Register standard Jazzy types for msgtypes the store lacks (bag definitions win)."""
+    missing = [t for t in needed if t not in store.fielddefs]
+    if not missing:
+        return
+    jazzy = get_typestore(Stores.ROS2_JAZZY)
+    if not any(t in jazzy.fielddefs for t in missing):
+        return
+    store.register({k: v for k, v in jazzy.fielddefs.items() if k not in store.fielddefs})
+
+
+def _reliability(qos_text: str | list[Any] | None) -> str | None:
+    if not qos_text:
+        return None
+    try:
+        profiles = parse_qos(qos_text)
+    except Exception:  # noqa: BLE001 - QoS is informational only
+        return None
+    if not profiles:
+        return None
+    value = profiles[0].reliability
+    return value.name.lower() if isinstance(value, QosReliability) else str(value)
+
+
+# ------------------------------------------------------------------------------------------
+# MCAP file inspection
+
+
+def _has_footer(path: Path) -> bool:
+    """True if ``path`` starts and ends with the MCAP magic (a finished file)."""
+    size = path.stat().st_size
+    with path.open("rb") as fh:
+        head = fh.read(8)
+        if size < 16:
+            return False
+        fh.seek(-8, 2)
+        tail = fh.read(8)
+    return head == _MCAP_MAGIC and tail == _MCAP_MAGIC
+
+
+def _check_mcap_start(bag: Path, path: Path) -> None:
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(8)
+    except OSError as err:
+        raise bag_error(bag, f"cannot open {path.name}: {err.strerror}") from err
+    if not head:
+        raise bag_error(bag, f"{path.name} is empty (0 bytes)")
+    if head != _MCAP_MAGIC[: len(head)] or len(head) < 8:
+        if len(head) < 8 and head == _MCAP_MAGIC[: len(head)]:
+            raise bag_error(bag, f"{path.name} is truncated ({len(head)} bytes)")
+        raise bag_error(bag, f"{path.name} is corrupt: not an MCAP file (bad magic)")
+
+
+def _ros_distro_from_mcap(path: Path) -> str | None:
+    try:
+        with path.open("rb") as fh:
+            for record in make_reader(fh).iter_metadata():
+                if record.name != "rosbag2":
+                    continue
+                if "ROS_DISTRO" in record.metadata:
+                    return record.metadata["ROS_DISTRO"]
+                text = record.metadata.get("serialized_metadata")
+                if text:
+                    info = YAML(typ="safe").load(text) or {}
+                    return info.get("ros_distro")
+    except Exception:  # noqa: BLE001 - informational
+        return None
+    return None
+
+
+@dataclass
+class _Recovered:
+    """What a sequential read of one MCAP file produced."""
+
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    messages: list[Message] = field(default_factory=list)
+    complete: bool = False  # footer reached
+    stop_reason: str = ""
+    ros_distro: str | None = None
+
+
+def _read_sequentially(bag: Path, path: Path) -> _Recovered:
+    out = _Recovered()
+    try:
+        fh = path.open("rb")
+    except OSError as err:
+        raise bag_error(bag, f"cannot open {path.name}: {err.strerror}") from err
+    with fh:
+        reader = StreamReader(fh, validate_crcs=True)
+        try:
+            for record in reader.records:
+                kind = type(record).__name__
+                if kind == "Message":
+                    out.messages.append(record)
+                elif kind == "Schema":
+                    out.schemas[record.id] = record
+                elif kind == "Channel":
+                    out.channels[record.id] = record
+                elif kind == "Metadata" and record.name == "rosbag2":
+                    text = record.metadata.get("serialized_metadata", "")
+                    if "ROS_DISTRO" in record.metadata:
+                        out.ros_distro = record.metadata["ROS_DISTRO"]
+                    elif text:
+                        try:
+                            out.ros_distro = (YAML(typ="safe").load(text) or {}).get(
+                                "ros_distro")
+                        except Exception:  # noqa: BLE001 - informational
+                            pass
+                elif kind == "Footer":
+                    out.complete = True
+        except Exception as err:  # noqa: BLE001 - end of the usable data of a damaged file
+            out.stop_reason = f"{type(err).__name__}: {err}".rstrip(": ")
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# the Bag
+
+
+class Bag:
+    """An open bag. Use as a context manager or call :meth:`close`.
+
+    Attributes: ``path``, ``storage`` (``"mcap"``/``"sqlite3"``), ``ros_distro``, ``clean``
+    (closed properly by its writer), ``warnings`` (tuple of strings), ``topics``
+    (name -> :class:`TopicSummary`), ``message_count``, ``start_ns``/``end_ns`` (receive times
+    of the first and last message), ``typestore``.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.storage = "mcap"
+        self.ros_distro: str | None = None
+        self.clean = True
+        self.warnings: tuple[str, ...] = ()
+        self.topics: dict[str, TopicSummary] = {}
+        self.message_count = 0
+        self.start_ns = 0
+        self.end_ns = 0
+        self.typestore: Typestore = get_typestore(Stores.EMPTY)
+        self._any: AnyReader | None = None
+        self._mcap_files: list[Path] = []  # clean MCAP files read through the mcap library
+        self._recovered: list[RawMessage] | None = None
+
+    # context management ---------------------------------------------------------------------
+    def close(self) -> None:
+        """Release the files."""
+        reader, self._any = self._any, None
+        if reader is not None:
+            try:
+                reader.close()
+            except Exception:  # noqa: BLE001, S110 - closing must not raise
+                pass
+        self._recovered = None
+
+    def __enter__(self) -> Bag:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return (f"Bag({str(self.path)!r}, storage={self.storage!r}, "
+                f"messages={self.message_count}, topics={len(self.topics)})")
+
+    # iteration ------------------------------------------------------------------------------
+    def _select(self, topics: str | Iterable[str] | None) -> set[str]:
+        if topics is None:
+            return set(self.topics)
+        wanted = {topics} if isinstance(topics, str) else set(topics)
+        for name in sorted(wanted):
+            if name not in self.topics:
+                available = ", ".join(sorted(self.topics)) or "none"
+                raise bag_error(self.path, f"topic not in bag (topics: {available})", topic=name)
+        return wanted
+
+    def messages(self, topics: str | Iterable[str] | None = None, *,
+                 start_ns: int | None = None, end_ns: int | None = None) -> Iterator[RawMessage]:
+        """Raw messages in receive-time order, optionally only ``topics`` and
+        ``start_ns <= recv_ns < end_ns``. An unknown topic name is a :class:`BagError`."""
+        wanted = self._select(topics)
+        return self._iterate(wanted, start_ns, end_ns)
+
+    def _iterate(self, wanted: set[str], start_ns: int | None,
+                 end_ns: int | None) -> Iterator[RawMessage]:
+        lo = -1 if start_ns is None else int(start_ns)
+        hi = None if end_ns is None else int(end_ns)
+        if self._recovered is not None:
+            for msg in self._recovered:
+                if msg.topic in wanted and msg.recv_ns >= lo and (hi is None or msg.recv_ns < hi):
+                    yield msg
+            return
+        if self._any is None:
+            raise bag_error(self.path, "bag is closed")
+        try:
+            if self._mcap_files:
+                yield from self._iterate_mcap(wanted, start_ns, end_ns)
+            else:
+                yield from self._iterate_anyreader(wanted, start_ns, end_ns)
+        except BagError:
+            raise
+        except Exception as err:
+            raise bag_error(self.path, f"corrupt data while reading messages: "
+                                       f"{type(err).__name__}: {err}") from err
+
+    def _iterate_mcap(self, wanted: set[str], start_ns: int | None,
+                      end_ns: int | None) -> Iterator[RawMessage]:
+        types = {name: info.msgtype for name, info in self.topics.items()}
+
+        def one_file(path: Path) -> Iterator[RawMessage]:
+            with path.open("rb") as fh:
+                reader = make_reader(fh, validate_crcs=True)
+                for _schema, channel, message in reader.iter_messages(
+                        topics=sorted(wanted), starting_at=start_ns, ending_before=end_ns,
+                        log_time_order=True):
+                    topic = channel.topic
+                    yield RawMessage(topic, types[topic], message.log_time,
+                                     message.publish_time, message.data)
+
+        streams = [one_file(p) for p in self._mcap_files]
+        if len(streams) == 1:
+            yield from streams[0]
+        else:
+            yield from heapq.merge(*streams, key=lambda m: m.recv_ns)
+
+    def _iterate_anyreader(self, wanted: set[str], start_ns: int | None,
+                           end_ns: int | None) -> Iterator[RawMessage]:
+        reader = self._any
+        assert reader is not None
+        connections = [c for c in reader.connections if c.topic in wanted]
+        if not connections:
+            return
+        for connection, timestamp, data in reader.messages(
+                connections=connections, start=start_ns, stop=end_ns):
+            yield RawMessage(connection.topic, connection.msgtype, timestamp, None, bytes(data))
+
+    # decoding -------------------------------------------------------------------------------
+    def decode(self, message: RawMessage) -> Any:
+        """Deserialize a :class:`RawMessage` into a rosbags message object."""
+        msgtype = message.msgtype
+        if msgtype not in self.typestore.fielddefs:
+            raise bag_error(self.path, f"unknown message type {msgtype!r}: the bag carries no "
+                                       "definition for it and it is not a standard Jazzy type",
+                            topic=message.topic)
+        try:
+            return self.typestore.deserialize_cdr(message.data, msgtype)
+        except Exception as err:
+            raise bag_error(self.path, f"cannot decode a {msgtype!r} message at "
+                                       f"recv_ns={message.recv_ns}: {err}",
+                            topic=message.topic) from err
+
+    def decoded(self, topics: str | Iterable[str] | None = None, *,
+                start_ns: int | None = None,
+                end_ns: int | None = None) -> Iterator[tuple[RawMessage, Any]]:
+        """``(raw, decoded)`` pairs in receive-time order."""
+        wanted = self._select(topics)
+        for name in sorted(wanted):
+            self._require_decodable(name)
+        for raw in self._iterate(wanted, start_ns, end_ns):
+            yield raw, self.decode(raw)
+
+    def _require_decodable(self, topic: str) -> None:
+        msgtype = self.topics[topic].msgtype
+        if msgtype not in self.typestore.fielddefs:
+            raise bag_error(self.path, f"unknown message type {msgtype!r}: the bag carries no "
+                                       "definition for it and it is not a standard Jazzy type",
+                            topic=topic)
+
+
+# ------------------------------------------------------------------------------------------
+# opening
+
+
+def _storage_files(bag: Path, directory: Path) -> tuple[str | None, list[Path], dict[str, Any]]:
+    """Storage id, files and parsed metadata (``{}`` if metadata.yaml is missing)."""
+    meta_path = directory / "metadata.yaml"
+    if meta_path.is_file():
+        try:
+            meta = YAML(typ="safe").load(meta_path.read_text("utf8"))
+            info = meta["rosbag2_bagfile_information"]
+            storage = str(info.get("storage_identifier", "")) or None
+            files = [directory / str(p) for p in info.get("relative_file_paths") or []]
+        except Exception as err:
+            raise bag_error(bag, f"metadata.yaml is corrupt: {type(err).__name__}: "
+                                 f"{err}") from err
+        return storage, files, info
+    mcaps = sorted(directory.glob("*.mcap"))
+    db3s = sorted(directory.glob("*.db3"))
+    if mcaps:
+        return "mcap", mcaps, {}
+    if db3s:
+        return "sqlite3", db3s, {}
+    raise bag_error(bag, "is not a rosbag2 bag: no metadata.yaml and no .mcap or .db3 file")
+
+
+def open_bag(path: str | PathLike[str], *, recover: bool = True) -> Bag:
+    """Open a bag for reading (directory, ``.mcap`` or ``.db3`` file).
+
+    Raises :class:`BagError` for a missing path, a corrupt or truncated file with nothing
+    recoverable, a bag without messages, or (``recover=False``) a bag that was not closed
+    cleanly. With ``recover=True`` such a bag is read as far as it goes and
+    :attr:`Bag.warnings` says so.
+    """
+    bag_path = Path(path)
+    if not bag_path.exists():
+        raise bag_error(bag_path, "does not exist")
+    notes: list[str] = []
+    if bag_path.is_dir():
+        storage, files, meta = _storage_files(bag_path, bag_path)
+        metadata_missing = not meta
+        if metadata_missing:
+            notes.append("metadata.yaml missing")
+    elif bag_path.suffix == ".mcap":
+        storage, files, meta, metadata_missing = "mcap", [bag_path], {}, False
+    elif bag_path.suffix == ".db3":
+        storage, files, meta, metadata_missing = "sqlite3", [bag_path], {}, False
+    else:
+        raise bag_error(bag_path, f"unrecognised bag file {bag_path.name!r} (expected a rosbag2 "
+                                  "directory, a .mcap or a .db3 file)")
+
+    for file in files:
+        if not file.exists():
+            raise bag_error(bag_path, f"storage file {file.name} listed in metadata.yaml is "
+                                      "missing")
+
+    if storage == "mcap" and all(f.suffix == ".mcap" for f in files):
+        for file in files:
+            _check_mcap_start(bag_path, file)
+        no_footer = [f for f in files if not _has_footer(f)]
+        if no_footer:
+            notes.append(f"no MCAP footer in {', '.join(f.name for f in no_footer)}")
+        if notes:
+            result = _open_recovered(bag_path, files, notes, recover=recover)
+        else:
+            result = _open_clean(bag_path, bag_path, files, storage="mcap")
+    else:
+        if metadata_missing:
+            if not recover:
+                raise bag_error(bag_path, "was not closed cleanly (metadata.yaml missing)")
+            target = files[0]
+            if len(files) > 1:
+                notes.append(f"only {target.name} read")
+        else:
+            target = bag_path
+        result = _open_clean(bag_path, target, [], storage=storage or "unknown")
+        if metadata_missing:
+            result.clean = False
+            result.warnings = (f"bag {str(bag_path)!r} was not closed cleanly "
+                               f"({'; '.join(notes)}): read {result.message_count} messages",)
+    if result.message_count == 0:
+        result.close()
+        raise bag_error(bag_path, "contains no messages")
+    for text in result.warnings:
+        _warnings.warn(text, stacklevel=2)
+    return result
+
+
+def _open_clean(bag_path: Path, target: Path, mcap_files: list[Path], *, storage: str) -> Bag:
+    bag = Bag(bag_path)
+    bag.storage = storage
+    try:
+        reader = AnyReader([target], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+        reader.open()
+    except Exception as err:
+        text = " ".join(str(a) for a in err.args) or type(err).__name__
+        raise bag_error(bag_path, f"cannot read bag: {text}") from err
+    bag._any = reader  # noqa: SLF001
+    try:
+        counts: dict[str, int] = {}
+        found: dict[str, TopicSummary] = {}
+        for conn in reader.connections:
+            counts[conn.topic] = counts.get(conn.topic, 0) + conn.msgcount
+            qos = getattr(conn.ext, "offered_qos_profiles", None)
+            found.setdefault(conn.topic, TopicSummary(
+                conn.topic, conn.msgtype, 0,
+                reliability=(qos[0].reliability.name.lower() if qos else None),
+                has_definition=_has_text(conn.msgdef)))
+        bag.topics = {name: TopicSummary(info.name, info.msgtype, counts[name],
+                                         info.reliability, info.has_definition)
+                      for name, info in sorted(found.items())}
+        bag.typestore = _typestore_of(reader.connections)
+        _add_jazzy_defaults(bag.typestore, {t.msgtype for t in bag.topics.values()})
+        bag.message_count = reader.message_count
+        bag.start_ns = reader.start_time if bag.message_count else 0
+        bag.end_ns = reader.end_time - 1 if bag.message_count else 0
+        distro = getattr(reader.readers[0], "ros_distro", None)
+        if distro is None and mcap_files:
+            distro = _ros_distro_from_mcap(mcap_files[0])
+        bag.ros_distro = distro
+        bag._mcap_files = list(mcap_files)  # noqa: SLF001
+        if storage == "mcap" and not mcap_files:
+            bag._mcap_files = _mcap_files_of(target)  # noqa: SLF001
+    except BagError:
+        bag.close()
+        raise
+    except Exception as err:
+        bag.close()
+        raise bag_error(bag_path, f"cannot read bag: {type(err).__name__}: {err}") from err
+    return bag
+
+
+def _mcap_files_of(target: Path) -> list[Path]:
+    if target.is_file():
+        return [target] if target.suffix == ".mcap" else []
+    _storage, files, _meta = _storage_files(target, target)
+    return [f for f in files if f.suffix == ".mcap"]
+
+
+def _open_recovered(bag_path: Path, files: list[Path], notes: list[str], *,
+                    recover: bool) -> Bag:
+    what = "; ".join(notes)
+    if not recover:
+        raise bag_error(bag_path, f"was not closed cleanly ({what}); open with recover=True "
+                                  "to read what it holds")
+    bag = Bag(bag_path)
+    bag.clean = False
+    schemas_text: dict[str, tuple[str, str]] = {}
+    messages: list[RawMessage] = []
+    topics: dict[str, dict[str, Any]] = {}
+    stops: list[str] = []
+    for file in files:
+        part = _read_sequentially(bag_path, file)
+        if part.ros_distro and bag.ros_distro is None:
+            bag.ros_distro = part.ros_distro
+        if part.stop_reason and not part.complete:
+            stops.append(f"{file.name}: {part.stop_reason}")
+        channel_type: dict[int, tuple[str, str]] = {}
+        for channel in part.channels.values():
+            schema = part.schemas.get(channel.schema_id)
+            msgtype = schema.name if schema is not None else ""
+            if schema is not None and schema.data.strip():
+                schemas_text.setdefault(msgtype, (schema.encoding, schema.data.decode()))
+            channel_type[channel.id] = (channel.topic, msgtype)
+            entry = topics.setdefault(channel.topic, {
+                "msgtype": msgtype, "count": 0,
+                "reliability": _reliability(channel.metadata.get("offered_qos_profiles")),
+                "has_definition": bool(schema is not None and schema.data.strip())})
+            if not entry["msgtype"]:
+                entry["msgtype"] = msgtype
+        for message in part.messages:
+            if message.channel_id not in channel_type:
+                continue  # its channel record was lost with the truncated part
+            topic, msgtype = channel_type[message.channel_id]
+            topics[topic]["count"] += 1
+            messages.append(RawMessage(topic, msgtype, message.log_time, message.publish_time,
+                                       message.data))
+    if not messages:
+        detail = f" ({'; '.join(stops)})" if stops else ""
+        raise bag_error(bag_path, f"is truncated or corrupt ({what}) and no complete message "
+                                  f"could be recovered{detail}")
+    messages.sort(key=lambda m: m.recv_ns)  # stable: file order among equal stamps
+    store = get_typestore(Stores.EMPTY)
+    types: dict[str, Any] = {}
+    for msgtype, (encoding, text) in schemas_text.items():
+        try:
+            types.update(_types_from_definition(msgtype, encoding, text))
+        except Exception as err:  # noqa: BLE001 - type stays undecodable, reported on use
+            stops.append(f"definition of {msgtype} unreadable: {err}")
+    store.register(types)
+    _add_jazzy_defaults(store, {t["msgtype"] for t in topics.values()})
+    bag.typestore = store
+    bag.topics = {name: TopicSummary(name, t["msgtype"], t["count"], t["reliability"],
+                                     t["has_definition"])
+                  for name, t in sorted(topics.items())}
+    bag._recovered = messages  # noqa: SLF001
+    bag.message_count = len(messages)
+    bag.start_ns = messages[0].recv_ns
+    bag.end_ns = messages[-1].recv_ns
+    bag.warnings = (f"bag {str(bag_path)!r} was not closed cleanly ({what}): recovered "
+                    f"{len(messages)} messages",)
+    return bag
+
+
+# ------------------------------------------------------------------------------------------
+# mocap
+
+
+_POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+_TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
+_TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+_RIGID_BODIES = "mocap4r2_msgs/msg/RigidBodies"
+
+
+@dataclass(frozen=True)
+class MocapSource:
+    """Where a segment's pose comes from.
+
+    ``topic``: a ``geometry_msgs/PoseStamped`` topic (one rigid body), a
+    ``geometry_msgs/TransformStamped`` topic, ``/tf``-like ``tf2_msgs/TFMessage`` or a
+    ``mocap4r2_msgs/RigidBodies`` topic. ``frame``: the ``child_frame_id`` (transforms, required
+    for TFMessage, optional filter for TransformStamped) or the ``rigid_body_name``
+    (RigidBodies, required). Ignored for PoseStamped.
+    """
+
+    topic: str
+    frame: str | None = None
+
+
+@dataclass(frozen=True)
+class MocapSeries:
+    """Segment poses aligned by header stamp.
+
+    Rows are the sorted union of the header stamps seen for any segment (so frames whose
+    segments arrive at different stamps stay separate rows). For segment ``s``:
+
+    - ``poses[s]``: ``(N, 4, 4)`` homogeneous transforms, position in m, rotation from the
+      normalised quaternion;
+    - ``valid[s]``: ``(N,)`` bool, True where the segment has a sample at that stamp;
+    - ``recv[s]``: ``(N,)`` receive times in s.
+
+    Missing samples contain no NaN: they hold the segment's previous valid sample (its first
+    valid one before that), with ``valid`` False; always consult ``valid`` (or
+    :meth:`complete`). ``stamps`` are the row stamps in s (``stamp_ns`` exact), ``recv_time``
+    the latest receive time among the valid samples of each row. A header stamp of zero is
+    replaced by the receive time. Samples with a non-finite position or a zero / non-finite
+    quaternion are dropped (counted in ``rejected``); repeated stamps keep the first sample
+    (counted in ``duplicates``).
+    """
+
+    segments: tuple[str, ...]
+    stamp_ns: np.ndarray
+    stamps: np.ndarray
+    recv_time: np.ndarray
+    poses: dict[str, np.ndarray]
+    valid: dict[str, np.ndarray]
+    recv: dict[str, np.ndarray]
+    sources: dict[str, MocapSource]
+    duplicates: dict[str, int]
+    rejected: dict[str, int]
+    warnings: tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+    def complete(self) -> np.ndarray:
+        """``(N,)`` bool: rows where every segment is valid."""
+        mask = np.ones(len(self), dtype=bool)
+        for name in self.segments:
+            mask &= self.valid[name]
+        return mask
+
+
+def _as_source(segment: str, spec: object) -> MocapSource:
+    if isinstance(spec, MocapSource):
+        return spec
+    if isinstance(spec, str):
+        return MocapSource(spec)
+    if isinstance(spec, Mapping):
+        unknown = set(spec) - {"topic", "frame"}
+        if "topic" not in spec or unknown:
+            msg = (f"mapping[{segment!r}]: expected keys 'topic' and optional 'frame', got "
+                   f"{sorted(spec)}")
+            raise BagError(msg)
+        return MocapSource(str(spec["topic"]), None if spec.get("frame") is None
+                           else str(spec["frame"]))
+    if isinstance(spec, tuple | list) and len(spec) in (1, 2):
+        return MocapSource(str(spec[0]), None if len(spec) == 1 else str(spec[1]))
+    msg = (f"mapping[{segment!r}]: expected a topic string, (topic, frame), a mapping or "
+           f"MocapSource, got {spec!r}")
+    raise BagError(msg)
+
+
+def _strip(frame: str) -> str:
+    return frame[1:] if frame.startswith("/") else frame
+
+
+def _stamp_ns(header: Any) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
+    """``(N, 4)`` unit quaternions ``(x, y, z, w)`` -> ``(N, 3, 3)`` rotation matrices."""
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty((q.shape[0], 3, 3))
+    out[:, 0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    out[:, 0, 1] = 2.0 * (x * y - z * w)
+    out[:, 0, 2] = 2.0 * (x * z + y * w)
+    out[:, 1, 0] = 2.0 * (x * y + z * w)
+    out[:, 1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    out[:, 1, 2] = 2.0 * (y * z - x * w)
+    out[:, 2, 0] = 2.0 * (x * z - y * w)
+    out[:, 2, 1] = 2.0 * (y * z + x * w)
+    out[:, 2, 2] = 1.0 - 2.0 * (x * x + y * y)
+    return out
+
+
+def read_mocap(path: str | PathLike[str], mapping: Mapping[str, object], *,
+               recover: bool = True) -> MocapSeries:
+    """Read segment poses from a bag.
+
+    ``mapping``: segment name -> topic (``"/vrpn_mocap/seg1/pose"``), ``(topic, frame)``,
+    ``{"topic": ..., "frame": ...}`` or :class:`MocapSource`. Topic types may differ between
+    segments. Raises :class:`BagError` for a missing topic, an unsupported type, a missing
+    ``frame`` where one is needed, or a segment without any usable sample.
+    """
+    if not mapping:
+        raise bag_error(path, "read_mocap: the segment mapping is empty")
+    sources = {str(seg): _as_source(str(seg), spec) for seg, spec in mapping.items()}
+    with open_bag(path, recover=recover) as bag:
+        bag_warnings = bag.warnings
+        by_topic: dict[str, list[str]] = {}
+        for seg, src in sources.items():
+            if src.topic not in bag.topics:
+                available = ", ".join(sorted(bag.topics)) or "none"
+                raise bag_error(bag.path, f"segment {seg!r}: topic not in bag (topics: "
+                                          f"{available})", topic=src.topic)
+            msgtype = bag.topics[src.topic].msgtype
+            if msgtype not in (_POSE_STAMPED, _TRANSFORM_STAMPED, _TF_MESSAGE, _RIGID_BODIES):
+                raise bag_error(bag.path, f"segment {seg!r}: unsupported pose type {msgtype!r} "
+                                          f"(expected PoseStamped, TransformStamped, TFMessage "
+                                          f"or mocap4r2 RigidBodies)", topic=src.topic)
+            if msgtype in (_TF_MESSAGE, _RIGID_BODIES) and not src.frame:
+                what = "child frame" if msgtype == _TF_MESSAGE else "rigid body name"
+                raise bag_error(bag.path, f"segment {seg!r}: a {what} ('frame') is needed for "
+                                          f"{msgtype}", topic=src.topic)
+            by_topic.setdefault(src.topic, []).append(seg)
+
+        samples: dict[str, dict[int, tuple[int, tuple[float, ...]]]] = {s: {} for s in sources}
+        duplicates = dict.fromkeys(sources, 0)
+        seen_names: dict[str, set[str]] = {t: set() for t in by_topic}
+
+        def put(seg: str, stamp: int, recv: int, p: Any, q: Any) -> None:
+            if stamp == 0:
+                stamp = recv
+            store = samples[seg]
+            if stamp in store:
+                duplicates[seg] += 1
+                return
+            store[stamp] = (recv, (float(p.x), float(p.y), float(p.z),
+                                   float(q.x), float(q.y), float(q.z), float(q.w)))
+
+        for raw, msg in bag.decoded(by_topic):
+            segs = by_topic[raw.topic]
+            msgtype = raw.msgtype
+            if msgtype == _POSE_STAMPED:
+                stamp = _stamp_ns(msg.header)
+                for seg in segs:
+                    put(seg, stamp, raw.recv_ns, msg.pose.position, msg.pose.orientation)
+            elif msgtype == _TRANSFORM_STAMPED:
+                child = _strip(msg.child_frame_id)
+                seen_names[raw.topic].add(child)
+                for seg in segs:
+                    frame = sources[seg].frame
+                    if frame is None or _strip(frame) == child:
+                        put(seg, _stamp_ns(msg.header), raw.recv_ns, msg.transform.translation,
+                            msg.transform.rotation)
+            elif msgtype == _TF_MESSAGE:
+                for tf in msg.transforms:
+                    child = _strip(tf.child_frame_id)
+                    seen_names[raw.topic].add(child)
+                    for seg in segs:
+                        if _strip(sources[seg].frame or "") == child:
+                            put(seg, _stamp_ns(tf.header), raw.recv_ns, tf.transform.translation,
+                                tf.transform.rotation)
+            else:  # RigidBodies
+                stamp = _stamp_ns(msg.header)
+                for body in msg.rigidbodies:
+                    name = str(body.rigid_body_name)
+                    seen_names[raw.topic].add(name)
+                    for seg in segs:
+                        if sources[seg].frame == name:
+                            put(seg, stamp, raw.recv_ns, body.pose.position,
+                                body.pose.orientation)
+
+        return _assemble(bag.path, sources, samples, duplicates, seen_names, bag_warnings)
+
+
+def _assemble(bag_path: Path, sources: dict[str, MocapSource],
+              samples: dict[str, dict[int, tuple[int, tuple[float, ...]]]],
+              duplicates: dict[str, int], seen_names: dict[str, set[str]],
+              bag_warnings: tuple[str, ...]) -> MocapSeries:
+    per_seg: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    rejected: dict[str, int] = {}
+    for seg, store in samples.items():
+        stamps = np.fromiter(store.keys(), dtype=np.int64, count=len(store))
+        recvs = np.fromiter((v[0] for v in store.values()), dtype=np.int64, count=len(store))
+        vals = np.array([v[1] for v in store.values()], dtype=float).reshape(-1, 7)
+        norms = np.linalg.norm(vals[:, 3:], axis=1)
+        ok = np.isfinite(vals).all(axis=1) & np.isfinite(norms) & (norms > 1e-9)
+        rejected[seg] = int((~ok).sum())
+        if not ok.any():
+            src = sources[seg]
+            names = sorted(seen_names.get(src.topic, ()))
+            hint = f"; names seen: {', '.join(names[:10])}" if names else ""
+            frame = f" (frame {src.frame!r})" if src.frame else ""
+            reason = "no usable sample" if store else "no sample"
+            raise bag_error(bag_path, f"segment {seg!r}{frame}: {reason}{hint}",
+                            topic=src.topic)
+        order = np.argsort(stamps[ok], kind="stable")
+        vals = vals[ok][order]
+        vals[:, 3:] /= norms[ok][order][:, None]
+        per_seg[seg] = (stamps[ok][order], recvs[ok][order], vals)
+
+    row_stamps = np.unique(np.concatenate([v[0] for v in per_seg.values()]))
+    n = row_stamps.shape[0]
+    poses: dict[str, np.ndarray] = {}
+    valid: dict[str, np.ndarray] = {}
+    recv: dict[str, np.ndarray] = {}
+    recv_row = np.zeros(n, dtype=np.int64)
+    for seg, (stamps, recvs, vals) in per_seg.items():
+        rows = np.searchsorted(row_stamps, stamps)
+        mask = np.zeros(n, dtype=bool)
+        mask[rows] = True
+        # index of the sample to show in each row: the last valid one at or before it
+        src_idx = np.cumsum(mask) - 1
+        src_idx[src_idx < 0] = 0
+        transforms = np.zeros((stamps.shape[0], 4, 4))
+        transforms[:, :3, :3] = _quaternions_to_matrices(vals[:, 3:])
+        transforms[:, :3, 3] = vals[:, :3]
+        transforms[:, 3, 3] = 1.0
+        poses[seg] = transforms[src_idx]
+        valid[seg] = mask
+        seg_recv = recvs[src_idx]
+        recv[seg] = seg_recv * 1e-9
+        recv_row = np.where(mask, np.maximum(recv_row, seg_recv), recv_row)
+    notes = list(bag_warnings)
+    for seg in sources:
+        if rejected[seg]:
+            notes.append(f"segment {seg!r}: {rejected[seg]} samples with non-finite or zero "
+                         "pose dropped")
+    return MocapSeries(
+        segments=tuple(sources),
+        stamp_ns=row_stamps,
+        stamps=row_stamps * 1e-9,
+        recv_time=recv_row * 1e-9,
+        poses=poses,
+        valid=valid,
+        recv=recv,
+        sources=dict(sources),
+        duplicates=duplicates,
+        rejected=rejected,
+        warnings=tuple(notes),
+    )
+

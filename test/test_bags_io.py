@@ -1,0 +1,647 @@
+"""rosbag2 MCAP writing/reading without ROS (soft_dosmc_ros.bags)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapLibWriter
+
+from soft_dosmc_ros.bags import (
+    BagError,
+    BagWriter,
+    MocapSource,
+    bag_info,
+    bag_info_command,
+    format_bag_info,
+    open_bag,
+    read_mocap,
+)
+from soft_dosmc_ros.bags import message_factories as mf
+
+T0 = 1_700_000_000_000_000_000  # ns, a realistic epoch stamp
+PERIOD = 10_000_000  # 100 Hz
+
+MOCAP4R2_DEFS = {
+    "mocap4r2_msgs/msg/Marker": "int64 index\ngeometry_msgs/Point translation\n",
+    "mocap4r2_msgs/msg/RigidBody": (
+        "string rigid_body_name\nmocap4r2_msgs/Marker[] markers\ngeometry_msgs/Pose pose\n"),
+    "mocap4r2_msgs/msg/RigidBodies": (
+        "std_msgs/Header header\nuint32 frame_number\nmocap4r2_msgs/RigidBody[] rigidbodies\n"),
+}
+
+
+def quiet_open(path, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return open_bag(path, **kw)
+
+
+def the_mcap(bag_dir: Path) -> Path:
+    (file,) = sorted(bag_dir.glob("*.mcap"))
+    return file
+
+
+# --------------------------------------------------------------------------- round trips
+
+def _examples():
+    stamp = T0 + 123
+    tf_a = mf.transform_stamped(stamp, "world", "seg1", (1.0, 2.0, 3.0), (0.0, 0.0, 0.0, 1.0))
+    tf_b = mf.transform_stamped(stamp, "world", "seg2", (4.0, 5.0, 6.0), (1.0, 0.0, 0.0, 0.0))
+    status = mf.diagnostic_status("controller: rate", "warn", "late", {"rate_hz": 99.5},
+                                  hardware_id="pc1")
+    return [
+        ("/vrpn_mocap/seg1/pose", "geometry_msgs/msg/PoseStamped",
+         mf.pose_stamped(stamp, "world", (0.1, -0.2, 0.3), (0.0, 0.0, 0.6, 0.8)),
+         lambda m: (m.header.frame_id, m.pose.position.y, m.pose.orientation.z)
+         == ("world", -0.2, 0.6)),
+        ("/soft_arm/joint_states", "sensor_msgs/msg/JointState",
+         mf.joint_state(stamp, ["seg1_dx", "seg1_dy"], [0.1, 0.2], [1.0, 2.0]),
+         lambda m: list(m.name) == ["seg1_dx", "seg1_dy"]
+         and np.allclose(m.position, [0.1, 0.2]) and np.allclose(m.velocity, [1.0, 2.0])
+         and m.effort.size == 0),
+        ("/soft_arm/pressure_command", "std_msgs/msg/Float64MultiArray",
+         mf.float64_multi_array([1e5, 2e5, 3e5], label="chamber"),
+         lambda m: np.allclose(m.data, [1e5, 2e5, 3e5]) and m.layout.dim[0].label == "chamber"),
+        ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray",
+         mf.diagnostic_array(stamp, [status]),
+         lambda m: m.status[0].level == 1 and m.status[0].values[0].value == "99.5"),
+        ("/mocap/transform", "geometry_msgs/msg/TransformStamped", tf_a,
+         lambda m: m.child_frame_id == "seg1" and m.transform.translation.z == 3.0),
+        ("/tf", "tf2_msgs/msg/TFMessage", mf.tf_message([tf_a, tf_b]),
+         lambda m: [t.child_frame_id for t in m.transforms] == ["seg1", "seg2"]),
+        ("/clock", "rosgraph_msgs/msg/Clock", mf.clock(stamp),
+         lambda m: (m.clock.sec, m.clock.nanosec) == (stamp // 10**9, stamp % 10**9)),
+    ]
+
+
+def test_round_trip_every_type_with_both_timestamps(tmp_path):
+    examples = _examples()
+    with BagWriter(tmp_path / "bag") as bag:
+        handles = [bag.add_topic(topic, msgtype) for topic, msgtype, _, _ in examples]
+        for k, (handle, (_, _, msg, _)) in enumerate(zip(handles, examples, strict=True)):
+            bag.write_message(handle, msg, recv_ns=T0 + 1000 * (k + 1), pub_ns=T0 + 10 * k)
+    with open_bag(tmp_path / "bag") as bag:
+        assert bag.clean and not bag.warnings and bag.storage == "mcap"
+        assert {t: s.count for t, s in bag.topics.items()} == {e[0]: 1 for e in examples}
+        seen = list(bag.decoded())
+        assert [raw.topic for raw, _ in seen] == [e[0] for e in examples]  # recv order
+        for k, ((raw, msg), (topic, msgtype, _, check)) in enumerate(
+                zip(seen, examples, strict=True)):
+            assert raw.msgtype == msgtype
+            assert raw.recv_ns == T0 + 1000 * (k + 1)
+            assert raw.pub_ns == T0 + 10 * k
+            assert check(msg), topic
+
+
+def test_pub_defaults_to_recv_and_topic_filter(tmp_path):
+    with BagWriter(tmp_path / "bag") as bag:
+        a = bag.add_topic("/a", "rosgraph_msgs/msg/Clock")
+        b = bag.add_topic("/b", "rosgraph_msgs/msg/Clock")
+        for i in range(5):
+            bag.write_message(a, mf.clock(i), recv_ns=T0 + 2 * i)
+            bag.write_message(b, mf.clock(i), recv_ns=T0 + 2 * i + 1)
+        assert bag.message_count == 10
+    with open_bag(tmp_path / "bag") as bag:
+        only_b = list(bag.messages("/b"))
+        assert [m.recv_ns for m in only_b] == [T0 + 2 * i + 1 for i in range(5)]
+        assert all(m.pub_ns == m.recv_ns for m in only_b)
+        window = list(bag.messages(start_ns=T0 + 2, end_ns=T0 + 5))
+        assert [m.recv_ns for m in window] == [T0 + 2, T0 + 3, T0 + 4]
+
+
+def test_rclpy_bytes_round_trip_byte_identical(tmp_path):
+    serialization = pytest.importorskip("rclpy.serialization")
+    geometry_msgs = pytest.importorskip("geometry_msgs.msg")
+    sensor_msgs = pytest.importorskip("sensor_msgs.msg")
+
+    pose = geometry_msgs.PoseStamped()
+    pose.header.frame_id = "world"
+    pose.header.stamp.sec, pose.header.stamp.nanosec = 1_700_000_000, 5
+    pose.pose.position.x, pose.pose.orientation.w = 0.25, 1.0
+    js = sensor_msgs.JointState()
+    js.name = ["seg1_dx", "seg1_dy", "seg1_dl"]
+    js.position = [0.1, -0.2, 0.03]
+    js.velocity = [1.0, 2.0, 3.0]
+    raw_pose = serialization.serialize_message(pose)
+    raw_js = serialization.serialize_message(js)
+
+    with BagWriter(tmp_path / "bag") as bag:
+        hp = bag.add_topic("/vrpn_mocap/seg1/pose", "geometry_msgs/msg/PoseStamped",
+                           qos="best_effort")
+        hj = bag.add_topic("/soft_arm/joint_states", "sensor_msgs/msg/JointState")
+        bag.write_serialized(hp, raw_pose, recv_ns=T0 + 20, pub_ns=T0 + 5)
+        bag.write_serialized(hj, raw_js, recv_ns=T0 + 30, pub_ns=T0 + 7)
+    with open_bag(tmp_path / "bag") as bag:
+        got = {m.topic: m for m in bag.messages()}
+        assert got["/vrpn_mocap/seg1/pose"].data == raw_pose
+        assert got["/soft_arm/joint_states"].data == raw_js
+        back = serialization.deserialize_message(got["/vrpn_mocap/seg1/pose"].data,
+                                                 geometry_msgs.PoseStamped)
+        assert back == pose
+        back_js = serialization.deserialize_message(got["/soft_arm/joint_states"].data,
+                                                    sensor_msgs.JointState)
+        assert list(back_js.position) == [0.1, -0.2, 0.03]
+        decoded = bag.decode(got["/vrpn_mocap/seg1/pose"])  # rosbags agrees with rclpy
+        assert decoded.pose.position.x == 0.25 and decoded.header.stamp.nanosec == 5
+
+
+def test_rosbags_serialization_deserializes_in_rclpy(tmp_path):
+    serialization = pytest.importorskip("rclpy.serialization")
+    std_msgs = pytest.importorskip("std_msgs.msg")
+    with BagWriter(tmp_path / "bag") as bag:
+        h = bag.add_topic("/soft_arm/pressure_measured", "std_msgs/msg/Float64MultiArray")
+        bag.write_message(h, mf.float64_multi_array([1.5, 2.5]), recv_ns=T0)
+    with open_bag(tmp_path / "bag") as bag:
+        (raw,) = bag.messages()
+    msg = serialization.deserialize_message(raw.data, std_msgs.Float64MultiArray)
+    assert list(msg.data) == [1.5, 2.5]
+
+
+# --------------------------------------------------------------------------- format checks
+
+def _write_small(path: Path, n: int = 20, **kw) -> None:
+    with BagWriter(path, **kw) as bag:
+        pose = bag.add_topic("/vrpn_mocap/seg1/pose", "geometry_msgs/msg/PoseStamped",
+                             qos="best_effort")
+        js = bag.add_topic("/soft_arm/joint_states", "sensor_msgs/msg/JointState")
+        for i in range(n):
+            t = T0 + i * PERIOD
+            bag.write_message(pose, mf.pose_stamped(t, "world", (0.001 * i, 0.0, 0.5)),
+                              recv_ns=t + 900_000, pub_ns=t + 100_000)
+            bag.write_message(js, mf.joint_state(t, ["q"], [0.01 * i]), recv_ns=t + 950_000,
+                              pub_ns=t + 940_000)
+
+
+def test_metadata_says_jazzy_in_yaml_and_mcap(tmp_path):
+    _write_small(tmp_path / "bag")
+    meta = yaml.safe_load((tmp_path / "bag" / "metadata.yaml").read_text())
+    info = meta["rosbag2_bagfile_information"]
+    assert info["ros_distro"] == "jazzy"
+    assert info["version"] == 9 and info["storage_identifier"] == "mcap"
+    assert info["relative_file_paths"] == ["bag_0.mcap"]
+    qos = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"][0]
+           for t in info["topics_with_message_count"]}
+    assert qos["/vrpn_mocap/seg1/pose"]["reliability"] == "best_effort"
+    assert qos["/soft_arm/joint_states"]["reliability"] == "reliable"
+    with (tmp_path / "bag" / "bag_0.mcap").open("rb") as fh:
+        records = [m for m in make_reader(fh).iter_metadata() if m.name == "rosbag2"]
+    assert len(records) == 1
+    assert yaml.safe_load(records[0].metadata["serialized_metadata"])["ros_distro"] == "jazzy"
+    with open_bag(tmp_path / "bag") as bag:
+        assert bag.ros_distro == "jazzy"
+        assert bag.topics["/vrpn_mocap/seg1/pose"].reliability == "best_effort"
+
+
+def test_readable_by_mcap_library_with_schemas(tmp_path):
+    _write_small(tmp_path / "bag", n=5)
+    with (tmp_path / "bag" / "bag_0.mcap").open("rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        schemas = {s.name: s for s in summary.schemas.values()}
+        assert set(schemas) == {"geometry_msgs/msg/PoseStamped", "sensor_msgs/msg/JointState"}
+        for schema in schemas.values():
+            assert schema.encoding == "ros2msg"
+            assert b"MSG: std_msgs/Header" in schema.data
+        pose_schema = schemas["geometry_msgs/msg/PoseStamped"].data.decode()
+        assert pose_schema.startswith("std_msgs/Header header\ngeometry_msgs/Pose pose")
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert channels["/vrpn_mocap/seg1/pose"].message_encoding == "cdr"
+        assert "best_effort" in channels["/vrpn_mocap/seg1/pose"].metadata[
+            "offered_qos_profiles"]
+        assert channels["/vrpn_mocap/seg1/pose"].metadata["topic_type_hash"].startswith(
+            "RIHS01_")
+        assert summary.statistics.message_count == 10
+        msgs = list(reader.iter_messages(topics=["/vrpn_mocap/seg1/pose"]))
+    assert [m.log_time - m.publish_time for _, _, m in msgs] == [800_000] * 5
+
+
+def test_refuses_to_overwrite(tmp_path):
+    _write_small(tmp_path / "bag", n=2)
+    with pytest.raises(BagError, match=r"bag '.*bag'.*refusing to overwrite"):
+        BagWriter(tmp_path / "bag")
+    _write_small(tmp_path / "bag", n=3, overwrite=True)
+    with open_bag(tmp_path / "bag") as bag:
+        assert bag.message_count == 6
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "important.txt").write_text("keep me")
+    with pytest.raises(BagError, match="not part of a rosbag2 bag"):
+        BagWriter(other, overwrite=True)
+    assert (other / "important.txt").exists()
+
+
+def test_writer_misuse_is_a_bag_error(tmp_path):
+    writer = BagWriter(tmp_path / "bag")
+    with pytest.raises(BagError, match="not open"):
+        writer.add_topic("/a", "rosgraph_msgs/msg/Clock")
+    with writer as bag:
+        h = bag.add_topic("/a", "rosgraph_msgs/msg/Clock")
+        with pytest.raises(BagError, match="already added"):
+            bag.add_topic("/a", "rosgraph_msgs/msg/Clock")
+        with pytest.raises(BagError, match="unknown message type"):
+            bag.add_topic("/b", "acme_msgs/msg/Nothing")
+        with pytest.raises(BagError, match="qos"):
+            bag.add_topic("/c", "rosgraph_msgs/msg/Clock", qos="sometimes")
+        with pytest.raises(BagError, match="topic '/a'"):
+            bag.write_serialized(h, b"\x00\x01\x00\x00", recv_ns=-5)
+        with pytest.raises(BagError, match="cannot serialize"):
+            bag.write_message(h, mf.pose_stamped(0, "w", (0, 0, 0)), recv_ns=1)
+        bag.write_message(h, mf.clock(1), recv_ns=1)
+    with pytest.raises(BagError, match="closed"):
+        writer.write_message(h, mf.clock(1), recv_ns=2)
+
+
+def test_exception_inside_with_block_still_finishes_the_bag(tmp_path):
+    with pytest.raises(RuntimeError), BagWriter(tmp_path / "bag") as bag:
+        h = bag.add_topic("/a", "rosgraph_msgs/msg/Clock")
+        bag.write_message(h, mf.clock(1), recv_ns=T0)
+        raise RuntimeError("boom")
+    with open_bag(tmp_path / "bag") as bag:
+        assert bag.clean and bag.message_count == 1
+
+
+def test_reads_sqlite3_storage(tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with Writer(tmp_path / "sq", version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        conn = w.add_connection("/clock", "rosgraph_msgs/msg/Clock", typestore=store)
+        for i in range(3):
+            w.write(conn, T0 + i, bytes(store.serialize_cdr(mf.clock(i), conn.msgtype)))
+    with open_bag(tmp_path / "sq") as bag:
+        assert bag.storage == "sqlite3"
+        got = list(bag.decoded())
+    assert [(r.recv_ns, r.pub_ns, m.clock.nanosec) for r, m in got] == [
+        (T0 + i, None, i) for i in range(3)]
+
+
+# --------------------------------------------------------------------------- read_mocap
+
+def _quat_z(angle):
+    return (0.0, 0.0, math.sin(angle / 2), math.cos(angle / 2))
+
+
+def test_read_mocap_pose_stamped_per_segment_with_missing_and_misaligned_frames(tmp_path):
+    with BagWriter(tmp_path / "bag") as bag:
+        s1 = bag.add_topic("/vrpn_mocap/seg1/pose", "geometry_msgs/msg/PoseStamped",
+                           qos="best_effort")
+        s2 = bag.add_topic("/vrpn_mocap/seg2/pose", "geometry_msgs/msg/PoseStamped",
+                           qos="best_effort")
+        for i in range(10):
+            t = T0 + i * PERIOD
+            # unnormalised quaternion (0, 0, 2, 2): 90 degrees about z after normalisation
+            bag.write_message(s1, mf.pose_stamped(t, "world", (i, 0.0, 0.0), (0, 0, 2, 2)),
+                              recv_ns=t + 1_000_000)
+            if i == 4:
+                continue  # dropped frame of seg2
+            t2 = t + (3_000 if i == 7 else 0)  # seg2's frame 7 carries a different stamp
+            bag.write_message(s2, mf.pose_stamped(t2, "world", (0.0, i, 0.0)),
+                              recv_ns=t + 2_000_000)
+    series = read_mocap(tmp_path / "bag", {"seg1": "/vrpn_mocap/seg1/pose",
+                                            "seg2": {"topic": "/vrpn_mocap/seg2/pose"}})
+    assert series.segments == ("seg1", "seg2")
+    assert len(series) == 11  # 10 stamps + seg2's shifted one
+    assert series.poses["seg1"].shape == (11, 4, 4)
+    assert np.isfinite(series.poses["seg1"]).all() and np.isfinite(series.poses["seg2"]).all()
+    r = series.poses["seg1"][0, :3, :3]
+    assert np.allclose(r, [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    assert np.allclose(series.poses["seg1"][:, 3], [0, 0, 0, 1])
+    v1, v2 = series.valid["seg1"], series.valid["seg2"]
+    assert v1.sum() == 10 and v2.sum() == 9
+    row4 = int(np.searchsorted(series.stamp_ns, T0 + 4 * PERIOD))
+    assert not v2[row4] and v1[row4]
+    assert np.allclose(series.poses["seg2"][row4], series.poses["seg2"][row4 - 1])  # held
+    assert (series.complete() == (v1 & v2)).all() and series.complete().sum() == 8
+    assert series.stamps[0] == pytest.approx(T0 * 1e-9)
+    assert series.recv_time[0] == pytest.approx((T0 + 2_000_000) * 1e-9)
+    assert series.recv["seg1"][0] == pytest.approx((T0 + 1_000_000) * 1e-9)
+
+
+def test_read_mocap_transform_stamped(tmp_path):
+    with BagWriter(tmp_path / "bag") as bag:
+        h = bag.add_topic("/mocap/transforms", "geometry_msgs/msg/TransformStamped")
+        for i in range(6):
+            t = T0 + i * PERIOD
+            bag.write_message(h, mf.transform_stamped(t, "world", "seg1", (0, 0, 0.1 * i),
+                                                      _quat_z(0.1 * i)), recv_ns=t + 5)
+            bag.write_message(h, mf.transform_stamped(t, "world", "seg2", (1, 1, 1)),
+                              recv_ns=t + 6)
+    series = read_mocap(tmp_path / "bag", {"seg1": ("/mocap/transforms", "seg1"),
+                                            "seg2": MocapSource("/mocap/transforms", "seg2")})
+    assert len(series) == 6 and series.complete().all()
+    assert np.allclose(series.poses["seg1"][:, 2, 3], 0.1 * np.arange(6))
+    angle = np.arctan2(series.poses["seg1"][:, 1, 0], series.poses["seg1"][:, 0, 0])
+    assert np.allclose(angle, 0.1 * np.arange(6))
+    assert np.allclose(series.poses["seg2"][:, :3, 3], 1.0)
+
+
+def test_read_mocap_tf_with_named_child_frames(tmp_path):
+    with BagWriter(tmp_path / "bag") as bag:
+        h = bag.add_topic("/tf", "tf2_msgs/msg/TFMessage")
+        for i in range(5):
+            t = T0 + i * PERIOD
+            transforms = [mf.transform_stamped(t, "world", "base_link", (9, 9, 9)),
+                          mf.transform_stamped(t, "world", "seg1_tip", (0.1 * i, 0, 0))]
+            if i != 2:
+                transforms.append(mf.transform_stamped(t, "world", "/seg2_tip", (0, 0.2 * i, 0)))
+            bag.write_message(h, mf.tf_message(transforms), recv_ns=t + 7)
+    series = read_mocap(tmp_path / "bag", {"seg1": ("/tf", "seg1_tip"),
+                                            "seg2": ("/tf", "seg2_tip")})
+    assert len(series) == 5
+    assert series.valid["seg1"].all()
+    assert list(series.valid["seg2"]) == [True, True, False, True, True]
+    assert np.allclose(series.poses["seg1"][:, 0, 3], 0.1 * np.arange(5))
+    assert series.poses["seg2"][3, 1, 3] == pytest.approx(0.6)
+    with pytest.raises(BagError, match=r"segment 'x' \(frame 'elbow'\).*names seen: "
+                                       r"base_link, seg1_tip, seg2_tip"):
+        read_mocap(tmp_path / "bag", {"x": ("/tf", "elbow")})
+    with pytest.raises(BagError, match="child frame"):
+        read_mocap(tmp_path / "bag", {"x": "/tf"})
+
+
+def _write_rigid_bodies_bag(path: Path) -> None:
+    writer = BagWriter(path)
+    writer.register_types(MOCAP4R2_DEFS)
+    store = writer.typestore
+    bodies_cls = store.types["mocap4r2_msgs/msg/RigidBodies"]
+    body_cls = store.types["mocap4r2_msgs/msg/RigidBody"]
+    pose_cls = store.types["geometry_msgs/msg/Pose"]
+    with writer as bag:
+        h = bag.add_topic("/rigid_bodies", "mocap4r2_msgs/msg/RigidBodies", qos="best_effort")
+        for i in range(4):
+            t = T0 + i * PERIOD
+            bodies = []
+            for name, x in (("seg1", 0.1 * i), ("seg2", 1.0 + 0.1 * i)):
+                p = mf.pose_stamped(t, "world", (x, 0.0, 0.0), _quat_z(0.5)).pose
+                bodies.append(body_cls(rigid_body_name=name, markers=[],
+                                       pose=pose_cls(position=p.position,
+                                                     orientation=p.orientation)))
+            msg = bodies_cls(header=mf.header(t, "world"), frame_number=i, rigidbodies=bodies)
+            bag.write_message(h, msg, recv_ns=t + 11)
+
+
+def test_read_mocap_rigid_bodies_from_definitions_stored_in_the_bag(tmp_path):
+    _write_rigid_bodies_bag(tmp_path / "bag")
+    with (tmp_path / "bag" / "bag_0.mcap").open("rb") as fh:
+        schemas = {s.name: s for s in make_reader(fh).get_summary().schemas.values()}
+    text = schemas["mocap4r2_msgs/msg/RigidBodies"].data.decode()
+    assert "MSG: mocap4r2_msgs/RigidBody" in text and "MSG: mocap4r2_msgs/Marker" in text
+    # the reader knows nothing about mocap4r2: the definitions come from the bag
+    with open_bag(tmp_path / "bag") as bag:
+        assert bag.topics["/rigid_bodies"].has_definition
+        raw, msg = next(bag.decoded("/rigid_bodies"))
+        assert msg.rigidbodies[1].rigid_body_name == "seg2"
+    series = read_mocap(tmp_path / "bag", {"seg1": ("/rigid_bodies", "seg1"),
+                                            "seg2": ("/rigid_bodies", "seg2")})
+    assert len(series) == 4 and series.complete().all()
+    assert np.allclose(series.poses["seg2"][:, 0, 3], 1.0 + 0.1 * np.arange(4))
+    assert np.allclose(series.poses["seg1"][0, :3, :3],
+                       [[math.cos(0.5), -math.sin(0.5), 0], [math.sin(0.5), math.cos(0.5), 0],
+                        [0, 0, 1]])
+    with pytest.raises(BagError, match="rigid body name"):
+        read_mocap(tmp_path / "bag", {"seg1": "/rigid_bodies"})
+
+
+# --------------------------------------------------------------------------- errors
+
+def test_missing_path(tmp_path):
+    with pytest.raises(BagError, match=r"bag '.*nowhere': does not exist"):
+        open_bag(tmp_path / "nowhere")
+    with pytest.raises(BagError, match="does not exist"):
+        read_mocap(tmp_path / "nowhere", {"seg1": "/x"})
+
+
+def test_empty_bag(tmp_path):
+    with BagWriter(tmp_path / "bag") as bag:
+        bag.add_topic("/a", "rosgraph_msgs/msg/Clock")
+    with pytest.raises(BagError, match=r"bag '.*bag': contains no messages"):
+        open_bag(tmp_path / "bag")
+    (tmp_path / "empty_dir").mkdir()
+    with pytest.raises(BagError, match="not a rosbag2 bag"):
+        open_bag(tmp_path / "empty_dir")
+    (tmp_path / "zero.mcap").write_bytes(b"")
+    with pytest.raises(BagError, match="empty"):
+        open_bag(tmp_path / "zero.mcap")
+
+
+def test_corrupt_bytes(tmp_path):
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(bytes(range(256)) * 8)
+    with pytest.raises(BagError, match=r"garbage\.mcap.*corrupt.*bad magic"):
+        open_bag(garbage)
+    # valid framing, damaged chunk contents: detected by the chunk CRC
+    _write_small(tmp_path / "bag", n=50)
+    mcap_file = the_mcap(tmp_path / "bag")
+    data = bytearray(mcap_file.read_bytes())
+    middle = len(data) // 3
+    data[middle:middle + 64] = b"\xff" * 64
+    mcap_file.write_bytes(bytes(data))
+    with pytest.raises(BagError, match=r"bag '.*bag'"):
+        with quiet_open(tmp_path / "bag") as bag:
+            list(bag.messages())
+    bad_yaml = tmp_path / "bag2"
+    _write_small(bad_yaml, n=2)
+    (bad_yaml / "metadata.yaml").write_text("rosbag2_bagfile_information: [unclosed\n")
+    with pytest.raises(BagError, match="metadata.yaml is corrupt"):
+        open_bag(bad_yaml)
+
+
+def test_truncated_file_without_recoverable_messages(tmp_path):
+    _write_small(tmp_path / "bag", n=5)
+    mcap_file = the_mcap(tmp_path / "bag")
+    data = mcap_file.read_bytes()
+    mcap_file.write_bytes(data[:40])  # inside the header/first chunk
+    with pytest.raises(BagError, match=r"bag '.*bag': is truncated or corrupt.*no MCAP "
+                                       r"footer.*no complete message"):
+        open_bag(tmp_path / "bag")
+    mcap_file.write_bytes(data[:5])
+    with pytest.raises(BagError, match="truncated"):
+        open_bag(tmp_path / "bag")
+
+
+def test_missing_topic(tmp_path):
+    _write_small(tmp_path / "bag", n=3)
+    with open_bag(tmp_path / "bag") as bag, pytest.raises(
+            BagError, match=r"bag '.*bag', topic '/nope': topic not in bag"):
+        list(bag.messages(["/nope"]))
+    with pytest.raises(BagError, match=r"topic '/vrpn_mocap/seg9/pose'.*segment 'seg9'"):
+        read_mocap(tmp_path / "bag", {"seg9": "/vrpn_mocap/seg9/pose"})
+    with pytest.raises(BagError, match=r"topic '/soft_arm/joint_states'.*unsupported pose"):
+        read_mocap(tmp_path / "bag", {"seg1": "/soft_arm/joint_states"})
+
+
+def test_unknown_type_without_stored_definition(tmp_path):
+    path = tmp_path / "thing.mcap"
+    with path.open("wb") as fh:
+        writer = McapLibWriter(fh, compression=CompressionType.NONE)
+        writer.start("ros2", "test")
+        schema = writer.register_schema("acme_msgs/msg/Thing", "ros2msg", b"")
+        channel = writer.register_channel("/thing", "cdr", schema, {})
+        writer.add_message(channel, T0, b"\x00\x01\x00\x00\x01\x00\x00\x00", T0)
+        writer.finish()
+    with open_bag(path) as bag:
+        assert not bag.topics["/thing"].has_definition
+        (raw,) = bag.messages()  # raw access still works
+        with pytest.raises(BagError, match=r"topic '/thing'.*unknown message type "
+                                           r"'acme_msgs/msg/Thing'"):
+            bag.decode(raw)
+        with pytest.raises(BagError, match="unknown message type"):
+            next(bag.decoded("/thing"))
+
+
+# --------------------------------------------------------------------------- killed writer
+
+def test_truncated_before_footer_and_metadata_deleted_is_recovered(tmp_path):
+    _write_small(tmp_path / "bag", n=300, chunk_size=4096)
+    mcap_file = the_mcap(tmp_path / "bag")
+    data = mcap_file.read_bytes()
+    mcap_file.write_bytes(data[: int(len(data) * 0.6)])
+    (tmp_path / "bag" / "metadata.yaml").unlink()
+    with pytest.warns(UserWarning, match=r"was not closed cleanly .*no MCAP footer.*recovered "
+                                         r"\d+ messages"):
+        bag = open_bag(tmp_path / "bag")
+    with bag:
+        assert not bag.clean
+        n = bag.message_count
+        assert 0 < n < 600
+        assert f"recovered {n} messages" in bag.warnings[0]
+        recv = [m.recv_ns for m in bag.messages()]
+        assert recv == sorted(recv)
+        raw, msg = next(bag.decoded("/vrpn_mocap/seg1/pose"))
+        assert raw.pub_ns == T0 + 100_000 and msg.pose.position.z == 0.5
+    with pytest.raises(BagError, match="not closed cleanly.*recover=True"):
+        open_bag(tmp_path / "bag", recover=False)
+    series = quiet_open_series(tmp_path / "bag")
+    assert series.valid["seg1"].all() and "recovered" in series.warnings[0]
+
+
+def quiet_open_series(path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return read_mocap(path, {"seg1": "/vrpn_mocap/seg1/pose"})
+
+
+def test_writer_abandoned_without_close_keeps_flushed_messages(tmp_path):
+    writer = BagWriter(tmp_path / "bag").open()
+    h = writer.add_topic("/vrpn_mocap/seg1/pose", "geometry_msgs/msg/PoseStamped",
+                         qos="best_effort")
+    for i in range(30):
+        t = T0 + i * PERIOD
+        writer.write_message(h, mf.pose_stamped(t, "world", (i, 0, 0)), recv_ns=t)
+    writer.flush()  # what a recorder does periodically
+    for i in range(30, 35):  # still in the pending chunk when the process "dies"
+        t = T0 + i * PERIOD
+        writer.write_message(h, mf.pose_stamped(t, "world", (i, 0, 0)), recv_ns=t)
+    assert not (tmp_path / "bag" / "metadata.yaml").exists()
+    bag = quiet_open(tmp_path / "bag")
+    with bag:
+        assert bag.message_count == 30
+        assert bag.warnings == (f"bag {str(tmp_path / 'bag')!r} was not closed cleanly "
+                                "(metadata.yaml missing; no MCAP footer in bag_0.mcap): "
+                                "recovered 30 messages",)
+        assert bag.topics["/vrpn_mocap/seg1/pose"].reliability == "best_effort"
+
+
+def test_metadata_deleted_but_mcap_complete(tmp_path):
+    _write_small(tmp_path / "bag", n=10)
+    (tmp_path / "bag" / "metadata.yaml").unlink()
+    with pytest.warns(UserWarning, match=r"metadata.yaml missing\): recovered 20 messages"):
+        bag = open_bag(tmp_path / "bag")
+    with bag:
+        assert bag.message_count == 20 and bag.ros_distro == "jazzy"
+        assert all(m.pub_ns is not None for m in bag.messages())
+
+
+def test_bare_mcap_file(tmp_path):
+    _write_small(tmp_path / "bag", n=4)
+    with open_bag(the_mcap(tmp_path / "bag")) as bag:
+        assert bag.clean and bag.message_count == 8 and bag.ros_distro == "jazzy"
+
+
+# --------------------------------------------------------------------------- bag_info
+
+def _write_with_drops(path: Path, n: int, dropped: set[int]) -> None:
+    with BagWriter(path) as bag:
+        pose = bag.add_topic("/vrpn_mocap/seg1/pose", "geometry_msgs/msg/PoseStamped",
+                             qos="best_effort")
+        diag = bag.add_topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")
+        for i in range(n):
+            t = T0 + i * PERIOD
+            if i not in dropped:
+                bag.write_message(pose, mf.pose_stamped(t, "world", (0, 0, 0)), recv_ns=t)
+            if i % 100 == 0:
+                bag.write_message(diag, mf.diagnostic_array(t, []), recv_ns=t + 1)
+
+
+def test_bag_info_detects_dropped_frames(tmp_path):
+    _write_with_drops(tmp_path / "bag", 500, dropped={100, 101, 102, 250, 400})
+    info = bag_info(tmp_path / "bag")
+    assert info["ros_distro"] == "jazzy" and info["clean"] and info["storage"] == "mcap"
+    topics = {t["name"]: t for t in info["topics"]}
+    pose = topics["/vrpn_mocap/seg1/pose"]
+    assert pose["count"] == 495 and pose["type"] == "geometry_msgs/msg/PoseStamped"
+    assert pose["reliability"] == "best_effort"
+    assert pose["median_period_s"] == pytest.approx(0.01)
+    assert pose["gap_count"] == 3
+    assert pose["longest_gap_s"] == pytest.approx(0.04)
+    assert pose["longest_gap_at_s"] == pytest.approx(1.03)
+    assert pose["missing_estimate"] == 5
+    assert pose["rate_hz"] == pytest.approx(494 / 4.99)
+    assert topics["/diagnostics"]["gap_count"] == 0 and topics["/diagnostics"]["count"] == 5
+    assert info["message_count"] == 500
+    assert info["duration_s"] == pytest.approx(4.99)
+    text = format_bag_info(info)
+    assert "/vrpn_mocap/seg1/pose" in text and "best_effort" in text and "0.0400" in text
+
+
+def test_bag_info_command(tmp_path, capsys):
+    _write_with_drops(tmp_path / "bag", 50, dropped=set())
+    assert bag_info_command(tmp_path / "bag") == 0
+    out, err = capsys.readouterr()
+    assert "/diagnostics" in out and err == ""
+    assert bag_info_command(tmp_path / "missing") == 1
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert err.count("\n") == 1 and err.startswith("error: bag '") and "does not exist" in err
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
+    assert bag_info_command(tmp_path / "junk.mcap") == 1
+    assert capsys.readouterr().err.startswith("error: ")
+
+
+def test_writer_process_killed_with_sigkill(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent(f"""
+        import os, signal
+        from soft_dosmc_ros.bags import BagWriter
+        from soft_dosmc_ros.bags import message_factories as mf
+        w = BagWriter({str(tmp_path / 'bag')!r}).open()
+        h = w.add_topic("/vrpn_mocap/seg1/pose", "geometry_msgs/msg/PoseStamped",
+                        qos="best_effort")
+        for i in range(43):
+            t = {T0} + i * {PERIOD}
+            w.write_message(h, mf.pose_stamped(t, "world", (i, 0, 0)), recv_ns=t)
+            if i == 39:
+                w.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[1],
+                          capture_output=True, timeout=60, check=False)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()
+    with pytest.warns(UserWarning, match=r"not closed cleanly.*recovered 40 messages"):
+        bag = open_bag(tmp_path / "bag")
+    with bag:
+        xs = [msg.pose.position.x for _, msg in bag.decoded()]
+    assert xs == [float(i) for i in range(40)]
