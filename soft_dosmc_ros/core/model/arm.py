@@ -29,7 +29,7 @@ from numpy.polynomial.legendre import leggauss
 from scipy.linalg import cho_factor, cho_solve
 
 from ..errors import DimensionError
-from .pcc import _entry_jets, local_jets, local_transform
+from .pcc import _scale13, local_jets, local_jets_first, local_transform
 from .terms import ModelTerms
 
 _TRACKED_ALL = [0, 1, 3]   # columns of the 4x4 transform: R e_x, R e_y, position
@@ -174,9 +174,16 @@ class Arm:
         self._grav_w = mass_w[:, None] * self.gravity_base[None, :]  # (N_total, 3)
         # Segments sharing extensibility are evaluated in one vectorised call.
         self._groups = []
+        self._group_index = {}
+        self._scale13 = {}
         for ext in (False, True):
             idx = [i for i, s in enumerate(self.segments) if s.extensible == ext]
             if idx:
+                d_nodes = np.array([self.segments[i].reference_radius_m for i in idx])
+                self._scale13[ext] = _scale13(np.broadcast_to(d_nodes[:, None],
+                                                              (len(idx), n_points + 1)))
+                self._group_index[ext] = np.concatenate(
+                    [np.arange(self.slices[i].start, self.slices[i].stop) for i in idx])
                 self._groups.append((ext, idx,
                                      np.array([self.segments[i].length_m for i in idx]),
                                      np.array([self.segments[i].reference_radius_m for i in idx])))
@@ -246,7 +253,7 @@ class Arm:
         F = self.frames(self._check("q", q), sigma)
         return np.concatenate([np.zeros((1, 3)), F[..., :3, 3].reshape(-1, 3)])
 
-    def inverse_kinematics(self, tip_frames, *, iterations: int = 2) -> IKResult:
+    def inverse_kinematics(self, tip_frames, *, iterations: int = 1) -> IKResult:
         """Configuration from measured tip frames ``(n_segments, 4, 4)`` in the base frame.
 
         Each segment is solved in the *measured* frame of the previous tip
@@ -291,49 +298,82 @@ class Arm:
 
         Returns ``V (M, N, 3, c)``, ``J (M, N, n, 3, c)``, ``Acc (M, N, 3, c)`` (second time
         derivative at zero acceleration) and, if ``jdot``, ``Jd (M, N, n, 3, c)``.
+
+        Along the chain the prefix ``X`` (tip of the previous segment), its partials ``dX``,
+        and its first and second time derivatives ``Xd``, ``Xdd`` are composed with the local
+        jets by the product rule. The left factors are stacked so that a segment costs three
+        batched matrix products, and the tracked columns are picked once at the end.
         """
         M = q.shape[0]
         n, nq = self.n, self._nq
+        n_nodes = nq * len(self.segments)
+        T_all = np.empty((M, n_nodes, 4, 4))
+        dT_all = np.zeros((M, n_nodes, n, 4, 4))
+        Tdd_all = np.empty((M, n_nodes, 4, 4))
+        Jd_all = np.zeros((M, n_nodes, n, 4, 4)) if jdot else None
         local = [None] * len(self.segments)
         for ext, idx, L0, d in self._groups:
-            cols = [self.slices[i] for i in idx]
-            ql = np.stack([q[:, c] for c in cols], axis=1)      # (M, g, k)
-            qdl = np.stack([qd[:, c] for c in cols], axis=1)
-            L, dL, dLd = local_jets(ql, qdl, self._sigma, L0, d, ext)
+            ql = q[:, self._group_index[ext]].reshape(M, len(idx), -1)
+            qdl = qd[:, self._group_index[ext]].reshape(M, len(idx), -1)
+            L, dL, dLd = local_jets(ql, qdl, self._sigma, L0, d, ext, self._scale13[ext])
+            Ld = np.einsum("mgNkab,mgk->mgNab", dL, qdl)
+            Ldd = np.einsum("mgNkab,mgk->mgNab", dLd, qdl)
             for j, i in enumerate(idx):
-                local[i] = (L[:, j], dL[:, j], dLd[:, j], qdl[:, j])
-        X = np.broadcast_to(np.eye(4), (M, 4, 4))
-        dX = np.zeros((M, n, 4, 4))
-        Xd = np.zeros((M, 4, 4))
-        Xdd = np.zeros((M, 4, 4))
-        dXd = np.zeros((M, n, 4, 4)) if jdot else None
-        cols = self._cols
-        Vs, Js, As, Jds = [], [], [], []
-        for i, (L, dL, dLd, qdl) in enumerate(local):
+                local[i] = (L[:, j], dL[:, j], dLd[:, j], Ld[:, j], Ldd[:, j])
+        left = None        # stacked [X, dX_0 .. dX_{p-1}, Xdd, Xd] of the previous tip
+        dXd = None         # time derivative of dX (only with jdot)
+        p = 0
+        for i, (L, dL, dLd, Ld, Ldd) in enumerate(local):
+            k = dL.shape[2]
+            nodes = slice(i * nq, (i + 1) * nq)
             sl = self.slices[i]
-            Ld = np.einsum("mNkab,mk->mNab", dL, qdl)
-            Ldd = np.einsum("mNkab,mk->mNab", dLd, qdl)
-            Xb = X[:, None]
-            T = Xb @ L
-            dT = dX[:, None] @ L[:, :, None]
-            dT[:, :, sl] = Xb[:, :, None] @ dL
-            XdL = Xd[:, None] @ L
-            Td = XdL + Xb @ Ld
-            Tdd = Xdd[:, None] @ L + 2.0 * (Xd[:, None] @ Ld) + Xb @ Ldd
+            if left is None:
+                XL, own, Tdd, Td = L, dL, Ldd, Ld
+                prior = None
+            else:
+                T = left[:, None] @ L[:, :, None]                 # (M, N+1, p+3, 4, 4)
+                XL = T[:, :, 0]
+                prior = T[:, :, 1:p + 1]
+                X, Xd = left[:, 0], left[:, p + 2]
+                right = np.concatenate([dL, Ldd[:, :, None], (2.0 * Ld)[:, :, None]], axis=2)
+                XR = X[:, None, None] @ right                     # (M, N+1, k+2, 4, 4)
+                own = XR[:, :, :k]
+                Tdd = T[:, :, p + 1] + XR[:, :, k] + Xd[:, None] @ (2.0 * Ld)
+                Td = T[:, :, p + 2] + 0.5 * XR[:, :, k + 1]
+                dT_all[:, nodes, :p] = prior[:, :nq]
+            T_all[:, nodes] = XL[:, :nq]
+            Tdd_all[:, nodes] = Tdd[:, :nq]
+            dT_all[:, nodes, sl] = own[:, :nq]
             if jdot:
-                dTd = dXd[:, None] @ L[:, :, None] + dX[:, None] @ Ld[:, :, None]
-                dTd[:, :, sl] = Xd[:, None, None] @ dL + Xb[:, :, None] @ dLd
-                Jds.append(dTd[:, :nq, :, :3][..., cols])
-                dXd = dTd[:, nq]
-            Vs.append(T[:, :nq, :3][..., cols])
-            Js.append(dT[:, :nq, :, :3][..., cols])
-            As.append(Tdd[:, :nq, :3][..., cols])
-            X, dX, Xd, Xdd = T[:, nq], dT[:, nq], Td[:, nq], Tdd[:, nq]
-        V = np.concatenate(Vs, axis=1)
-        J = np.concatenate(Js, axis=1)
-        A = np.concatenate(As, axis=1)
-        Jd = np.concatenate(Jds, axis=1) if jdot else None
-        return V, J, A, Jd
+                dXd = self._jdot_segment(Jd_all, i, nodes, left, p, L, dL, dLd, Ld, dXd)
+            tip = [XL[:, nq, None]]
+            if prior is not None:
+                tip.append(prior[:, nq])
+            tip += [own[:, nq], Tdd[:, nq, None], Td[:, nq, None]]
+            left = np.concatenate(tip, axis=1)
+            p += k
+        cols = self._cols
+        V = T_all[..., :3, :][..., cols]
+        J = dT_all[..., :3, :][..., cols]
+        Acc = Tdd_all[..., :3, :][..., cols]
+        Jd = Jd_all[..., :3, :][..., cols] if jdot else None
+        return V, J, Acc, Jd
+
+    def _jdot_segment(self, Jd, i, nodes, left, p, L, dL, dLd, Ld, dXd_prev):
+        """Fill the time derivative of the node partials of segment ``i`` into ``Jd`` (only
+        for :meth:`coriolis_matrix`); returns that of the tip partials for the next segment."""
+        nq = self._nq
+        if left is None:
+            own = dLd
+            Jd[:, nodes, self.slices[i]] = own[:, :nq]
+            return own[:, nq]
+        X, Xd = left[:, 0], left[:, p + 2]
+        dX_prev = left[:, 1:p + 1]
+        prior = dXd_prev[:, None] @ L[:, :, None] + dX_prev[:, None] @ Ld[:, :, None]
+        own = Xd[:, None, None] @ dL + X[:, None, None] @ dLd
+        Jd[:, nodes, :p] = prior[:, :nq]
+        Jd[:, nodes, self.slices[i]] = own[:, :nq]
+        return np.concatenate([prior[:, nq], own[:, nq]], axis=1)
 
     def node_kinematics(self, q, qd) -> NodeKinematics:
         """Tracked vectors, Jacobians and velocity-product accelerations at the nodes."""
@@ -420,47 +460,45 @@ class Arm:
 
 # ----------------------------------------------------------------------- local IK
 def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, iterations: int):
-    """Segment-local IK for a group ``rel (g, 4, 4)``; returns ``q (g, k)``, residual (g,)."""
+    """Segment-local IK for a group ``rel (g, 4, 4)``; returns ``q (g, k)``, residual (g,).
+
+    The residual after Gauss-Newton steps is that of the last linearisation, which equals the
+    true misfit to second order in the step (exactly at convergence)."""
     R = rel[:, :3, :3]
     t = rel[:, :3, 3]
     # Bending direction and angle from the rotation (averaging the two antisymmetric pairs
     # keeps the estimate consistent when the measured rotation is slightly off the manifold).
     v = 0.5 * (R[:, 0:2, 2] - R[:, 2, 0:2])               # (Dx, Dy)/D sin(theta)
     s = np.hypot(v[:, 0], v[:, 1])
-    c = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0)
+    c = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
     theta = np.arctan2(s, c)
-    ratio = np.where(s > 1e-9, theta / np.where(s > 1e-9, s, 1.0), 1.0 + theta ** 2 / 6.0)
-    dxy = d[:, None] * ratio[:, None] * v
+    safe = s > 1e-9
+    ratio = np.where(safe, theta / np.where(safe, s, 1.0), 1.0 + theta * theta / 6.0)
     k = 3 if extensible else 2
-    q = np.zeros((len(rel), k))
-    q[:, :2] = dxy
+    q = np.empty((len(rel), k))
+    q[:, :2] = (d * ratio)[:, None] * v
     if extensible:
-        q[:, 2] = _length_ls(q[:, :2], t, d) - L0
-    for _ in range(iterations):
-        r, Jr = _pose_residual(q, R, t, L0, d, extensible)
-        JtJ = np.einsum("gei,gej->gij", Jr, Jr)
-        Jtr = np.einsum("gei,ge->gi", Jr, r)
-        q = q - np.linalg.solve(JtJ + 1e-14 * np.eye(k), Jtr[..., None])[..., 0]
-    r, _ = _pose_residual(q, R, t, L0, d, extensible)
-    return q, np.sqrt(np.einsum("ge,ge->g", r, r))
-
-
-def _length_ls(dxy: np.ndarray, t: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Arc length that best explains the tip position ``t`` given the bending ``dxy``."""
-    E = _entry_jets(dxy[:, 0], dxy[:, 1], d)[0]
-    w = d[:, None] * E[:, [3, 7, 11]]                      # tip position per unit length
-    return np.einsum("gi,gi->g", w, t) / np.einsum("gi,gi->g", w, w)
-
-
-def _pose_residual(q, R, t, L0, d, extensible):
-    """Weighted residual (position / L0, rotation / sqrt 2) and its Jacobian, per segment."""
-    g, k = q.shape
-    zeros = np.zeros((g, k))
-    L, dL, _ = local_jets(q, zeros, np.ones(1), L0, d, extensible)
-    L, dL = L[:, 0], dL[:, 0]
+        # Arc length from the chord: |t| = 2 (l / theta) sin(theta / 2).
+        half = 0.5 * theta
+        chord_ratio = np.where(half > 1e-8, half / np.where(half > 1e-8, np.sin(half), 1.0),
+                               1.0 + half * half / 6.0)
+        q[:, 2] = np.sqrt(np.einsum("gi,gi->g", t, t)) * chord_ratio - L0
     wp = (1.0 / L0)[:, None]
     wr = 1.0 / np.sqrt(2.0)
-    r = np.concatenate([(L[:, :3, 3] - t) * wp, (L[:, :3, :3] - R).reshape(g, 9) * wr], axis=1)
-    Jr = np.concatenate([dL[:, :, :3, 3] * wp[:, None], dL[:, :, :3, :3].reshape(g, k, 9) * wr],
-                        axis=2)
-    return r, np.swapaxes(Jr, 1, 2)
+    r = None
+    for step in range(max(iterations, 0) + 1):
+        L, dL = local_jets_first(q, L0, d, extensible)
+        r = np.concatenate([(L[:, :3, 3] - t) * wp, (L[:, :3, :3] - R).reshape(-1, 9) * wr],
+                           axis=1)
+        if step == iterations:
+            break
+        Jr = np.concatenate([dL[:, :, :3, 3] * wp[:, None], dL[:, :, :3, :3].reshape(-1, k, 9) * wr],
+                            axis=2)                                 # (g, k, 12)
+        JJ = Jr @ np.swapaxes(Jr, 1, 2)
+        Jtr = Jr @ r[:, :, None]
+        delta = np.linalg.solve(JJ + 1e-14 * np.eye(k), Jtr)
+        q = q - delta[:, :, 0]
+        if step == iterations - 1:
+            r = r - (np.swapaxes(Jr, 1, 2) @ delta)[:, :, 0]
+            break
+    return q, np.sqrt(np.einsum("ge,ge->g", r, r))

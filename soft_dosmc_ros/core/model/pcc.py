@@ -25,8 +25,9 @@ import numpy as np
 # --- scalar functions of x = theta^2 -------------------------------------------------------
 # f1(x) = (1 - cos r) / x,   g1(x) = sin r / r,   r = sqrt(x);  with first and second
 # derivatives in x. Rows of the coefficient table: f1, f1', f1'', g1, g1', g1''.
-_N_TAYLOR = 12
-_X_SWITCH = 1.0
+_N_TAYLOR = 15
+_X_SWITCH = 1.0      # below: Taylor series; above: closed forms
+_X_SERIES_ONLY = 9.0  # all x below this (bending < 3 rad): the series alone is exact
 
 
 def _taylor_table() -> np.ndarray:
@@ -46,16 +47,23 @@ def _taylor_table() -> np.ndarray:
 
 
 _TAYLOR = _taylor_table()
-_TAYLOR_REV = [_TAYLOR[:, j].reshape((6,) + (1,)) for j in range(_N_TAYLOR)]
+
+
+_POWERS = np.arange(float(_N_TAYLOR))
+_TAYLOR_T = np.ascontiguousarray(_TAYLOR.T)
+
+
+def _series_last(x: np.ndarray) -> np.ndarray:
+    """Taylor series of the six functions, on a *last* axis: shape ``x.shape + (6,)``.
+
+    One power table and one matrix product instead of a Horner loop: far fewer numpy calls,
+    and the terms stay accurate (``x**k`` is correctly rounded, the sum alternates gently
+    for ``x < 9``)."""
+    return (x[..., None] ** _POWERS) @ _TAYLOR_T
 
 
 def _series(x: np.ndarray) -> np.ndarray:
-    shape = (6,) + (1,) * x.ndim
-    acc = np.broadcast_to(_TAYLOR[:, -1].reshape(shape), (6,) + x.shape).copy()
-    for j in range(_N_TAYLOR - 2, -1, -1):
-        acc *= x
-        acc += _TAYLOR[:, j].reshape(shape)
-    return acc
+    return np.moveaxis(_series_last(x), -1, 0)
 
 
 def _closed(x: np.ndarray) -> np.ndarray:
@@ -77,87 +85,12 @@ def bend_functions(x: np.ndarray) -> np.ndarray:
     if x.size == 0:
         return np.zeros((6,) + x.shape)
     xmax = x.max()
-    if xmax < _X_SWITCH:
+    if xmax < _X_SERIES_ONLY:
         return _series(x)
     if x.min() >= _X_SWITCH:
         return _closed(x)
     small = x < _X_SWITCH
     return np.where(small, _series(np.where(small, x, 0.0)), _closed(np.where(small, _X_SWITCH, x)))
-
-
-# --- jets in (a, b) ---------------------------------------------------------------------------
-# A jet is an array whose first axis holds [value, d/da, d/db, d2/da2, d2/dadb, d2/db2].
-
-def _times_a(jet: np.ndarray, a: np.ndarray) -> np.ndarray:
-    out = jet * a
-    out[1] += jet[0]
-    out[3] += 2.0 * jet[1]
-    out[4] += jet[2]
-    return out
-
-
-def _times_b(jet: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = jet * b
-    out[2] += jet[0]
-    out[4] += jet[1]
-    out[5] += 2.0 * jet[2]
-    return out
-
-
-# Order of the 12 entries of the upper 3x4 block [R | t], row major.
-_T_ENTRIES = [3, 7, 11]
-
-
-def _entry_jets(a: np.ndarray, b: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Jets of the 12 entries of ``[R | t / (d l)]`` in ``(a, b)``: shape ``(6, ..., 12)``.
-
-    The translation entries are returned without their ``d l`` factor (see module docstring).
-    """
-    x = (a * a + b * b) / (d * d)
-    fx = bend_functions(x)
-    inv_d2 = 1.0 / (d * d)
-    # Derivatives of F(u) = -f1(x)/d^2 and G(u) = g1(x)/d with respect to u = x d^2.
-    F0 = -fx[0] * inv_d2
-    Fu = -fx[1] * inv_d2 * inv_d2
-    Fuu = -fx[2] * inv_d2 * inv_d2 * inv_d2
-    G0 = fx[3] / d
-    Gu = fx[4] * inv_d2 / d
-    Guu = fx[5] * inv_d2 * inv_d2 / d
-    # Jets of F and G as functions of (a, b), stacked on a last axis [F, G].
-    phi0 = np.stack((F0, G0), axis=-1)
-    phiu = np.stack((Fu, Gu), axis=-1)
-    phiuu = np.stack((Fuu, Guu), axis=-1)
-    a_ = a[..., None]
-    b_ = b[..., None]
-    two_phiu = 2.0 * phiu
-    jet = np.stack((phi0, a_ * two_phiu, b_ * two_phiu,
-                    two_phiu + 4.0 * a_ * a_ * phiuu,
-                    4.0 * a_ * b_ * phiuu,
-                    two_phiu + 4.0 * b_ * b_ * phiuu))
-    ja = _times_a(jet, a_)          # [aF, aG]
-    jb = _times_b(jet, b_)          # [bF, bG]
-    aaF = _times_a(ja[..., :1], a_)[..., 0]
-    abF = _times_b(ja[..., :1], b_)[..., 0]
-    bbF = _times_b(jb[..., :1], b_)[..., 0]
-    aF, aG = ja[..., 0], ja[..., 1]
-    bF, bG = jb[..., 0], jb[..., 1]
-    G = jet[..., 1]
-    entries = np.stack((aaF, abF, aG, -aF,
-                        abF, bbF, bG, -bF,
-                        -aG, -bG, aaF + bbF, G), axis=-1)
-    entries[0, ..., 0] += 1.0
-    entries[0, ..., 5] += 1.0
-    entries[0, ..., 10] += 1.0
-    return entries
-
-
-def _as_matrices(block: np.ndarray, homogeneous: bool) -> np.ndarray:
-    """``(..., 12)`` entries -> ``(..., 4, 4)``; the bottom row is ``[0 0 0 1]`` or zeros."""
-    out = np.zeros(block.shape[:-1] + (4, 4))
-    out[..., :3, :] = block.reshape(block.shape[:-1] + (3, 4))
-    if homogeneous:
-        out[..., 3, 3] = 1.0
-    return out
 
 
 def local_transform(dx, dy, dl, sigma, length, d) -> np.ndarray:
@@ -250,55 +183,78 @@ def _build_feature_matrix():
         blocks.append(exprs)
     keys = sorted({k for block in blocks for e in block for k in e})
     index = {k: m for m, k in enumerate(keys)}
-    C = np.zeros((len(keys), 12 * len(blocks)))
+    # Output laid out as 4x4 matrices: entry e of the 3x4 block is element e of the 4x4
+    # row-major matrix; the bottom row is [0 0 0 1] for the value and zero for derivatives.
+    C = np.zeros((len(keys), 16 * len(blocks)))
     for b, block in enumerate(blocks):
         for e_idx, expr in enumerate(block):
             for k, v in expr.items():
-                C[index[k], 12 * b + e_idx] = v
+                C[index[k], 16 * b + e_idx] = v
+    C[index[(0, 0, 0, 0, 0)], 15] = 1.0
     k_arr = np.array(keys)
-    # Flat index into the outer product (a^i)(b^j)(l^l)(phi) of shapes (5, 5, 2, 13).
+    # A feature is (a^i b^j) * (l^l phi): indices into the 25 monomials in (a, b) and into
+    # the 26 products of l^{0,1} with the 13 functions [1, F, F', F'', G, G', G'', dF, ..., dG''].
     phi_col = np.where(k_arr[:, 3] == 0, 0, 1 + 3 * (k_arr[:, 3] - 1) + k_arr[:, 4])
-    flat = ((k_arr[:, 0] * 5 + k_arr[:, 1]) * 2 + k_arr[:, 2]) * 13 + phi_col
-    return C, flat
+    ab_index = k_arr[:, 0] * 5 + k_arr[:, 1]
+    lf_index = k_arr[:, 2] * 13 + phi_col
+    return C, (ab_index, lf_index)
 
 
 _FEATURES, _FLAT = _build_feature_matrix()
-_N_FIRST = 12 * 4                       # value + (a, b, l) first derivatives
+_N_FIRST = 16 * 4                       # value + (a, b, l) first derivatives
 _FEATURES_FIRST = _FEATURES[:, :_N_FIRST]
 _POW = np.arange(5.0)
 
 
-def _jets(a, b, ell, d, first_only: bool = False) -> np.ndarray:
-    """Jets of the 12 entries of ``[R | t]``: shape ``(..., 9, 12)`` (or ``(..., 4, 12)``)
-    ordered value, d/da, d/db, d/dl, d2/da2, d2/dadb, d2/db2, d2/dadl, d2/dbdl."""
+# Taylor table for the 13 function values a feature needs: [1, f1, f1', f1'', g1, g1', g1'',
+# f1, f1', f1'', g1, g1', g1''] (the last six get the extra factor d, see _scale13).
+_TAYLOR13 = np.zeros((_N_TAYLOR, 13))
+_TAYLOR13[0, 0] = 1.0
+_TAYLOR13[:, 1:7] = _TAYLOR.T
+_TAYLOR13[:, 7:13] = _TAYLOR.T
+_ORDER13 = np.r_[0, 1:7, 1:7]
+
+
+def _scale13(d: np.ndarray) -> np.ndarray:
+    """Factors turning ``[1, f1.., g1..]`` of ``x = u/d^2`` into ``[1, F, F', F'', G, G', G'']``
+    of ``u`` and the same times ``d``: shape ``d.shape + (13,)``. Depends on ``d`` only."""
+    d = np.asarray(d, dtype=float)[..., None]
+    i1, i2 = 1.0 / d, 1.0 / (d * d)
+    six = np.concatenate([-i2, -i2 * i2, -i2 * i2 * i2, i1, i2 * i1, i2 * i2 * i1], axis=-1)
+    return np.concatenate([np.ones(d.shape), six, six * d], axis=-1)
+
+
+def _jets(a, b, ell, d, first_only: bool = False, scale13=None) -> np.ndarray:
+    """Jets of the transform ``[R t; 0 1]`` as 4x4 matrices: shape ``(..., 9, 4, 4)`` (or
+    ``(..., 4, 4, 4)``) ordered value, d/da, d/db, d/dl, d2/da2, d2/dadb, d2/db2, d2/dadl,
+    d2/dbdl (derivatives have a zero bottom row). ``scale13`` may be precomputed
+    (:func:`_scale13` of ``d``)."""
+    if scale13 is None:
+        scale13 = _scale13(d)
     x = (a * a + b * b) / (d * d)
-    fx = bend_functions(x)                                     # (6, ...)
-    inv_d2 = 1.0 / (d * d)
-    scale = np.stack([-inv_d2, -inv_d2 ** 2, -inv_d2 ** 3,
-                      1.0 / d, inv_d2 / d, inv_d2 ** 2 / d])    # (6, ...)
-    phi = np.moveaxis(fx * scale, 0, -1)                        # F, F', F'', G, G', G''
-    d_ = d[..., None] if np.ndim(d) else d
-    feats = np.concatenate([np.ones(phi.shape[:-1] + (1,)), phi, phi * d_], axis=-1)
-    ap = a[..., None] ** _POW
-    bp = b[..., None] ** _POW
-    lp = np.stack([np.ones_like(ell), ell], axis=-1)
-    outer = (ap[..., :, None, None, None] * bp[..., None, :, None, None]
-             * lp[..., None, None, :, None] * feats[..., None, None, None, :])
-    f = outer.reshape(outer.shape[:-4] + (-1,))[..., _FLAT]
+    if x.size and x.max() < _X_SERIES_ONLY:
+        fx = (x[..., None] ** _POWERS) @ _TAYLOR13
+    else:
+        fx = np.moveaxis(bend_functions(x), 0, -1)[..., _ORDER13 - 1]
+        fx[..., 0] = 1.0
+    lf1 = fx * scale13
+    lf = np.concatenate([lf1, lf1 * ell[..., None]], axis=-1)
+    ab = ((a[..., None] ** _POW)[..., :, None] * (b[..., None] ** _POW)[..., None, :])
+    f = ab.reshape(a.shape + (25,))[..., _FLAT[0]] * lf[..., _FLAT[1]]
     if first_only:
-        return (f @ _FEATURES_FIRST).reshape(f.shape[:-1] + (4, 12))
-    return (f @ _FEATURES).reshape(f.shape[:-1] + (9, 12))
+        return (f @ _FEATURES_FIRST).reshape(f.shape[:-1] + (4, 4, 4))
+    return (f @ _FEATURES).reshape(f.shape[:-1] + (9, 4, 4))
 
 
-def _mat(block: np.ndarray, bottom: float) -> np.ndarray:
-    out = np.zeros(block.shape[:-1] + (4, 4))
-    out[..., :3, :] = block.reshape(block.shape[:-1] + (3, 4))
-    out[..., 3, 3] = bottom
-    return out
+# Rows: derivative in q (x, y, l); columns: the five stored second derivatives
+# (aa, ab, bb, al, bl); entries: which rate (alpha, beta, gamma, or 3 = zero) multiplies them.
+_HESS_RATE = np.array([[0, 1, 3, 2, 3],
+                       [3, 0, 1, 3, 2],
+                       [3, 3, 3, 0, 1]])
 
 
 def local_jets(q_local: np.ndarray, qd_local: np.ndarray, sigma: np.ndarray, length: np.ndarray,
-               d: np.ndarray, extensible: bool):
+               d: np.ndarray, extensible: bool, scale13=None):
     """Local transforms and their derivatives for one or more segments.
 
     Parameters
@@ -315,25 +271,20 @@ def local_jets(q_local: np.ndarray, qd_local: np.ndarray, sigma: np.ndarray, len
     """
     k = 3 if extensible else 2
     length = np.asarray(length, dtype=float)[..., None]
-    d = np.broadcast_to(np.asarray(d, dtype=float)[..., None], q_local.shape[:-1] + sigma.shape)
+    d = np.asarray(d, dtype=float)[..., None]
     a = q_local[..., 0:1] * sigma
     b = q_local[..., 1:2] * sigma
     ell = sigma * (length + (q_local[..., 2:3] if extensible else 0.0))
-    E = _jets(a, b, ell, d)                                     # (..., N, 9, 12)
-    rates = qd_local[..., None, :] * sigma[:, None]             # (..., N, k): rates of a, b, l
-    # Hessian in (a, b, l): rows/cols a, b, l; d2/dl2 = 0.
-    Hs = E[..., 4:, :]
-    zero = np.zeros_like(Hs[..., 0, :])
-    H = np.stack([Hs[..., 0, :], Hs[..., 1, :], Hs[..., 3, :],
-                  Hs[..., 1, :], Hs[..., 2, :], Hs[..., 4, :],
-                  Hs[..., 3, :], Hs[..., 4, :], zero], axis=-2)
-    H = H.reshape(H.shape[:-2] + (3, 3, 12))[..., :k, :k, :]
-    s_ = sigma[:, None, None]
-    dd = s_ * np.einsum("...jmc,...m->...jc", H, rates)         # (..., N, k, 12)
-    L = _mat(E[..., 0, :], 1.0)
-    dL = _mat(s_ * E[..., 1:1 + k, :], 0.0)
-    dLd = _mat(dd, 0.0)
-    return L, dL, dLd
+    E = _jets(a, b, ell, d, scale13=scale13)                    # (..., N, 9, 4, 4)
+    # sigma^2 * rates, padded with a zero, gathered into the (k, 5) contraction matrix.
+    s2 = sigma * sigma
+    rates = np.zeros(q_local.shape[:-1] + sigma.shape + (4,))
+    rates[..., :k] = qd_local[..., None, :] * s2[:, None]
+    Rm = rates[..., _HESS_RATE[:k]]                             # (..., N, k, 5)
+    flat = E[..., 4:, :, :].reshape(E.shape[:-3] + (5, 16))
+    dLd = (Rm @ flat).reshape(Rm.shape[:-1] + (4, 4))
+    dL = E[..., 1:1 + k, :, :] * sigma[:, None, None, None]
+    return E[..., 0, :, :], dL, dLd
 
 
 def local_jets_first(q_local: np.ndarray, length: np.ndarray, d: np.ndarray, extensible: bool):
@@ -342,4 +293,4 @@ def local_jets_first(q_local: np.ndarray, length: np.ndarray, d: np.ndarray, ext
     length = np.asarray(length, dtype=float)
     ell = length + (q_local[..., 2] if extensible else 0.0)
     E = _jets(q_local[..., 0], q_local[..., 1], ell, np.broadcast_to(d, ell.shape), True)
-    return _mat(E[..., 0, :], 1.0), _mat(E[..., 1:1 + k, :], 0.0)
+    return E[..., 0, :, :], E[..., 1:1 + k, :, :]
