@@ -14,6 +14,8 @@ PACKAGE = "soft_dosmc_ros"
 # and to the venv's bin/ by pip, so `ros2 run soft_dosmc_ros <name>` and a bare `<name>` work.
 EXECUTABLES = {
     "soft-dosmc": "soft_dosmc_ros.cli.main:main",
+    "demo_echo_node": "soft_dosmc_ros.nodes.demo_echo_node:main",
+    "vtem_emulator": "soft_dosmc_ros.drivers.vtem.emulator:main",
 }
 
 setup(

@@ -17,3 +17,25 @@ __all__ = [
     "bounded_inputs", "chamber_lengths", "segment_pressure_matrix",
     "PARAMS", "PressureRegulator", "RegulatorOutput", "RegulatorParams", "RegulatorState",
 ]
+
+
+def actuator_map_for_arm(arm) -> ActuatorMap:
+    """The :class:`ActuatorMap` of an :class:`~soft_dosmc_ros.core.model.Arm`, block by
+    segment: ``direct`` (box on tau), ``chambers`` (pressures in Pa) or ``passive``."""
+    blocks = []
+    for seg in arm.segments:
+        if seg.actuation == "direct":
+            blocks.append(Direct(seg.tau_max))
+        elif seg.actuation == "chambers":
+            spec = seg.chambers
+            layout = ChamberLayout(radius_m=spec.radius_m, azimuths_rad=spec.azimuths_rad,
+                                   area_m2=spec.area_m2, p_max_pa=spec.p_max_pa,
+                                   p_min_pa=spec.p_min_pa)
+            blocks.append(Chambers(layout, reference_radius_m=seg.reference_radius_m,
+                                   extensible=seg.extensible))
+        else:
+            blocks.append(Passive(seg.k))
+    return ActuatorMap.from_segments(blocks)
+
+
+__all__.append("actuator_map_for_arm")

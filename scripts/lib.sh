@@ -1,0 +1,211 @@
+# shellcheck shell=bash
+# scripts/lib.sh - launch-free orchestration helpers for soft_dosmc_ros nodes.
+#
+# Contract
+#   * Source it from a bash (>= 4) script:  . "$(dirname "$0")/lib.sh"
+#     The caller owns the shell options (set -o errexit -o nounset -o pipefail); every
+#     function here is safe under them and reports failure through its return status.
+#   * Call sdr_start in the script's own shell, never inside $(...) or a pipeline: the
+#     process table (SDR_PIDS, SDR_PGIDS, SDR_LOGS) lives in shell variables.
+#   * Recommended:  trap sdr_stop_all EXIT
+#   * Environment defaults (only when unset): ROS_DOMAIN_ID random in 1..100,
+#     ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (unless ROS_LOCALHOST_ONLY is set),
+#     PYTHONUNBUFFERED=1 and RCUTILS_LOGGING_BUFFERED_STREAM=0 so READY lines reach logs.
+#
+# Functions
+#   sdr_resolve EXE          print the command that runs executable EXE of the package:
+#                            `ros2 run soft_dosmc_ros EXE` if the ros2 CLI exists, else
+#                            <prefix>/lib/soft_dosmc_ros/EXE for a prefix of AMENT_PREFIX_PATH,
+#                            else $VIRTUAL_ENV/bin/EXE, else EXE on PATH, else (source tree)
+#                            `$SDR_PYTHON -m soft_dosmc_ros.nodes.EXE`. Words are separated by
+#                            spaces (paths with spaces are not supported). Status 1 if none.
+#   sdr_start NAME LOGDIR CMD...
+#                            start CMD in its own session/process group (setsid), stdout and
+#                            stderr to LOGDIR/NAME.log; records pid and process group.
+#   sdr_wait_ready NAME TIMEOUT [PATTERN]
+#                            wait until the log shows READY (or PATTERN, an ERE); status 1 if
+#                            the process died or TIMEOUT seconds passed (log tail to stderr).
+#   sdr_check_alive          status 1 (and a message per process) if any recorded process died.
+#   sdr_stop_all [TIMEOUT]   SIGINT to every recorded process group, wait up to TIMEOUT
+#                            (default $SDR_STOP_TIMEOUT, 10 s), then SIGTERM, wait, then
+#                            SIGKILL. Signals go to the process group because `ros2 run`
+#                            does not forward SIGTERM to the node. Exit codes land in
+#                            SDR_STATUS[NAME]; status 1 if any process needed escalation or
+#                            exited non-zero. Idempotent (the table is cleared).
+
+if [[ -z "${SDR_LIB_LOADED:-}" ]]; then
+SDR_LIB_LOADED=1
+
+SDR_PACKAGE=soft_dosmc_ros
+SDR_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+: "${SDR_PYTHON:=${VIRTUAL_ENV:+$VIRTUAL_ENV/bin/python}}"
+: "${SDR_PYTHON:=python3}"
+: "${SDR_STOP_TIMEOUT:=10}"
+declare -gA SDR_PIDS=() SDR_PGIDS=() SDR_LOGS=() SDR_STATUS=()
+declare -ga SDR_ORDER=()
+
+if [[ -z "${ROS_DOMAIN_ID:-}" ]]; then
+    ROS_DOMAIN_ID=$(( (RANDOM % 100) + 1 ))
+fi
+export ROS_DOMAIN_ID
+if [[ -z "${ROS_LOCALHOST_ONLY:-}" && -z "${ROS_AUTOMATIC_DISCOVERY_RANGE:-}" ]]; then
+    export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+fi
+export PYTHONUNBUFFERED=1
+export RCUTILS_LOGGING_BUFFERED_STREAM="${RCUTILS_LOGGING_BUFFERED_STREAM:-0}"
+
+sdr_log() { printf '[sdr] %s\n' "$*" >&2; }
+
+# now + $1 seconds (decimals allowed) in nanoseconds since the epoch
+sdr_deadline_ns() { awk -v now="$(date +%s%N)" -v t="$1" 'BEGIN { printf "%.0f\n", now + t * 1e9 }'; }
+
+sdr_resolve() {
+    local exe="${1:?usage: sdr_resolve EXE}" prefix
+    if command -v ros2 >/dev/null 2>&1; then
+        printf 'ros2 run %s %s\n' "$SDR_PACKAGE" "$exe"
+        return 0
+    fi
+    local -a prefixes=()
+    IFS=':' read -r -a prefixes <<< "${AMENT_PREFIX_PATH:-}"
+    for prefix in "${prefixes[@]}"; do
+        if [[ -n "$prefix" && -x "$prefix/lib/$SDR_PACKAGE/$exe" ]]; then
+            printf '%s\n' "$prefix/lib/$SDR_PACKAGE/$exe"
+            return 0
+        fi
+    done
+    if [[ -n "${VIRTUAL_ENV:-}" && -x "$VIRTUAL_ENV/bin/$exe" ]]; then
+        printf '%s\n' "$VIRTUAL_ENV/bin/$exe"
+        return 0
+    fi
+    if command -v "$exe" >/dev/null 2>&1; then
+        command -v "$exe"
+        return 0
+    fi
+    if [[ -f "$SDR_ROOT/$SDR_PACKAGE/nodes/$exe.py" ]]; then
+        printf '%s -m %s.nodes.%s\n' "$SDR_PYTHON" "$SDR_PACKAGE" "$exe"
+        return 0
+    fi
+    sdr_log "executable '$exe' of $SDR_PACKAGE not found (ros2, AMENT_PREFIX_PATH, VIRTUAL_ENV, PATH)"
+    return 1
+}
+
+# pgid of a pid, empty when the process is gone
+sdr_pgid_of() { ps -o pgid= -p "$1" 2>/dev/null | tr -d ' ' || true; }
+
+sdr_start() {
+    local name="${1:?usage: sdr_start NAME LOGDIR CMD...}" logdir="${2:?usage: sdr_start NAME LOGDIR CMD...}"
+    shift 2
+    if [[ $# -eq 0 ]]; then sdr_log "sdr_start $name: no command"; return 1; fi
+    if [[ -n "${SDR_PIDS[$name]:-}" ]]; then sdr_log "sdr_start: '$name' already started"; return 1; fi
+    mkdir -p "$logdir"
+    local log="$logdir/$name.log"
+    # From a non-interactive script the background job is not a group leader, so setsid does
+    # not fork and $! is the node itself, leader of its own process group.
+    setsid "$@" >"$log" 2>&1 </dev/null &
+    local pid=$! pgid="" child i
+    for (( i = 0; i < 200; i++ )); do   # until setsid() has run (at most ~2 s)
+        pgid="$(sdr_pgid_of "$pid")"
+        [[ -z "$pgid" || "$pgid" == "$pid" ]] && break
+        child="$(pgrep -P "$pid" 2>/dev/null | head -n 1 || true)"   # setsid forked
+        if [[ -n "$child" && "$(sdr_pgid_of "$child")" == "$child" ]]; then pgid="$child"; break; fi
+        sleep 0.01
+    done
+    SDR_PIDS[$name]=$pid
+    SDR_PGIDS[$name]=${pgid:-$pid}
+    SDR_LOGS[$name]=$log
+    SDR_ORDER+=("$name")
+    sdr_log "started $name (pid $pid, log $log): $*"
+}
+
+sdr_wait_ready() {
+    local name="${1:?usage: sdr_wait_ready NAME TIMEOUT [PATTERN]}" timeout="${2:?usage: sdr_wait_ready NAME TIMEOUT}"
+    local pattern="${3:-(^|[^A-Za-z_])READY( |$)}"
+    local pid="${SDR_PIDS[$name]:-}" log="${SDR_LOGS[$name]:-}"
+    if [[ -z "$pid" ]]; then sdr_log "sdr_wait_ready: '$name' was not started"; return 1; fi
+    local limit_ns; limit_ns=$(sdr_deadline_ns "$timeout")
+    while :; do
+        if grep -Eq -- "$pattern" "$log" 2>/dev/null; then
+            return 0
+        fi
+        if ! kill -0 "$pid" 2>/dev/null; then
+            sdr_log "$name died before it was ready; last lines of $log:"
+            tail -n 20 "$log" >&2 || true
+            return 1
+        fi
+        if (( $(date +%s%N) > limit_ns )); then
+            sdr_log "$name not ready after ${timeout} s; last lines of $log:"
+            tail -n 20 "$log" >&2 || true
+            return 1
+        fi
+        sleep 0.05
+    done
+}
+
+sdr_check_alive() {
+    local name rc=0
+    for name in "${SDR_ORDER[@]}"; do
+        if ! kill -0 "${SDR_PIDS[$name]}" 2>/dev/null; then
+            sdr_log "$name (pid ${SDR_PIDS[$name]}) is not running; see ${SDR_LOGS[$name]}"
+            rc=1
+        fi
+    done
+    return "$rc"
+}
+
+# true while any recorded process group still has a member
+sdr_any_alive() {
+    local name
+    for name in "${SDR_ORDER[@]}"; do
+        if kill -0 -- "-${SDR_PGIDS[$name]}" 2>/dev/null; then return 0; fi
+    done
+    return 1
+}
+
+sdr_signal_all() {
+    local sig="$1" name
+    for name in "${SDR_ORDER[@]}"; do
+        kill "-$sig" -- "-${SDR_PGIDS[$name]}" 2>/dev/null || true
+    done
+}
+
+# wait until no recorded group is alive or $1 seconds passed; status 1 on timeout
+sdr_wait_gone() {
+    local limit_ns; limit_ns=$(sdr_deadline_ns "$1")
+    while sdr_any_alive; do
+        if (( $(date +%s%N) > limit_ns )); then return 1; fi
+        sleep 0.05
+    done
+    return 0
+}
+
+sdr_stop_all() {
+    local timeout="${1:-$SDR_STOP_TIMEOUT}" rc=0 name status
+    if [[ ${#SDR_ORDER[@]} -eq 0 ]]; then return 0; fi
+    sdr_signal_all INT
+    if ! sdr_wait_gone "$timeout"; then
+        rc=1
+        sdr_log "some processes ignored SIGINT for ${timeout} s; sending SIGTERM"
+        sdr_signal_all TERM
+        if ! sdr_wait_gone "$timeout"; then
+            sdr_log "sending SIGKILL"
+            sdr_signal_all KILL
+            sdr_wait_gone 5 || true
+        fi
+    fi
+    for name in "${SDR_ORDER[@]}"; do
+        status=0
+        wait "${SDR_PIDS[$name]}" 2>/dev/null || status=$?
+        SDR_STATUS[$name]=$status
+        if [[ "$status" != 0 ]]; then
+            sdr_log "$name exited with status $status (log ${SDR_LOGS[$name]})"
+            rc=1
+        fi
+    done
+    SDR_ORDER=()
+    SDR_PIDS=()
+    SDR_PGIDS=()
+    SDR_LOGS=()
+    return "$rc"
+}
+
+fi
