@@ -1,0 +1,197 @@
+"""Pieces shared by every control law: signed powers, the boundary-layer sign, the reference,
+the output record, input checks and the saturation round trip ``u -> tau_q -> sat -> u``.
+
+Conventions (see ARCHITECTURE.md): the laws compute a virtual input ``u = B^-1 tau_q`` in
+configuration space; the actuators can only produce a feasible set of generalized forces
+``tau_q``, so a law maps its unsaturated command ``u_c`` to ``tau_c = B u_c``, asks the injected
+``saturate`` callable for the nearest feasible ``tau``, and maps back ``u = B^-1 tau`` (a
+Cholesky solve, never an inverse). The paper's saturation error is ``Delta_u = sat(u_c) - u_c
+= u - u_c``; it is exactly zero whenever ``saturate`` left the command unchanged.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..errors import DimensionError
+
+Saturator = Callable[[np.ndarray], np.ndarray]
+
+#: A coordinate counts as saturated when ``saturate`` moved it by more than
+#: ``SAT_ATOL + SAT_RTOL * |tau_c|`` (a projection may perturb feasible values at round-off).
+SAT_ATOL = 1e-12
+SAT_RTOL = 1e-9
+
+#: Boundary layers narrower than this are treated as the exact sign (avoids overflow in x/phi).
+PHI_MIN = 1e-12
+
+
+# --------------------------------------------------------------------------- elementary maps
+def sgn(x: np.ndarray, phi: float | np.ndarray = 0.0) -> np.ndarray:
+    """Sign function, or its boundary-layer version ``clip(x / phi, -1, 1)`` when ``phi > 0``.
+
+    ``sgn(0) = 0`` as in the paper. ``phi`` may be a scalar or per-coordinate; elements with
+    ``phi <= PHI_MIN`` use the exact sign.
+    """
+    x = np.asarray(x, dtype=float)
+    phi_arr = np.asarray(phi, dtype=float)
+    if phi_arr.ndim == 0:
+        if phi_arr <= PHI_MIN:
+            return np.sign(x)
+        return np.clip(x / phi_arr, -1.0, 1.0)
+    layer = phi_arr > PHI_MIN
+    safe = np.where(layer, phi_arr, 1.0)
+    return np.where(layer, np.clip(x / safe, -1.0, 1.0), np.sign(x))
+
+
+def sig(x: np.ndarray, power: float | np.ndarray, phi: float | np.ndarray = 0.0) -> np.ndarray:
+    """The paper's ``sig(x)^p = |x|^p sgn(x)``, elementwise; ``power`` scalar or per element.
+
+    With ``phi > 0`` the sign factor is the boundary-layer sign, ``|x|^p clip(x/phi, -1, 1)``:
+    equal to ``sig`` for ``|x| >= phi`` and of finite slope at 0 (``|x|^(p+1)/phi`` inside).
+    """
+    x = np.asarray(x, dtype=float)
+    return np.abs(x) ** power * sgn(x, phi)
+
+
+# --------------------------------------------------------------------------- input checks
+def check_vector(name: str, value, n: int) -> np.ndarray:
+    """A finite float vector of shape (n,), else DimensionError / ValueError naming ``name``."""
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n,):
+        raise DimensionError(f"{name}: expected shape ({n},), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: expected finite values, got {arr}")
+    return arr
+
+
+def check_dt(dt) -> float:
+    """A positive finite sample time in seconds."""
+    try:
+        value = float(dt)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"dt: expected a positive float, got {dt!r}") from err
+    if not (np.isfinite(value) and value > 0.0):
+        raise ValueError(f"dt: expected a positive finite float, got {dt!r}")
+    return value
+
+
+def check_terms(terms, n: int, *, need_B: bool = True) -> None:
+    """Check the parts of ``ModelTerms`` a law reads (``F`` always, ``B`` when ``need_B``)."""
+    F = terms.F
+    if F.shape != (n,):
+        raise DimensionError(f"terms.F: expected shape ({n},), got {F.shape}")
+    if not np.isfinite(F).all():
+        raise ValueError(f"terms.F: expected finite values, got {F}")
+    if need_B:
+        B = terms.B
+        if B.shape != (n, n):
+            raise DimensionError(f"terms.B: expected shape ({n}, {n}), got {B.shape}")
+        if not np.isfinite(B).all():
+            raise ValueError("terms.B: expected finite values")
+
+
+def frozen(arr: np.ndarray) -> np.ndarray:
+    """Mark an array read-only (state arrays are shared, never updated in place)."""
+    arr.flags.writeable = False
+    return arr
+
+
+# --------------------------------------------------------------------------- reference
+@dataclass(frozen=True)
+class Reference:
+    """Desired configuration ``q_d`` and optionally its first two derivatives (None = zeros)."""
+
+    q_d: np.ndarray
+    qd_d: np.ndarray | None = None
+    qdd_d: np.ndarray | None = None
+
+    def resolve(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Checked ``(q_d, qd_d, qdd_d)`` arrays of shape (n,), zeros for missing entries."""
+        q_d = check_vector("reference.q_d", self.q_d, n)
+        qd_d = np.zeros(n) if self.qd_d is None else check_vector("reference.qd_d", self.qd_d, n)
+        qdd_d = (np.zeros(n) if self.qdd_d is None
+                 else check_vector("reference.qdd_d", self.qdd_d, n))
+        return q_d, qd_d, qdd_d
+
+
+# --------------------------------------------------------------------------- output
+@dataclass(frozen=True)
+class ControlOutput:
+    """One tick of a control law.
+
+    ``tau``: generalized forces to apply (already feasible); ``u = B^-1 tau`` the applied virtual
+    input (feed it to the observer on the next tick); ``u_c`` the unsaturated virtual command;
+    ``delta_u = u - u_c``; ``saturated`` (n,) bool, True where ``saturate`` changed ``tau_c``;
+    ``extras`` law-specific diagnostics (e.g. ``s``, ``e``, ``zeta``).
+    """
+
+    tau: np.ndarray
+    u: np.ndarray
+    u_c: np.ndarray
+    delta_u: np.ndarray
+    saturated: np.ndarray
+    extras: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SaturationResult:
+    """Intermediate of :func:`saturate_command` (all (n,) arrays)."""
+
+    tau_c: np.ndarray
+    tau: np.ndarray
+    u_c: np.ndarray
+    u: np.ndarray
+    delta_u: np.ndarray
+    saturated: np.ndarray
+
+
+def saturate_command(terms, saturate: Saturator, *, u_c: np.ndarray | None = None,
+                     tau_c: np.ndarray | None = None) -> SaturationResult:
+    """Round trip of a command through the actuator limits.
+
+    Give exactly one of ``u_c`` (virtual input; ``tau_c = B u_c``) or ``tau_c`` (generalized
+    forces; ``u_c = B^-1 tau_c``). ``saturate(tau_c)`` must return a finite (n,) vector. When it
+    changes nothing (within ``SAT_ATOL``/``SAT_RTOL``) ``u = u_c`` and ``delta_u = 0`` exactly;
+    otherwise ``u = B^-1 tau`` by the Cholesky factor. Non-finite commands raise ValueError so
+    that nothing non-finite ever leaves a law.
+    """
+    if (u_c is None) == (tau_c is None):
+        raise ValueError("saturate_command: give exactly one of u_c or tau_c")
+    if u_c is not None:
+        if not np.isfinite(u_c).all():
+            raise ValueError(f"u_c: the law produced a non-finite command {u_c}")
+        tau_c = terms.B @ u_c
+    else:
+        if not np.isfinite(tau_c).all():
+            raise ValueError(f"tau_c: the law produced a non-finite command {tau_c}")
+        u_c = terms.solve(tau_c)
+    n = tau_c.shape[0]
+    tau = np.asarray(saturate(tau_c), dtype=float)
+    if tau.shape != (n,):
+        raise DimensionError(f"saturate: expected a result of shape ({n},), got {tau.shape}")
+    if not np.isfinite(tau).all():
+        raise ValueError(f"saturate: returned non-finite generalized forces {tau}")
+    saturated = np.abs(tau - tau_c) > SAT_ATOL + SAT_RTOL * np.abs(tau_c)
+    if saturated.any():
+        u = terms.solve(tau)
+        delta_u = u - u_c
+    else:
+        u = u_c
+        delta_u = np.zeros(n)
+    return SaturationResult(tau_c=tau_c, tau=tau, u_c=u_c, u=u, delta_u=delta_u,
+                            saturated=saturated)
+
+
+def output_from(result: SaturationResult, extras: dict | None = None) -> ControlOutput:
+    """Pack a :class:`SaturationResult` into the public :class:`ControlOutput`."""
+    return ControlOutput(tau=result.tau, u=result.u, u_c=result.u_c, delta_u=result.delta_u,
+                         saturated=result.saturated, extras=extras or {})
+
+
+def check_state_dim(name: str, n_requested: int, n_gains: int) -> None:
+    """``initial_state(n)`` must match the dimension the gains were parsed for."""
+    if int(n_requested) != n_gains:
+        raise DimensionError(f"{name}: gains are for n={n_gains}, got n={n_requested}")

@@ -1,0 +1,289 @@
+"""The saturated disturbance-observer-based sliding mode controller (DOSMC), (12)-(16).
+
+Per coordinate, with ``e = q - q_d`` and ``ed = qd - qd_d``:
+
+* sliding surface (12): ``s = ed + alpha e + beta s_nu(e)`` with
+  ``s_nu = sig(e)^nu`` except where ``s_bar != 0`` and ``|e| < delta``, where the C1 blend
+  ``iota1 e + iota2 e |e|`` is used (``iota1 = (2-nu) delta^(nu-1)``,
+  ``iota2 = (nu-1) delta^(nu-2)``; ``s_bar = ed + alpha e + beta sig(e)^nu``);
+  ``sdot_nu`` is the derivative of ``s_nu`` along ``ed``: ``nu |e|^(nu-1) ed`` or
+  ``(iota1 + 2 iota2 |e|) ed``. The blend keeps it bounded by ``iota1 |ed|`` near ``e = 0``;
+  on the measure-zero set ``s_bar = 0`` the paper's ``sig`` branch is kept, where
+  ``|e|^(nu-1) ed = -|e|^(nu-1) (alpha e + beta sig(e)^nu)`` is bounded, and is defined as 0 at
+  ``e = 0`` (its limit, since ``nu > 1/2``).
+* control (15): ``u_c = -F + qdd_d - (beta sdot_nu + alpha ed + kappa1 s + kappa2 sig(s)^rho)
+  - d_hat + k_zeta zeta``. With ``phi > 0`` the sign inside ``sig(s)^rho`` is the boundary-layer
+  sign ``clip(s/phi, -1, 1)`` (the experiment's anti-chattering measure). ``d_hat`` comes from
+  the observer of the same tick (zeros when not given). The reference derivatives enter as in
+  the paper's derivation (``qdd_d`` feed-forward, ``ed`` relative to ``qd_d``).
+* saturation law (16) for ``zeta``, with ``Delta_u = sat(u_c) - u_c`` computed in the
+  generalized-force space (see ``common.saturate_command``)::
+
+      zeta' = Delta_u - hbar1 zeta - hbar2 sig(zeta)^rho - (s.Delta_u + |Delta_u|^2/2) zeta/|zeta|^2
+                                                                          if |zeta| > sigma
+      zeta' = 0                                                           if |zeta| <= sigma
+
+What the paper leaves open, and what is done here
+-------------------------------------------------
+(16) read literally never leaves ``zeta = 0`` (the dead zone holds it), so the law would be
+inert; the paper gives no initial value. Chosen rule: ``zeta(0) = 0`` and, inside the dead
+zone ``|zeta| <= sigma``, the law integrates ``Delta_u - hbar1 zeta - hbar2 sig(zeta)^rho``, i.e.
+(16) without its singular last term (the only part that needs the dead zone, since it divides
+by ``|zeta|^2``). Consequences: without saturation ``Delta_u = 0`` and ``zeta`` stays exactly 0
+(so the law is then identical to "DOSMC without (16)"); saturation excites ``zeta``; after
+saturation ends ``zeta`` decays back to exactly 0 in finite time. When ``s.Delta_u > 0`` (the
+usual case: a too-large command against a large ``s``) the singular term pulls ``zeta`` back to
+the sphere ``|zeta| = sigma``; it is not allowed to push it inside (the paper's flow stops at
+the dead zone).
+
+Integration over one tick (``zeta_substeps`` equal substeps, ``s`` and ``Delta_u`` held): a
+splitting in which every piece is solved exactly, so it is stable for any ``dt`` even though
+the singular term has a rate ``~ |Delta_u|/sigma^2`` (about 1e6 / s with the paper's
+``sigma``): (a) ``zeta' = Delta_u - hbar1 zeta`` (exponential); (b) ``zeta' = -hbar2
+sig(zeta)^rho`` per element (``|zeta|^(1-rho)`` decreases linearly to 0); (c) the singular
+radial term ``(|zeta|^2)' = -2 (s.Delta_u + |Delta_u|^2/2)``, applied when ``|zeta| > sigma``
+after (a)-(b) and, when it pulls inward, clamped at ``|zeta| = sigma``. So under a persistent
+saturation with ``s.Delta_u > 0`` the outward push of (a) and the inward pull of (c) balance on
+the sphere ``|zeta| = sigma`` (a sliding motion, without tick-to-tick chattering), and ``zeta``
+grows beyond it only when ``s.Delta_u + |Delta_u|^2/2 < 0``. The ``zeta`` used in ``u_c`` is the
+value at the start of the tick; the update uses this tick's ``s`` and ``Delta_u``.
+
+``use_saturation_law=False`` gives the paper's "DOSMC without (16)": ``zeta`` stays 0 and the
+``k_zeta zeta`` term is absent.
+
+Stability conditions from the paper checked on parsing: ``0.5 < nu < 1``, ``0 < rho < 1``,
+``hbar1 > 1/2`` (``hbar1_bar = 2 hbar1 - 1 > 0`` in (19)), all other gains positive.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..params import ParamSpec, parse_params
+from .common import (PHI_MIN, ControlOutput, Reference, Saturator, check_dt,
+                     check_state_dim, check_terms, check_vector, frozen, output_from,
+                     saturate_command)
+
+PREFIX = "dosmc."
+
+PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("alpha", "vector", 2.6, "Linear surface gain alpha of (12), 1/s (per "
+              "coordinate); paper sim diag(2.6, 2.5, 2.3, 3.1, 3.3, 2.7), exp diag(8.9, 6.7)",
+              low=0.0, high=1e4, positive=True),
+    ParamSpec("beta", "vector", 1.9, "Terminal surface gain beta of (12) (per coordinate); "
+              "paper sim diag(1.9, 1.5, 1.5, 2.6, 2.8, 2.2), exp diag(4.5, 4.8)",
+              low=0.0, high=1e4, positive=True),
+    ParamSpec("nu", "float", 0.55, "Terminal exponent nu of (12), 0.5 < nu < 1; paper 0.55",
+              low=0.5, high=1.0),
+    ParamSpec("delta", "float", 0.01, "Half-width delta of the C1 blend of s_nu near e = 0, "
+              "in units of q; paper 0.01", low=0.0, high=1e3, positive=True),
+    ParamSpec("kappa1", "vector", 5.4, "Linear reaching gain kappa1 of (15), 1/s (per "
+              "coordinate); paper sim 5.4, exp diag(5.1, 4.7)", low=0.0, high=1e4,
+              positive=True),
+    ParamSpec("kappa2", "vector", 1.7, "Power reaching gain kappa2 of (15) (per coordinate); "
+              "paper sim diag(1.7, 1.3, 1.1, 2.3, 2.5, 2.0), exp diag(2.3, 3.0)",
+              low=0.0, high=1e4, positive=True),
+    ParamSpec("rho", "float", 0.7, "Reaching-law exponent rho of (15) and (16), 0 < rho < 1; "
+              "paper 0.7", low=0.0, high=1.0),
+    ParamSpec("k_zeta", "vector", 0.7, "Gain k_zeta of the saturation compensator in (15) "
+              "(per coordinate); paper 0.7", low=0.0, high=1e4, positive=True),
+    ParamSpec("hbar1", "vector", 3.0, "Linear decay hbar1 of the saturation law (16), "
+              "> 0.5 (per coordinate); paper 3.0", low=0.5, high=1e4),
+    ParamSpec("hbar2", "vector", 2.0, "Power decay hbar2 of the saturation law (16) "
+              "(per coordinate); paper 2.0", low=0.0, high=1e4, positive=True),
+    ParamSpec("sigma", "float", 0.001, "Dead-zone radius sigma of the saturation law (16), on "
+              "|zeta|; paper 0.001", low=0.0, high=1e3, positive=True),
+    ParamSpec("phi", "float", 0.0, "Boundary-layer width of sgn in kappa2 sig(s)^rho, units of "
+              "s (0 = exact sign)", low=0.0, high=1e3),
+    ParamSpec("zeta_substeps", "int", 1, "Substeps of the exact-splitting integration of "
+              "zeta per tick", low=1, high=1000),
+)
+
+#: The paper's DOSMC gains (section IV simulation, 6 coordinates; section V experiment, 2).
+PAPER_SIMULATION = {
+    "alpha": [2.6, 2.5, 2.3, 3.1, 3.3, 2.7], "beta": [1.9, 1.5, 1.5, 2.6, 2.8, 2.2],
+    "nu": 0.55, "delta": 0.01, "kappa1": 5.4, "kappa2": [1.7, 1.3, 1.1, 2.3, 2.5, 2.0],
+    "rho": 0.7, "k_zeta": 0.7, "hbar1": 3.0, "hbar2": 2.0, "sigma": 0.001,
+}
+PAPER_EXPERIMENT = {
+    "alpha": [8.9, 6.7], "beta": [4.5, 4.8], "nu": 0.55, "delta": 0.01,
+    "kappa1": [5.1, 4.7], "kappa2": [2.3, 3.0], "rho": 0.7,
+    "k_zeta": 0.7, "hbar1": 3.0, "hbar2": 2.0, "sigma": 0.001,
+}
+
+#: Floor on |e| in ``|e|^(nu-1)`` (only reached on the s_bar = 0 branch, where ed ~ 0 too).
+_E_FLOOR = 1e-300
+
+
+@dataclass(frozen=True)
+class DosmcGains:
+    """Validated DOSMC gains; vectors have shape (n,). ``iota1``/``iota2`` are derived."""
+
+    alpha: np.ndarray
+    beta: np.ndarray
+    nu: float
+    delta: float
+    kappa1: np.ndarray
+    kappa2: np.ndarray
+    rho: float
+    k_zeta: np.ndarray
+    hbar1: np.ndarray
+    hbar2: np.ndarray
+    sigma: float
+    phi: float
+    zeta_substeps: int
+
+    @property
+    def n(self) -> int:
+        return self.alpha.shape[0]
+
+    @property
+    def iota1(self) -> float:
+        return (2.0 - self.nu) * self.delta ** (self.nu - 1.0)
+
+    @property
+    def iota2(self) -> float:
+        return (self.nu - 1.0) * self.delta ** (self.nu - 2.0)
+
+    @classmethod
+    def from_mapping(cls, mapping: Mapping[str, Any] | None, n: int, *,
+                     prefix: str = PREFIX) -> "DosmcGains":
+        """Parse and check a gains mapping (missing keys take defaults, unknown keys fail)."""
+        if int(n) < 1:
+            raise ConfigError(f"{prefix}n: expected at least one coordinate, got {n}")
+        v = parse_params(PARAMS, mapping, size=int(n), prefix=prefix)
+        if not 0.5 < v["nu"] < 1.0:
+            raise ConfigError(f"{prefix}nu: expected a value in (0.5, 1), got {v['nu']!r}")
+        if not 0.0 < v["rho"] < 1.0:
+            raise ConfigError(f"{prefix}rho: expected a value in (0, 1), got {v['rho']!r}")
+        if not np.all(v["hbar1"] > 0.5):
+            raise ConfigError(f"{prefix}hbar1: expected values > 0.5, got {v['hbar1'].tolist()}")
+        return cls(**v)
+
+
+@dataclass(frozen=True)
+class DosmcState:
+    """``zeta`` (n,): state of the saturation compensator (16)."""
+
+    zeta: np.ndarray
+
+
+def sliding_surface(e: np.ndarray, ed: np.ndarray, alpha, beta, nu: float, delta: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(s, s_nu, sdot_nu)`` of (12)-(13) for error ``e`` and error rate ``ed`` (module doc)."""
+    iota1 = (2.0 - nu) * delta ** (nu - 1.0)
+    iota2 = (nu - 1.0) * delta ** (nu - 2.0)
+    ae = np.abs(e)
+    sgn_e = np.sign(e)
+    lin = alpha * e
+    sig_nu = sgn_e * ae ** nu
+    near = ae < delta
+    if not near.any():                               # all |e| >= delta: plain sig^nu
+        s_nu = sig_nu
+        slope = nu * ae ** (nu - 1.0)
+    else:
+        blend = near & (ed + lin + beta * sig_nu != 0.0)     # s_bar != 0
+        if blend.all():
+            s_nu = (iota1 + iota2 * ae) * e
+            slope = iota1 + (2.0 * iota2) * ae
+        else:
+            s_nu = np.where(blend, (iota1 + iota2 * ae) * e, sig_nu)
+            ae_sig = np.where(blend, delta, np.maximum(ae, _E_FLOOR))
+            slope = np.where(blend, iota1 + (2.0 * iota2) * ae, nu * ae_sig ** (nu - 1.0))
+    s = ed + lin + beta * s_nu
+    return s, s_nu, slope * ed
+
+
+class Dosmc:
+    """DOSMC (15) with optional saturation law (16).
+
+    ``step(state, *, dt, q, qd, reference, terms, d_hat=None) -> (ControlOutput, DosmcState)``;
+    extras: ``e``, ``s``, ``zeta`` (the value used this tick), ``zeta_next``.
+    """
+
+    def __init__(self, gains: DosmcGains, saturate: Saturator, use_saturation_law: bool = True):
+        if not callable(saturate):
+            raise ConfigError(f"{PREFIX}saturate: expected a callable, got {saturate!r}")
+        self.gains = gains
+        self.saturate = saturate
+        self.use_saturation_law = bool(use_saturation_law)
+        self.n = gains.n
+        self._decay_h = None
+
+    def with_gains(self, gains: DosmcGains) -> "Dosmc":
+        """Same law and saturation with other gains; states stay valid."""
+        if gains.n != self.n:
+            raise ConfigError(f"{PREFIX}gains: expected n={self.n}, got n={gains.n}")
+        return Dosmc(gains, self.saturate, self.use_saturation_law)
+
+    def initial_state(self, n: int) -> DosmcState:
+        check_state_dim("dosmc.initial_state", n, self.n)
+        return DosmcState(frozen(np.zeros(self.n)))
+
+    # ----------------------------------------------------------------- saturation law (16)
+    def _zeta_update(self, zeta: np.ndarray, delta_u: np.ndarray, s: np.ndarray,
+                     dt: float) -> np.ndarray:
+        g = self.gains
+        steps = g.zeta_substeps
+        h = dt / steps
+        if self._decay_h != h:
+            decay = np.exp(-g.hbar1 * h)
+            self._decay = (decay, (1.0 - decay) / g.hbar1)
+            self._decay_h = h
+        decay, gain = self._decay
+        one_m_rho = 1.0 - g.rho
+        shrink = one_m_rho * g.hbar2 * h
+        sigma2 = g.sigma * g.sigma
+        pull = float(s @ delta_u) + 0.5 * float(delta_u @ delta_u)
+        z = zeta
+        for _ in range(steps):
+            z = z * decay + gain * delta_u                               # (a)
+            m = np.abs(z) ** one_m_rho - shrink                          # (b)
+            z = np.sign(z) * np.maximum(m, 0.0) ** (1.0 / one_m_rho)
+            if pull != 0.0:                                              # (c)
+                r2 = float(z @ z)
+                if r2 > sigma2:
+                    r2_new = r2 - 2.0 * pull * h
+                    if pull > 0.0:
+                        r2_new = max(r2_new, sigma2)
+                    z = z * np.sqrt(r2_new / r2)
+        return z
+
+    # ----------------------------------------------------------------- one tick
+    def step(self, state: DosmcState, *, dt: float, q, qd, reference: Reference, terms,
+             d_hat=None) -> tuple[ControlOutput, DosmcState]:
+        n = self.n
+        g = self.gains
+        dt = check_dt(dt)
+        q = check_vector("q", q, n)
+        qd = check_vector("qd", qd, n)
+        q_d, qd_d, qdd_d = reference.resolve(n)
+        check_terms(terms, n)
+        e = q - q_d
+        ed = qd - qd_d
+        s, _, sdot_nu = sliding_surface(e, ed, g.alpha, g.beta, g.nu, g.delta)
+        if g.phi > PHI_MIN:
+            power = np.abs(s) ** g.rho * np.clip(s / g.phi, -1.0, 1.0)
+        else:
+            power = np.abs(s) ** g.rho * np.sign(s)
+        u_c = qdd_d - terms.F - (g.beta * sdot_nu + g.alpha * ed + g.kappa1 * s
+                                 + g.kappa2 * power)
+        if d_hat is not None:
+            u_c = u_c - check_vector("d_hat", d_hat, n)
+        zeta = state.zeta
+        if self.use_saturation_law:
+            u_c = u_c + g.k_zeta * zeta
+        result = saturate_command(terms, self.saturate, u_c=u_c)
+        if self.use_saturation_law and (result.saturated.any() or zeta.any()):
+            zeta_next = self._zeta_update(zeta, result.delta_u, s, dt)
+            if not np.isfinite(zeta_next).all():
+                raise ValueError("dosmc: non-finite saturation-law state")
+            new_state = DosmcState(frozen(zeta_next))
+        else:
+            zeta_next = zeta
+            new_state = state
+        out = output_from(result, {"e": e, "s": s, "zeta": zeta, "zeta_next": zeta_next})
+        return out, new_state
