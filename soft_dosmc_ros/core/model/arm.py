@@ -41,14 +41,10 @@ class ChamberSpec:
 
     count: int
     radius_m: float
-    first_azimuth_rad: float
+    azimuths_rad: np.ndarray
     area_m2: float
     p_max_pa: np.ndarray
     p_min_pa: np.ndarray
-
-    @property
-    def azimuths_rad(self) -> np.ndarray:
-        return self.first_azimuth_rad + 2.0 * np.pi * np.arange(self.count) / self.count
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,8 @@ Layout (nested mappings become dotted ROS parameter names; no lists of mappings)
         chambers:                            # chambers: pressure-driven
           count: 4
           radius_m: 0.0135
-          first_azimuth_rad: 0.0
+          first_azimuth_rad: 0.0             # evenly spaced from here, or list them:
+          # azimuths_rad: [1.5707963267948966, -1.5707963267948966, 3.141592653589793, 0.0]
           area_m2: 0.00021
           p_max_bar: [0.55, 0.55, 0.45, 0.45]
         mocap:
@@ -55,10 +56,18 @@ def _transform(section: Section) -> np.ndarray:
 
 def _chambers(section: Section) -> ChamberSpec:
     count = section.int("count", min=3, max=16)
+    if section.has("azimuths_rad") and section.has("first_azimuth_rad"):
+        raise ConfigError(f"{section.key('azimuths_rad')}: give either azimuths_rad or "
+                          "first_azimuth_rad, not both")
+    if section.has("azimuths_rad"):
+        azimuths = section.vector("azimuths_rad", size=count, broadcast=False)
+    else:
+        first = section.float("first_azimuth_rad", 0.0)
+        azimuths = first + 2.0 * np.pi * np.arange(count) / count
     spec = ChamberSpec(
         count=count,
         radius_m=section.float("radius_m", positive=True),
-        first_azimuth_rad=section.float("first_azimuth_rad", 0.0),
+        azimuths_rad=azimuths,
         area_m2=section.float("area_m2", positive=True),
         p_max_pa=section.vector("p_max_bar", size=count, positive=True) * BAR,
         p_min_pa=section.vector("p_min_bar", 0.0, size=count, min=0.0) * BAR,

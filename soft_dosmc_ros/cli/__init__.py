@@ -1,0 +1,1 @@
+"""Command-line tools: ``soft-dosmc`` and friends (``command(...) -> int`` plus ``main()``)."""

@@ -1,0 +1,173 @@
+"""``soft-dosmc``: offline simulation, comparison and bag tools.
+
+    soft-dosmc simulate --scenario FILE --controller NAME --out DIR [--overwrite]
+    soft-dosmc compare  --scenario FILE --out DIR [--controllers a,b,...] [--overwrite]
+    soft-dosmc bag-info BAG
+
+Each subcommand is a function ``command(...) -> int``; errors are one line on stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from ..core.errors import ConfigError
+from ..core.simulation.scenario import CONTROLLERS
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+
+
+class Progress:
+    """A one-line progress bar on stderr (only when stderr is a terminal, or forced)."""
+
+    def __init__(self, label: str, enabled: bool | None = None, width: int = 30) -> None:
+        self.label = label
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.width = width
+        self.start = time.perf_counter()
+        self._last = -1
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        pct = int(100 * done / max(total, 1))
+        if pct == self._last and done != total:
+            return
+        self._last = pct
+        filled = int(self.width * done / max(total, 1))
+        elapsed = time.perf_counter() - self.start
+        sys.stderr.write(f"\r{self.label:<24} [{'#' * filled}{'.' * (self.width - filled)}] "
+                         f"{pct:3d}% {elapsed:5.1f}s")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _run_one(scenario, controller: str, progress: bool | None):
+    from ..core.simulation.closed_loop import run_closed_loop
+    from ..core.simulation.metrics import metrics_of_run
+    bar = Progress(f"{scenario.name}/{controller}", progress)
+    t0 = time.perf_counter()
+    result = run_closed_loop(scenario, controller, progress=bar)
+    wall = time.perf_counter() - t0
+    metrics = metrics_of_run(result)
+    metrics["wall_time_s"] = wall
+    metrics["real_time_factor"] = scenario.duration_s / wall
+    return result, metrics
+
+
+def simulate_command(scenario_path: str, controller: str | None, out: str, *,
+                     overwrite: bool = False, progress: bool | None = None) -> int:
+    from ..core.simulation.metrics import markdown_table, summary_row
+    from ..core.simulation.scenario import load_scenario
+    from .report import plot_run, prepare_out_dir, write_json, write_timeseries_csv
+    scenario = load_scenario(scenario_path)
+    controller = controller or scenario.controller
+    out_dir = prepare_out_dir(out, overwrite)
+    result, metrics = _run_one(scenario, controller, progress)
+    names = result.coordinate_names
+    write_timeseries_csv(out_dir / "timeseries.csv", result.series, names, 0)
+    write_json(out_dir / "metrics.json", metrics)
+    is_pressure = any(s.actuation == "chambers" for s in scenario.arm.segments)
+    plot_run(out_dir / "run.png", result.series, names,
+             f"{scenario.name}: {controller}", is_pressure=is_pressure)
+    print(markdown_table([summary_row(metrics)]))
+    print(f"wrote {out_dir}/timeseries.csv, metrics.json, run.png "
+          f"({metrics['wall_time_s']:.2f} s wall, {metrics['real_time_factor']:.1f}x real time)")
+    return EXIT_OK
+
+
+def compare_command(scenario_path: str, out: str, *, controllers=None, overwrite: bool = False,
+                    progress: bool | None = None) -> int:
+    from ..core.simulation.metrics import markdown_table, summary_row
+    from ..core.simulation.scenario import load_scenario
+    from .report import plot_comparison, plot_run, prepare_out_dir, write_json
+    scenario = load_scenario(scenario_path)
+    controllers = list(controllers or CONTROLLERS)
+    out_dir = prepare_out_dir(out, overwrite)
+    all_metrics, series = {}, {}
+    is_pressure = any(s.actuation == "chambers" for s in scenario.arm.segments)
+    for controller in controllers:
+        result, metrics = _run_one(scenario, controller, progress)
+        all_metrics[controller] = metrics
+        series[controller] = result.series
+        plot_run(out_dir / f"run_{controller}.png", result.series, result.coordinate_names,
+                 f"{scenario.name}: {controller}", is_pressure=is_pressure)
+    write_json(out_dir / "metrics.json", all_metrics)
+    plot_comparison(out_dir / "comparison.png", series, scenario.controlled.coordinate_names,
+                    f"{scenario.name}: controllers compared")
+    table = markdown_table([summary_row(m) for m in all_metrics.values()])
+    (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
+    print(table)
+    print(f"wrote {out_dir}/metrics.json, table.md, comparison.png, run_<controller>.png")
+    return EXIT_OK
+
+
+def bag_info_command(bag: str) -> int:
+    from ..bags.info import bag_info_command as info
+    return info(bag)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="soft-dosmc", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sim = sub.add_parser("simulate", help="run one controller on a scenario offline")
+    sim.add_argument("--scenario", required=True, help="scenario parameter file (config/*.yaml)")
+    sim.add_argument("--controller", choices=CONTROLLERS, default=None,
+                     help="law to run (default: the scenario's controller_node.controller)")
+    sim.add_argument("--out", required=True, help="output directory")
+    sim.add_argument("--overwrite", action="store_true", help="write into a non-empty --out")
+    sim.add_argument("--no-progress", action="store_true")
+    cmp_ = sub.add_parser("compare", help="run every controller on the same plant")
+    cmp_.add_argument("--scenario", required=True)
+    cmp_.add_argument("--out", required=True)
+    cmp_.add_argument("--controllers", default=",".join(CONTROLLERS),
+                      help="comma-separated subset of " + ",".join(CONTROLLERS))
+    cmp_.add_argument("--overwrite", action="store_true")
+    cmp_.add_argument("--no-progress", action="store_true")
+    info = sub.add_parser("bag-info", help="topics, rates and gaps of a rosbag2 bag")
+    info.add_argument("bag")
+    _add_bag_commands(sub)
+    return parser
+
+
+def _add_bag_commands(sub) -> None:
+    """Subcommands that live in :mod:`soft_dosmc_ros.cli.bag_tools` (replay, analyze)."""
+    try:
+        from . import bag_tools
+    except ImportError:
+        return
+    bag_tools.add_parsers(sub)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "simulate":
+            return simulate_command(args.scenario, args.controller, args.out,
+                                    overwrite=args.overwrite,
+                                    progress=False if args.no_progress else None)
+        if args.command == "compare":
+            controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+            bad = [c for c in controllers if c not in CONTROLLERS]
+            if bad:
+                parser.error(f"--controllers: unknown {bad}; expected some of {list(CONTROLLERS)}")
+            return compare_command(args.scenario, args.out, controllers=controllers,
+                                   overwrite=args.overwrite,
+                                   progress=False if args.no_progress else None)
+        if args.command == "bag-info":
+            return bag_info_command(args.bag)
+        if hasattr(args, "handler"):
+            return args.handler(args)
+    except (ConfigError, FileExistsError, FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_ERROR
+    parser.error(f"unknown command {args.command}")
+    return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

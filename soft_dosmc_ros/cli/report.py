@@ -1,0 +1,118 @@
+"""Writing a run to disk: CSV time series, metrics.json and figures (matplotlib, Agg)."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def prepare_out_dir(path: str | Path, overwrite: bool) -> Path:
+    """Create ``path``; refuse a non-empty directory unless ``overwrite``."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out}: exists and is not a directory")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"--out {out}: directory is not empty (use --overwrite)")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def write_timeseries_csv(path: Path, series: dict, names, n_inputs: int) -> None:
+    cols = [("time", None)]
+    for key in ("q", "q_d", "qd", "q_meas", "qd_est", "d", "d_hat", "u", "tau", "zeta"):
+        if key in series:
+            cols += [(f"{key}_{n}", (key, i)) for i, n in enumerate(names)]
+    for key in ("pressure_cmd", "pressure_meas"):
+        if key in series:
+            cols += [(f"{key}_{i}", (key, i)) for i in range(series[key].shape[1])]
+    with path.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow([c for c, _ in cols])
+        for k in range(len(series["time"])):
+            row = []
+            for _, ref in cols:
+                v = series["time"][k] if ref is None else series[ref[0]][k, ref[1]]
+                row.append(f"{float(v):.9g}")
+            writer.writerow(row)
+
+
+def write_json(path: Path, data) -> None:
+    path.write_text(json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n",
+                    encoding="utf-8")
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_run(path: Path, series: dict, names, title: str, *, pressure_unit: str = "bar",
+             is_pressure: bool = True) -> None:
+    """Configuration vs reference, inputs, observer error and saturation law (paper figs 2-4, 10)."""
+    plt = _pyplot()
+    t = series["time"]
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    for i, n in enumerate(names):
+        line, = axes[0].plot(t, series["q"][:, i], label=n)
+        axes[0].plot(t, series["q_d"][:, i], "--", color=line.get_color(), lw=1)
+    axes[0].set_ylabel("q (solid), q_d (dashed)")
+    axes[0].legend(loc="best", fontsize=8)
+    if is_pressure and "pressure_cmd" in series:
+        scale = 1e-5 if pressure_unit == "bar" else 1.0
+        for j in range(series["pressure_cmd"].shape[1]):
+            axes[1].plot(t, series["pressure_cmd"][:, j] * scale, label=f"p{j + 1}")
+        axes[1].set_ylabel(f"pressure command ({pressure_unit})")
+    else:
+        for i, n in enumerate(names):
+            axes[1].plot(t, series["tau"][:, i], label=n)
+        axes[1].set_ylabel("tau (N m)")
+    axes[1].legend(loc="best", fontsize=8)
+    if "d" in series and "d_hat" in series:
+        for i, n in enumerate(names):
+            axes[2].plot(t, series["d"][:, i] - series["d_hat"][:, i], label=n)
+        axes[2].set_ylabel("d - d_hat")
+        axes[2].set_yscale("symlog", linthresh=1.0)
+    for i, n in enumerate(names):
+        axes[3].plot(t, series["zeta"][:, i], label=n)
+    axes[3].set_ylabel("zeta (16)")
+    axes[3].set_xlabel("time (s)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_comparison(path: Path, runs: dict, names, title: str) -> None:
+    """One column per controller: configuration vs reference and inputs (paper fig. 3)."""
+    plt = _pyplot()
+    ctrls = list(runs)
+    fig, axes = plt.subplots(2, len(ctrls), figsize=(4.2 * len(ctrls), 6.5), sharex=True,
+                             sharey="row", squeeze=False)
+    for c, name in enumerate(ctrls):
+        s = runs[name]
+        t = s["time"]
+        for i, n in enumerate(names):
+            line, = axes[0, c].plot(t, s["q"][:, i], label=n)
+            axes[0, c].plot(t, s["q_d"][:, i], "--", color=line.get_color(), lw=1)
+            axes[1, c].plot(t, s["tau"][:, i], label=n)
+        axes[0, c].set_title(name)
+        axes[1, c].set_xlabel("time (s)")
+    axes[0, 0].set_ylabel("q, q_d")
+    axes[1, 0].set_ylabel("tau (N m)")
+    axes[0, 0].legend(loc="best", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,190 @@
+"""A scenario: one ROS 2 parameter file read by the offline tools and by every node.
+
+The file has a shared ``/**`` section (``scenario``, ``arm``) and one section per node::
+
+    ik_node:          velocity (estimator), ik (iterations)
+    observer_node:    observer gains
+    controller_node:  controller (which law), dosmc / gc_pid / ismc gains
+    pressure_node:    pressure (base pressure)
+    reference_node:   reference schedule
+    sim_plant_node:   plant (true-arm scale factors, integrator, disturbance, regulator, mocap)
+
+Nodes read their own section plus ``/**`` with ``--params-file``; :func:`load_scenario` reads
+all of them, so the offline run and the node graph can never disagree. Sections of other
+nodes (drivers, recorder) are ignored here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import Section, read_yaml, ros_parameters
+from ..errors import ConfigError
+from ..model import Arm, arm_from_section
+from .reference import ReferenceSchedule, load_reference
+
+CONTROLLERS = ("dosmc", "dosmc_nosat", "gc_pid", "ismc")
+NODE_SECTIONS = ("ik_node", "observer_node", "controller_node", "pressure_node",
+                 "reference_node", "sim_plant_node")
+BAR = 1.0e5
+
+
+@dataclass
+class PlantConfig:
+    """The simulated plant of a scenario (section ``sim_plant_node: plant``)."""
+
+    integrator: str = "semi_implicit_euler"
+    internal_dt: float = 1e-3
+    disturbance: str = "none"
+    scale: dict = field(default_factory=dict)
+    initial_q: np.ndarray | None = None
+    regulator: dict = field(default_factory=dict)
+    mocap: dict = field(default_factory=dict)
+
+
+@dataclass
+class Scenario:
+    """Everything one run needs. ``arm`` is the nominal model (IK, observer, controller,
+    pressure mapping); ``controlled`` the sub-arm the laws work on and ``controlled_index``
+    its coordinates inside ``arm``."""
+
+    name: str
+    path: Path | None
+    duration_s: float
+    rate_hz: float
+    seed: int
+    arm: Arm
+    controlled_segments: list[str]
+    controlled: Arm
+    controlled_index: np.ndarray
+    velocity: dict
+    ik_iterations: int
+    observer: dict
+    controller: str
+    gains: dict                        # law name -> gains mapping (dosmc_nosat uses dosmc)
+    base_pressure_pa: float
+    reference: ReferenceSchedule
+    plant: PlantConfig
+    disturbance_window_s: tuple[float, float] | None
+    document: dict = field(repr=False, default_factory=dict)
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def true_arm(self) -> Arm:
+        """The plant's arm: the nominal one with the scenario's scale factors applied."""
+        params = ros_parameters(self.document)
+        return arm_from_section(Section(params["arm"], "arm"), scale=self.plant.scale)
+
+    def gains_for(self, controller: str) -> dict:
+        if controller not in CONTROLLERS:
+            raise ConfigError(f"controller: expected one of {list(CONTROLLERS)}, got {controller!r}")
+        return dict(self.gains.get("dosmc" if controller == "dosmc_nosat" else controller, {}))
+
+
+def _section(document: dict, node: str) -> dict:
+    entry = document.get(node) or document.get("/" + node)
+    if entry is None:
+        return {}
+    if not isinstance(entry, dict) or "ros__parameters" not in entry:
+        raise ConfigError(f"{node}: expected a 'ros__parameters' mapping")
+    return dict(entry["ros__parameters"] or {})
+
+
+def load_scenario(source: Any) -> Scenario:
+    """Read a scenario parameter file (path or already-loaded mapping)."""
+    path = None
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        document = read_yaml(path)
+    else:
+        document = dict(source)
+    shared = Section(_section(document, "/**") if "/**" in document else {}, "")
+    sc = shared.section("scenario")
+    name = sc.str("name", path.stem if path else "scenario")
+    duration = sc.float("duration_s", positive=True)
+    rate = sc.float("rate_hz", 100.0, min=1.0, max=2000.0)
+    seed = sc.int("seed", 0, min=0)
+    window = None
+    if sc.has("disturbance_window_s"):
+        w = sc.vector("disturbance_window_s", size=2, broadcast=False)
+        if not w[1] > w[0]:
+            raise ConfigError(f"scenario.disturbance_window_s: expected [start, end] with end > "
+                              f"start, got {w.tolist()}")
+        window = (float(w[0]), float(w[1]))
+    arm = arm_from_section(shared.section("arm"))
+    controlled_segments = sc.str_list("controlled_segments", list(arm.segment_names))
+    sc.finish()
+    shared.finish()
+    controlled = arm.subarm(controlled_segments)
+    index = np.array([arm.coordinate_names.index(c) for c in controlled.coordinate_names])
+
+    ik = Section(_section(document, "ik_node"), "")
+    velocity = dict(ik.raw("velocity", {}) or {})
+    ik_section = ik.section("ik", optional=True)
+    ik_iterations = ik_section.int("iterations", 1, min=0, max=20)
+    ik_section.finish()
+    ik.finish()
+
+    obs = Section(_section(document, "observer_node"), "")
+    observer = dict(obs.raw("observer", {}) or {})
+    obs.finish()
+
+    ctl = Section(_section(document, "controller_node"), "")
+    controller = ctl.str("controller", "dosmc", choices=CONTROLLERS)
+    gains = {law: dict(ctl.raw(law, {}) or {}) for law in ("dosmc", "gc_pid", "ismc")}
+    ctl.finish()
+
+    pr = Section(_section(document, "pressure_node"), "")
+    pressure = pr.section("pressure", optional=True)
+    base = pressure.float("base_pressure_bar", 0.0, min=0.0) * BAR
+    pressure.finish()
+    pr.finish()
+
+    ref = Section(_section(document, "reference_node"), "")
+    reference = load_reference(ref.section("reference"))
+    ref.finish()
+    unknown = set(reference.coordinates) - set(controlled.coordinate_names)
+    if unknown:
+        raise ConfigError(f"reference.coordinates: {sorted(unknown)} are not controlled "
+                          f"coordinates {list(controlled.coordinate_names)}")
+    if list(reference.coordinates) != list(controlled.coordinate_names):
+        raise ConfigError(f"reference.coordinates: expected {list(controlled.coordinate_names)} "
+                          f"(the controlled coordinates, in order), got {list(reference.coordinates)}")
+
+    pl = Section(_section(document, "sim_plant_node"), "")
+    plant = _plant(pl.section("plant", optional=True), arm)
+    pl.finish()
+
+    return Scenario(name=name, path=path, duration_s=duration, rate_hz=rate, seed=seed, arm=arm,
+                    controlled_segments=controlled_segments, controlled=controlled,
+                    controlled_index=index, velocity=velocity, ik_iterations=ik_iterations,
+                    observer=observer, controller=controller, gains=gains,
+                    base_pressure_pa=base, reference=reference, plant=plant,
+                    disturbance_window_s=window, document=document)
+
+
+def _plant(section: Section, arm: Arm) -> PlantConfig:
+    integrator = section.str("integrator", "semi_implicit_euler",
+                             choices=("semi_implicit_euler", "rk4"))
+    rate = section.float("internal_rate_hz", 1000.0, min=10.0, max=100000.0)
+    disturbance = section.str("disturbance", "none", choices=("none", "paper"))
+    scale_section = section.section("scale", optional=True)
+    scale = {key: scale_section.float(key, 1.0, positive=True)
+             for key in ("mass", "stiffness", "damping", "length")}
+    scale_section.finish()
+    initial = None
+    if section.has("initial_q"):
+        initial = section.vector("initial_q", size=arm.n, broadcast=False)
+    regulator = dict(section.raw("regulator", {}) or {})
+    mocap = dict(section.raw("mocap", {}) or {})
+    section.finish()
+    if disturbance == "paper" and not all(s.extensible for s in arm.segments):
+        raise ConfigError("plant.disturbance: 'paper' is defined for the paper's extensible "
+                          "1- or 2-segment simulation")
+    return PlantConfig(integrator=integrator, internal_dt=1.0 / rate, disturbance=disturbance,
+                       scale=scale, initial_q=initial, regulator=regulator, mocap=mocap)
