@@ -153,6 +153,27 @@ def test_inverse_kinematics_is_least_squares_off_manifold():
             prev = noisy[i]
 
 
+def test_inverse_kinematics_tracks_through_half_a_turn():
+    """Past theta = pi the closed form alone returns the mirror branch; with the previous
+    estimate as hint the solver stays on the branch being tracked."""
+    for extensible in (False, True):
+        arm = make_arm(1, extensible)
+        direction = np.array([np.cos(0.7), np.sin(0.7)])
+        previous = None
+        for theta in np.linspace(2.9, 3.5, 13):
+            q = np.zeros(arm.n)
+            q[:2] = theta * direction
+            if extensible:
+                q[2] = 0.1
+            result = arm.inverse_kinematics(arm.forward_kinematics(q), q_prev=previous,
+                                            iterations=3)
+            if previous is not None:
+                assert np.abs(result.q - q).max() < 1e-8
+            previous = q
+        plain = arm.inverse_kinematics(arm.forward_kinematics(q)).q
+        assert np.hypot(plain[0], plain[1]) < np.pi     # the other branch without a hint
+
+
 def test_inverse_kinematics_rejects_wrong_shape():
     arm = make_arm(2, True)
     with pytest.raises(DimensionError, match=r"tip_frames: expected shape \(2, 4, 4\)"):

@@ -32,6 +32,7 @@ class EstimatorState:
     velocity: Any = None
     stamp: float | None = None
     rejected: int = 0
+    q: np.ndarray | None = None            # last estimate: keeps IK on its branch past pi
 
 
 class ConfigurationEstimator:
@@ -57,9 +58,9 @@ class ConfigurationEstimator:
         poses_world = np.asarray(poses_world, dtype=float)
         complete = (valid is None or bool(np.all(valid))) and bool(np.isfinite(poses_world).all())
         if not complete or (state.stamp is not None and not stamp > state.stamp):
-            return None, EstimatorState(state.velocity, state.stamp, state.rejected + 1)
+            return None, EstimatorState(state.velocity, state.stamp, state.rejected + 1, state.q)
         tips = self.arm.tip_frames_from_mocap(poses_world)
-        ik = self.arm.inverse_kinematics(tips, iterations=self.ik_iterations)
+        ik = self.arm.inverse_kinematics(tips, iterations=self.ik_iterations, q_prev=state.q)
         if state.velocity is None:
             vstate = self.velocity.initial_state(ik.q)
             qd = np.zeros(self.arm.n)
@@ -67,4 +68,4 @@ class ConfigurationEstimator:
             qd, vstate = self.velocity.update(state.velocity, ik.q, stamp - state.stamp)
         estimate = ConfigurationEstimate(float(stamp), ik.q, np.asarray(qd, dtype=float),
                                          ik.residual)
-        return estimate, EstimatorState(vstate, float(stamp), state.rejected)
+        return estimate, EstimatorState(vstate, float(stamp), state.rejected, ik.q)

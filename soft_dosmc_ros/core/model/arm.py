@@ -249,7 +249,7 @@ class Arm:
         F = self.frames(self._check("q", q), sigma)
         return np.concatenate([np.zeros((1, 3)), F[..., :3, 3].reshape(-1, 3)])
 
-    def inverse_kinematics(self, tip_frames, *, iterations: int = 1) -> IKResult:
+    def inverse_kinematics(self, tip_frames, *, iterations: int = 1, q_prev=None) -> IKResult:
         """Configuration from measured tip frames ``(n_segments, 4, 4)`` in the base frame.
 
         Each segment is solved in the *measured* frame of the previous tip
@@ -257,8 +257,10 @@ class Arm:
         closed-form start (bending from the rotation, length by least squares on the
         position) is refined by ``iterations`` Gauss-Newton steps on the weighted pose misfit,
         so a pose off the PCC manifold yields the least-squares consistent ``q``.
-        Bending angles must stay below pi: past half a turn the same pose is also reached by
-        bending the other way, and the solver returns that (equally exact) configuration.
+        Past half a turn (bending angle pi) the same pose is also reached by bending the
+        other way by ``2 pi - theta``; without ``q_prev`` the solver returns the branch with
+        ``theta <= pi``, with ``q_prev`` (the last estimate, for tracking through pi) the branch
+        closer to it.
         """
         T = np.asarray(tip_frames, dtype=float)
         nseg = len(self.segments)
@@ -268,8 +270,10 @@ class Arm:
         rel = rigid_inverse(prev) @ T
         q = np.zeros(self.n)
         residual = np.zeros(nseg)
+        prev_q = None if q_prev is None else self._check("q_prev", q_prev)
         for ext, idx, L0, d in self._groups:
-            qi, ri = _local_ik(rel[idx], L0, d, ext, iterations)
+            hint = None if prev_q is None else prev_q[self._group_index[ext]].reshape(len(idx), -1)
+            qi, ri = _local_ik(rel[idx], L0, d, ext, iterations, hint)
             for j, i in enumerate(idx):
                 q[self.slices[i]] = qi[j]
                 residual[i] = ri[j]
@@ -455,7 +459,8 @@ class Arm:
 
 
 # ----------------------------------------------------------------------- local IK
-def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, iterations: int):
+def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, iterations: int,
+              hint: np.ndarray | None = None):
     """Segment-local IK for a group ``rel (g, 4, 4)``; returns ``q (g, k)``, residual (g,).
 
     The residual after Gauss-Newton steps is that of the last linearisation, which equals the
@@ -473,10 +478,21 @@ def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, 
     k = 3 if extensible else 2
     q = np.empty((len(rel), k))
     q[:, :2] = (d * ratio)[:, None] * v
+    if hint is not None:
+        # The mirror branch: bend the other way by 2 pi - theta. Keep whichever is closer to
+        # the previous estimate (continuity through theta = pi).
+        D = np.hypot(q[:, 0], q[:, 1])
+        unit = np.where(D[:, None] > 1e-12, q[:, :2] / np.where(D > 1e-12, D, 1.0)[:, None], 0.0)
+        mirror = -unit * (2.0 * np.pi * d - D)[:, None]
+        closer = (np.sum((mirror - hint[:, :2]) ** 2, axis=1)
+                  < np.sum((q[:, :2] - hint[:, :2]) ** 2, axis=1)) & (D > 1e-12)
+        q[:, :2] = np.where(closer[:, None], mirror, q[:, :2])
+        theta = np.where(closer, 2.0 * np.pi - theta, theta)
     if extensible:
-        # Arc length from the chord: |t| = 2 (l / theta) sin(theta / 2).
+        # Arc length from the chord: |t| = 2 (l / theta) |sin(theta / 2)|.
         half = 0.5 * theta
-        chord_ratio = np.where(half > 1e-8, half / np.where(half > 1e-8, np.sin(half), 1.0),
+        sin_half = np.abs(np.sin(half))
+        chord_ratio = np.where(half > 1e-8, half / np.where(half > 1e-8, sin_half, 1.0),
                                1.0 + half * half / 6.0)
         q[:, 2] = np.sqrt(np.einsum("gi,gi->g", t, t)) * chord_ratio - L0
     wp = (1.0 / L0)[:, None]

@@ -41,7 +41,8 @@ def compute_metrics(time, q, q_d, tau, saturated, *, step_times=(), names=(),
         "rmse_per_coordinate": {n: float(v) for n, v in zip(names, np.sqrt(np.mean(e ** 2, 0)))},
         "iae": float(np.sum(np.abs(e)) * dt),
     }
-    steps = sorted(set([0.0] + [float(s) for s in step_times]))
+    # No steps (a trajectory to track): settling and overshoot do not apply.
+    steps = sorted(set([0.0] + [float(s) for s in step_times])) if len(step_times) else []
     settling, overshoot = [], []
     for i, t0 in enumerate(steps):
         t1 = steps[i + 1] if i + 1 < len(steps) else time[-1] + dt
