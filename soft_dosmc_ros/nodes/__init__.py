@@ -28,6 +28,15 @@ PACKAGE = "soft_dosmc_ros"
 #: executable name -> module with a ``main()``; used as the last-resort fallback.
 NODE_MODULES: dict[str, str] = {
     "demo_echo_node": "soft_dosmc_ros.nodes.demo_echo_node",
+    "recorder_node": "soft_dosmc_ros.nodes.recorder_node",
+    "bag_replay_node": "soft_dosmc_ros.nodes.bag_replay_node",
+    "vtem_driver_node": "soft_dosmc_ros.nodes.vtem_driver_node",
+    "ik_node": "soft_dosmc_ros.nodes.ik_node",
+    "observer_node": "soft_dosmc_ros.nodes.observer_node",
+    "controller_node": "soft_dosmc_ros.nodes.controller_node",
+    "pressure_node": "soft_dosmc_ros.nodes.pressure_node",
+    "reference_node": "soft_dosmc_ros.nodes.reference_node",
+    "sim_plant_node": "soft_dosmc_ros.nodes.sim_plant_node",
 }
 
 

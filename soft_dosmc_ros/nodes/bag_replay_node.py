@@ -1,0 +1,401 @@
+"""Replay a rosbag2 bag onto the ROS graph with its recorded timing (a small ``ros2 bag play``).
+
+The recorded CDR bytes are published as they are (``Publisher.publish(bytes)``, which rclpy
+7.1 turns into ``publish_raw``): no decoding, no re-encoding, so a replayed message is byte for
+byte the recorded one. Each topic keeps its recorded QoS: best effort when the bag says the
+topic was offered best effort (mocap), reliable otherwise; always volatile.
+
+Timing: a dedicated thread walks the bag in receive-time order and publishes message ``k`` at
+``t0 + (recv_ns[k] - start_ns) / rate`` on the steady clock (``time.monotonic_ns``). It waits
+with ``threading.Event.wait(timeout)``, which the shutdown path sets, so SIGINT/SIGTERM stop a
+replay within a few milliseconds; the executor thread is never blocked. A message that is
+already late is published at once (the replay catches up, nothing is skipped); the lateness is
+reported as the lag. The next message is read from the bag before the wait, so reading costs no
+timing.
+
+``replay.publish_clock`` publishes ``rosgraph_msgs/Clock`` (reliable, which a best-effort
+``/clock`` subscription such as rclpy's time source also accepts): every
+``1 / replay.clock_rate_hz`` of wall time with the bag time interpolated between messages
+(never ahead of the next message), or, with ``replay.clock_rate_hz: 0.0``, one Clock carrying
+each message's receive time right before that message. A last Clock with the final message's
+time is published when a pass ends.
+
+Start: the publishers are created at construction; with ``replay.min_subscribers > 0`` the
+replay waits until every replayed topic (and ``/clock`` when published) has that many matched
+subscriptions, at most ``replay.wait_for_subscribers_s`` (then it warns and starts), and then
+``replay.start_delay_s`` more.
+
+End: when the last message of the selection has been published and ``replay.loop`` is false,
+the node waits (at most 2 s) until reliable subscribers acknowledged everything, logs
+``REPLAY DONE ...`` with the message count and lag statistics, and exits 0. With loop, the
+selection starts again (the bag time, and /clock, jump back).
+
+Errors: a missing, corrupt or empty bag, a requested topic that is not in the bag, a message
+type that is not importable here, a bad remap: one line naming the bag and topic, exit 2 (the
+bag layer's ``BagError`` is a ``ValueError``). Corrupt data found in the middle of a replay is
+logged the same way and the process exits 2 too.
+
+Parameters (``bag_replay_node`` section or ``/**``):
+
+    replay.bag                     rosbag2 directory, .mcap or .db3 file (required)
+    replay.topics                  topics to replay; empty or unset = all
+    replay.remap                   ["from:=to", ...] publish a recorded topic under another name
+    replay.rate                    1.0    time scale (2.0 = twice as fast)
+    replay.start_offset_s          0.0    skip this much bag time from the first message
+    replay.duration_s              0.0    replay this much bag time (0.0 = to the end)
+    replay.loop                    false
+    replay.publish_clock           false
+    replay.clock_rate_hz           100.0  (0.0 = one Clock per message)
+    replay.min_subscribers         0      wait for this many subscribers per topic
+    replay.wait_for_subscribers_s  5.0    ... but at most this long
+    replay.start_delay_s           0.0    then wait this long
+    replay.qos_depth               100    KEEP_LAST depth of the publishers
+
+Diagnostics (``/diagnostics``): ``state`` (waiting/playing/done), ``bag_time_s`` (from the
+selection start), ``progress`` (fraction of the selection's bag time), ``sent`` and
+``<topic>.sent``, ``lag_ms``/``max_lag_ms``/``mean_lag_ms`` (behind schedule), ``loops``.
+
+Run: ``python -m soft_dosmc_ros.nodes.bag_replay_node --ros-args -p replay.bag:=/tmp/run1``.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Optional
+
+from rclpy.duration import Duration
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+
+from ..bags import BagError, open_bag
+from ..bags.errors import bag_error
+from ..core.errors import ConfigError
+from ..core.params import ParamSpec
+from .common import Diagnostics, SoftArmNode, run_node
+from .conversions import ns_to_stamp
+from .recorder_node import check_unknown_keys, declare_string_list, message_class
+
+SPECS = (
+    ParamSpec("bag", "str", "", "bag to replay (directory, .mcap or .db3)"),
+    ParamSpec("rate", "float", 1.0, "time scale", positive=True, high=1000.0),
+    ParamSpec("start_offset_s", "float", 0.0, "bag time skipped at the start [s]", low=0.0),
+    ParamSpec("duration_s", "float", 0.0, "bag time replayed, 0 = to the end [s]", low=0.0),
+    ParamSpec("loop", "bool", False, "start again at the end"),
+    ParamSpec("publish_clock", "bool", False, "publish rosgraph_msgs/Clock at the bag times"),
+    ParamSpec("clock_rate_hz", "float", 100.0, "Clock rate, 0 = one per message [Hz]",
+              low=0.0, high=10000.0),
+    ParamSpec("min_subscribers", "int", 0, "subscribers to wait for on every topic", low=0,
+              high=1000),
+    ParamSpec("wait_for_subscribers_s", "float", 5.0, "longest wait for subscribers [s]",
+              low=0.0),
+    ParamSpec("start_delay_s", "float", 0.0, "extra wait before the first message [s]",
+              low=0.0),
+    ParamSpec("qos_depth", "int", 100, "KEEP_LAST depth of the publishers", low=1,
+              high=100000),
+)
+LISTS = ("topics", "remap")
+ACK_TIMEOUT_S = 2.0
+
+#: exit code of the last replay of this process (corrupt data found mid-replay -> 2)
+_RESULT = {"code": 0}
+
+
+def parse_remap(entries, topics, bag_path) -> dict[str, str]:
+    """``["/a:=/b", ...]`` -> ``{"/a": "/b"}``; every source must be a replayed topic."""
+    out: dict[str, str] = {}
+    for entry in entries:
+        source, sep, target = entry.partition(":=")
+        source, target = source.strip(), target.strip()
+        if not sep or not source or not target:
+            raise ConfigError(f"replay.remap: expected 'from:=to', got {entry!r}")
+        if source not in topics:
+            raise bag_error(bag_path, "replay.remap names a topic that is not replayed "
+                                      f"(replayed: {', '.join(sorted(topics))})", topic=source)
+        out[source] = target
+    targets = [out.get(t, t) for t in topics]
+    twice = sorted({t for t in targets if targets.count(t) > 1})
+    if twice:
+        raise ConfigError(f"replay.remap: several topics would be published on {twice}")
+    return out
+
+
+class _Lag:
+    __slots__ = ("last_ns", "max_ns", "sum_ns", "count")
+
+    def __init__(self) -> None:
+        self.last_ns = self.max_ns = self.sum_ns = self.count = 0
+
+    def add(self, lag_ns: int) -> None:
+        self.last_ns = lag_ns
+        if lag_ns > self.max_ns:
+            self.max_ns = lag_ns
+        self.sum_ns += lag_ns
+        self.count += 1
+
+    @property
+    def mean_ns(self) -> float:
+        return self.sum_ns / self.count if self.count else 0.0
+
+
+class BagReplayNode(SoftArmNode):
+    NODE_NAME = "bag_replay_node"
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(kwargs.pop("node_name", self.NODE_NAME), **kwargs)
+        check_unknown_keys(self, "replay", [s.name for s in SPECS] + list(LISTS))
+        p = self.declare_specs("replay", SPECS, strict=False)
+        self._p = p
+        wanted = declare_string_list(self, "replay.topics", "topics to replay; empty = all")
+        remap = declare_string_list(self, "replay.remap", "from:=to topic renames")
+        if not p["bag"]:
+            raise ConfigError("replay.bag: a bag path is required")
+        self._bag_path = Path(p["bag"]).expanduser()
+        self._bag = self._open(self._bag_path)
+        try:
+            self._setup(wanted, remap)
+        except Exception:
+            self._bag.close()
+            raise
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="replay", daemon=True)
+        self._thread.start()
+
+    # ---------------------------------------------------------------- construction
+
+    def _open(self, path: Path):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            bag = open_bag(path)
+        for text in bag.warnings or tuple(str(w.message) for w in caught):
+            self.get_logger().warn(text)
+        return bag
+
+    def _setup(self, wanted: list[str], remap_entries: list[str]) -> None:
+        bag, p = self._bag, self._p
+        for topic in wanted:
+            if topic not in bag.topics:
+                available = ", ".join(sorted(bag.topics)) or "none"
+                raise bag_error(self._bag_path, f"requested topic is not in the bag (topics: "
+                                                f"{available})", topic=topic)
+        self._topics = sorted(set(wanted)) if wanted else sorted(bag.topics)
+        remap = parse_remap(remap_entries, self._topics, self._bag_path)
+
+        self._start_ns = bag.start_ns + int(round(p["start_offset_s"] * 1e9))
+        if self._start_ns > bag.end_ns:
+            length = (bag.end_ns - bag.start_ns) * 1e-9
+            raise ConfigError(f"replay.start_offset_s: {p['start_offset_s']} s is beyond the end "
+                              f"of bag {str(self._bag_path)!r} ({length:.3f} s long)")
+        self._end_ns: Optional[int] = None
+        last = bag.end_ns
+        if p["duration_s"] > 0.0:
+            self._end_ns = self._start_ns + int(round(p["duration_s"] * 1e9))
+            last = min(last, self._end_ns)
+        self._span_ns = max(last - self._start_ns, 0)
+        self._rate = p["rate"]
+
+        self._pubs: dict[str, Any] = {}
+        self._sent: dict[str, int] = {}
+        for topic in self._topics:
+            info = bag.topics[topic]
+            try:
+                msg_class = message_class(info.msgtype)
+            except (ImportError, AttributeError, ValueError) as error:
+                raise bag_error(self._bag_path, f"message type {info.msgtype!r} cannot be "
+                                                f"imported here ({error})", topic=topic) from None
+            best_effort = info.reliability == "best_effort"
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=p["qos_depth"],
+                reliability=(ReliabilityPolicy.BEST_EFFORT if best_effort
+                             else ReliabilityPolicy.RELIABLE),
+                durability=DurabilityPolicy.VOLATILE)
+            name = remap.get(topic, topic)
+            self._pubs[topic] = self.create_publisher(msg_class, name, qos)
+            self._sent[topic] = 0
+            shown = f"{topic} -> {name}" if name != topic else topic
+            self.get_logger().info(f"replaying {shown} ({info.msgtype}, "
+                                   f"{'best_effort' if best_effort else 'reliable'}, "
+                                   f"{info.count} messages in the bag)")
+        self._clock_pub = None
+        self._clock_period_ns = 0
+        if p["publish_clock"]:
+            self._clock_pub = self.create_publisher(Clock, "/clock", QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=10,
+                reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
+            if p["clock_rate_hz"] > 0.0:
+                self._clock_period_ns = int(round(1e9 / p["clock_rate_hz"]))
+        self._clock_msg = Clock()
+
+        self._state = "waiting"
+        self._bag_ns = self._start_ns
+        self._loops = 0
+        self._lag = _Lag()
+        self.diagnostics = Diagnostics(self)
+        self.diagnostics.add_task(self._diagnose)
+
+    # ---------------------------------------------------------------- the replay thread
+
+    def _run(self) -> None:
+        try:
+            if not self._wait_for_start():
+                return
+            self._state = "playing"
+            t_begin = time.monotonic_ns()
+            while True:
+                if not self._play_once():
+                    return
+                self._loops += 1
+                if not self._p["loop"]:
+                    break
+            self._state = "done"
+            self._finish(time.monotonic_ns() - t_begin)
+        except BagError as error:
+            self._state = "failed"
+            _RESULT["code"] = 2
+            self.get_logger().error(f"replay failed: {error}")
+            self.request_shutdown()
+        except Exception as error:  # noqa: BLE001 - a thread must not die silently
+            self._state = "failed"
+            _RESULT["code"] = 1
+            self.get_logger().error(f"replay failed: {type(error).__name__}: {error}")
+            self.request_shutdown()
+
+    def _all_publishers(self):
+        pubs = dict(self._pubs)
+        if self._clock_pub is not None:
+            pubs["/clock"] = self._clock_pub
+        return pubs
+
+    def _wait_for_start(self) -> bool:
+        wanted = self._p["min_subscribers"]
+        if wanted > 0:
+            pubs = self._all_publishers()
+            deadline = time.monotonic() + self._p["wait_for_subscribers_s"]
+            while True:
+                short = {t: c for t, c in ((t, pub.get_subscription_count())
+                                           for t, pub in pubs.items()) if c < wanted}
+                if not short:
+                    break
+                if time.monotonic() >= deadline:
+                    self.get_logger().warn(
+                        f"starting without {wanted} subscriber(s) on every topic after "
+                        f"{self._p['wait_for_subscribers_s']} s: " + ", ".join(
+                            f"{t} has {c}" for t, c in sorted(short.items())))
+                    break
+                if self._stop.wait(0.01):
+                    return False
+        if self._p["start_delay_s"] > 0.0 and self._stop.wait(self._p["start_delay_s"]):
+            return False
+        self.get_logger().info(f"REPLAY START {self._bag_path} at rate {self._rate}")
+        return True
+
+    def _sleep_until(self, target_ns: int) -> bool:
+        """False when shutdown was requested."""
+        remaining = target_ns - time.monotonic_ns()
+        if remaining > 0:
+            return not self._stop.wait(remaining * 1e-9)
+        return not self._stop.is_set()
+
+    def _publish_clock(self, bag_ns: int) -> None:
+        ns_to_stamp(bag_ns, out=self._clock_msg.clock)
+        self._clock_pub.publish(self._clock_msg)
+
+    def _play_once(self) -> bool:
+        """One pass over the selection; False when stopped."""
+        start_ns, rate = self._start_ns, self._rate
+        pubs, sent, lag = self._pubs, self._sent, self._lag
+        clock_period = self._clock_period_ns if self._clock_pub is not None else 0
+        per_message_clock = self._clock_pub is not None and not clock_period
+        t0 = time.monotonic_ns()
+        next_clock = t0
+        last_recv: Optional[int] = None
+        for msg in self._bag.messages(self._topics, start_ns=start_ns, end_ns=self._end_ns):
+            due = t0 + int((msg.recv_ns - start_ns) / rate)
+            while clock_period and next_clock <= due:
+                if not self._sleep_until(next_clock):
+                    return False
+                self._publish_clock(start_ns + int((next_clock - t0) * rate))
+                next_clock += clock_period
+                now = time.monotonic_ns()
+                if next_clock < now - clock_period:  # far behind: skip missed ticks
+                    next_clock = now
+            if not self._sleep_until(due):
+                return False
+            if per_message_clock:
+                self._publish_clock(msg.recv_ns)
+            lateness = time.monotonic_ns() - due
+            pubs[msg.topic].publish(msg.data)
+            lag.add(lateness if lateness > 0 else 0)
+            sent[msg.topic] += 1
+            self._bag_ns = last_recv = msg.recv_ns
+        if self._clock_pub is not None and last_recv is not None:
+            self._publish_clock(last_recv)
+        return True
+
+    def _finish(self, elapsed_ns: int) -> None:
+        timeout = Duration(nanoseconds=int(ACK_TIMEOUT_S * 1e9))
+        for topic, pub in self._all_publishers().items():
+            if pub.qos_profile.reliability == ReliabilityPolicy.RELIABLE:
+                if not pub.wait_for_all_acked(timeout):
+                    self.get_logger().warn(f"{topic}: not every subscriber acknowledged the "
+                                           f"last messages within {ACK_TIMEOUT_S} s")
+        total = sum(self._sent.values())
+        lag = self._lag
+        self.get_logger().info(
+            f"REPLAY DONE {self._bag_path}: {total} messages in {elapsed_ns * 1e-9:.3f} s "
+            f"({', '.join(f'{t}={n}' for t, n in self._sent.items())}); lag mean "
+            f"{lag.mean_ns * 1e-6:.3f} ms, max {lag.max_ns * 1e-6:.3f} ms")
+        self.request_shutdown()
+
+    # ---------------------------------------------------------------- diagnostics, shutdown
+
+    def _diagnose(self):
+        lag = self._lag
+        bag_s = (self._bag_ns - self._start_ns) * 1e-9
+        progress = 1.0 if self._state == "done" else (
+            min(max(bag_s / (self._span_ns * 1e-9), 0.0), 1.0) if self._span_ns else 0.0)
+        values: dict[str, Any] = {
+            "bag": str(self._bag_path), "state": self._state,
+            "bag_time_s": f"{bag_s:.3f}", "progress": f"{progress:.4f}",
+            "sent": sum(self._sent.values()), "loops": self._loops,
+            "lag_ms": f"{lag.last_ns * 1e-6:.3f}", "max_lag_ms": f"{lag.max_ns * 1e-6:.3f}",
+            "mean_lag_ms": f"{lag.mean_ns * 1e-6:.3f}"}
+        for topic, count in self._sent.items():
+            values[f"{topic}.sent"] = count
+        level, message = Diagnostics.OK, ""
+        if self._state == "failed":
+            level, message = Diagnostics.ERROR, "replay failed"
+        elif self._state == "playing" and lag.last_ns > 50_000_000:
+            level, message = Diagnostics.WARN, f"{lag.last_ns * 1e-6:.0f} ms behind schedule"
+        return level, message, values
+
+    def stop_replay(self) -> None:
+        stop = getattr(self, "_stop", None)
+        if stop is None:
+            return
+        stop.set()
+        thread = self._thread
+        if thread.is_alive() and thread is not threading.current_thread():
+            thread.join(ACK_TIMEOUT_S + 1.0)
+        bag = getattr(self, "_bag", None)
+        if bag is not None and not thread.is_alive():
+            bag.close()
+
+    def on_shutdown(self) -> None:
+        self.stop_replay()
+
+    def destroy_node(self):
+        self.stop_replay()
+        return super().destroy_node()
+
+
+def main(args=None) -> int:
+    _RESULT["code"] = 0
+    code = run_node(BagReplayNode, args=args)
+    return code or _RESULT["code"]
+
+
+if __name__ == "__main__":
+    sys.exit(main())
