@@ -15,6 +15,15 @@ PACKAGE = "soft_dosmc_ros"
 EXECUTABLES = {
     "soft-dosmc": "soft_dosmc_ros.cli.main:main",
     "demo_echo_node": "soft_dosmc_ros.nodes.demo_echo_node:main",
+    "ik_node": "soft_dosmc_ros.nodes.ik_node:main",
+    "observer_node": "soft_dosmc_ros.nodes.observer_node:main",
+    "controller_node": "soft_dosmc_ros.nodes.controller_node:main",
+    "pressure_node": "soft_dosmc_ros.nodes.pressure_node:main",
+    "reference_node": "soft_dosmc_ros.nodes.reference_node:main",
+    "sim_plant_node": "soft_dosmc_ros.nodes.sim_plant_node:main",
+    "recorder_node": "soft_dosmc_ros.nodes.recorder_node:main",
+    "bag_replay_node": "soft_dosmc_ros.nodes.bag_replay_node:main",
+    "vtem_driver_node": "soft_dosmc_ros.nodes.vtem_driver_node:main",
     "vtem_emulator": "soft_dosmc_ros.drivers.vtem.emulator:main",
 }
 

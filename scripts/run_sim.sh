@@ -1,0 +1,200 @@
+#!/usr/bin/env bash
+# scripts/run_sim.sh - run the whole node graph against the simulated plant, without launch.
+#
+# Usage
+#   scripts/run_sim.sh SCENARIO [--controller NAME] [--duration S] [--lockstep]
+#                      [--record DIR] [--log-dir DIR] [--ready-timeout S] [--wall-timeout S]
+#
+# Contract
+#   * Starts, each in its own process group, with `--ros-args --params-file SCENARIO`:
+#     reference_node, pressure_node, controller_node (-p controller:=NAME when given),
+#     observer_node, ik_node, then sim_plant_node; with --record DIR first recorder_node
+#     (-p recorder.output:=DIR and the list of graph topics). Executables come from
+#     scripts/lib.sh::sdr_resolve (`ros2 run` when the ros2 CLI exists, else the installed
+#     executables, else the source tree); all are resolved before anything starts, so a
+#     missing one (e.g. recorder_node for --record) fails at once with status 2.
+#   * --lockstep: sim_plant_node owns /clock (-p lockstep:=true -p plant.exit_at_end:=true)
+#     and every other node gets -p use_sim_time:=true; pressure_node's wall-clock watchdog is
+#     widened (pressure.watchdog_timeout_s:=60.0): in lockstep wall time between ticks means
+#     nothing and the plant has its own per-tick timeout. The run ends when the plant logs
+#     SIM DONE and exits (or after --wall-timeout, default 600 s, which is a failure).
+#     Realtime (default): the run lasts --duration wall seconds (default scenario.duration_s).
+#     --duration is passed to the plant as plant.duration_s in both modes.
+#   * Waits until every node logged READY (--ready-timeout, default 30 s each).
+#   * Ctrl-C / SIGTERM stop the run early (exit status 130 / 143 unless a node failed).
+#   * Always stops every process it started (SIGINT to each process group, then SIGTERM, then
+#     SIGKILL; `ros2 run` does not forward SIGTERM), one log per node in the log directory
+#     (--log-dir, default a new /tmp/run_sim.XXXXXX), and prints where the logs and the bag are.
+#   * Exit status: 0 when every node started, ran to the end and exited 0; 1 when a node died,
+#     failed to start or exited non-zero; 2 for a usage error.
+#   * ROS_DOMAIN_ID (random 1..100) and localhost-only discovery are set unless already set.
+
+set -o errexit -o nounset -o pipefail
+
+SCRIPT_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+# shellcheck source=lib.sh
+. "$SCRIPT_DIR/lib.sh"
+
+usage() {
+    sed -n '4,6p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2
+    exit 2
+}
+
+die_usage() { sdr_log "$*"; usage; }
+
+SCENARIO=""
+CONTROLLER=""
+DURATION=""
+LOCKSTEP=0
+RECORD=""
+LOG_DIR=""
+READY_TIMEOUT=30
+WALL_TIMEOUT=600
+
+is_number() { [[ "$1" =~ ^[0-9]+([.][0-9]+)?$ ]]; }
+
+while [[ $# -gt 0 ]]; do
+    case "$1" in
+        --controller) [[ $# -ge 2 ]] || die_usage "--controller needs a NAME"; CONTROLLER="$2"; shift 2 ;;
+        --duration) [[ $# -ge 2 ]] || die_usage "--duration needs seconds"; DURATION="$2"; shift 2 ;;
+        --lockstep) LOCKSTEP=1; shift ;;
+        --record) [[ $# -ge 2 ]] || die_usage "--record needs a DIR"; RECORD="$2"; shift 2 ;;
+        --log-dir) [[ $# -ge 2 ]] || die_usage "--log-dir needs a DIR"; LOG_DIR="$2"; shift 2 ;;
+        --ready-timeout) [[ $# -ge 2 ]] || die_usage "--ready-timeout needs seconds"; READY_TIMEOUT="$2"; shift 2 ;;
+        --wall-timeout) [[ $# -ge 2 ]] || die_usage "--wall-timeout needs seconds"; WALL_TIMEOUT="$2"; shift 2 ;;
+        -h|--help) usage ;;
+        -*) die_usage "unknown option: $1" ;;
+        *) [[ -z "$SCENARIO" ]] || die_usage "only one SCENARIO, got '$SCENARIO' and '$1'"; SCENARIO="$1"; shift ;;
+    esac
+done
+
+[[ -n "$SCENARIO" ]] || die_usage "SCENARIO (a parameter file) is required"
+[[ -f "$SCENARIO" ]] || die_usage "SCENARIO: no such file: $SCENARIO"
+SCENARIO="$(cd "$(dirname "$SCENARIO")" && pwd)/$(basename "$SCENARIO")"
+if [[ -n "$DURATION" ]] && ! { is_number "$DURATION" && awk -v d="$DURATION" 'BEGIN { exit !(d > 0) }'; }; then
+    die_usage "--duration: expected a positive number of seconds, got '$DURATION'"
+fi
+for value in "$READY_TIMEOUT" "$WALL_TIMEOUT"; do
+    is_number "$value" || die_usage "timeouts: expected a number of seconds, got '$value'"
+done
+if [[ -n "$DURATION" && "$DURATION" != *.* ]]; then DURATION="$DURATION.0"; fi  # ROS float
+if [[ -n "$RECORD" && -e "$RECORD" ]]; then
+    die_usage "--record: $RECORD exists; the recorder refuses to overwrite a bag"
+fi
+
+# scenario facts the script needs: duration and the mocap rigid bodies
+read -r SCENARIO_DURATION MOCAP_TOPICS < <("$SDR_PYTHON" - "$SCENARIO" <<'PY'
+import sys
+import yaml
+doc = yaml.safe_load(open(sys.argv[1], encoding="utf-8"))
+shared = (doc.get("/**") or {}).get("ros__parameters") or {}
+arm = shared.get("arm") or {}
+bodies = [((arm.get(s) or {}).get("mocap") or {}).get("rigid_body", s) for s in arm.get("segments", [])]
+print(shared.get("scenario", {}).get("duration_s", 0.0),
+      ",".join(f"/vrpn_mocap/{b}/pose" for b in bodies) or "-")
+PY
+) || { sdr_log "cannot read $SCENARIO"; exit 2; }
+
+if [[ -z "$LOG_DIR" ]]; then LOG_DIR="$(mktemp -d /tmp/run_sim.XXXXXX)"; fi
+mkdir -p "$LOG_DIR"
+LOG_DIR="$(cd "$LOG_DIR" && pwd)"
+
+NODES=(reference_node pressure_node controller_node observer_node ik_node sim_plant_node)
+if [[ -n "$RECORD" ]]; then NODES=(recorder_node "${NODES[@]}"); fi
+
+declare -A COMMANDS=()
+for node in "${NODES[@]}"; do
+    if ! COMMANDS[$node]="$(sdr_resolve "$node")"; then
+        sdr_log "cannot start $node: executable not found (install the package or run from the source tree)"
+        exit 2
+    fi
+    if [[ "${COMMANDS[$node]}" == *" -m "* ]]; then   # source tree: make the package importable
+        export PYTHONPATH="$SDR_ROOT${PYTHONPATH:+:$PYTHONPATH}"
+    fi
+done
+
+node_args() {   # extra --ros-args of one node
+    local node="$1"
+    local -a args=(--params-file "$SCENARIO")
+    if [[ "$LOCKSTEP" == 1 && "$node" != sim_plant_node ]]; then args+=(-p use_sim_time:=true); fi
+    case "$node" in
+        sim_plant_node)
+            if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p lockstep:=true -p plant.exit_at_end:=true); fi
+            if [[ -n "$RECORD" ]]; then args+=(-p plant.start_delay_s:=1.0); fi
+            if [[ -n "$DURATION" ]]; then args+=(-p "plant.duration_s:=$DURATION"); fi ;;
+        controller_node)
+            if [[ -n "$CONTROLLER" ]]; then args+=(-p "controller:=$CONTROLLER"); fi ;;
+        pressure_node)
+            if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p pressure.watchdog_timeout_s:=60.0); fi ;;
+        recorder_node)
+            local topics="/clock,/diagnostics,/soft_arm/joint_states,/soft_arm/reference"
+            topics+=",/soft_arm/disturbance_estimate,/soft_arm/control_input"
+            topics+=",/soft_arm/generalized_forces,/soft_arm/saturation_law"
+            topics+=",/soft_arm/pressure_command,/soft_arm/pressure_measured"
+            topics+=",/soft_arm/ground_truth/joint_states,/soft_arm/ground_truth/disturbance"
+            if [[ "$MOCAP_TOPICS" != "-" ]]; then topics+=",$MOCAP_TOPICS"; fi
+            args+=(-p "recorder.output:=$RECORD" -p "recorder.topics:=[${topics}]") ;;
+    esac
+    printf '%s\n' "${args[@]}"
+}
+
+INTERRUPTED=""
+RC=0
+finish() {
+    local status=$? stop_rc=0
+    trap - EXIT INT TERM
+    sdr_stop_all || stop_rc=$?
+    if [[ "$status" == 0 && "$stop_rc" != 0 ]]; then status=1; fi
+    sdr_log "logs: $LOG_DIR ($(cd "$LOG_DIR" && ls -- *.log 2>/dev/null | tr '\n' ' '))"
+    if [[ -n "$RECORD" ]]; then sdr_log "bag: $RECORD"; fi
+    sdr_log "exit status $status"
+    exit "$status"
+}
+trap finish EXIT
+trap 'INTERRUPTED=130' INT
+trap 'INTERRUPTED=143' TERM
+
+sdr_log "scenario $SCENARIO, $([[ "$LOCKSTEP" == 1 ]] && echo lockstep || echo realtime), ROS_DOMAIN_ID=$ROS_DOMAIN_ID, logs in $LOG_DIR"
+for node in "${NODES[@]}"; do
+    read -r -a cmd <<< "${COMMANDS[$node]}"
+    mapfile -t extra < <(node_args "$node")
+    sdr_start "$node" "$LOG_DIR" "${cmd[@]}" --ros-args "${extra[@]}"
+    if ! sdr_wait_ready "$node" "$READY_TIMEOUT"; then
+        sdr_log "$node failed to start"
+        exit 1
+    fi
+    if [[ -n "$INTERRUPTED" ]]; then exit "$INTERRUPTED"; fi
+done
+sdr_log "all ${#NODES[@]} nodes READY"
+
+plant_log="$LOG_DIR/sim_plant_node.log"
+if [[ "$LOCKSTEP" == 1 ]]; then
+    limit_ns=$(sdr_deadline_ns "$WALL_TIMEOUT")
+else
+    limit_ns=$(sdr_deadline_ns "${DURATION:-$SCENARIO_DURATION}")
+fi
+while :; do
+    if [[ -n "$INTERRUPTED" ]]; then sdr_log "interrupted"; exit "$INTERRUPTED"; fi
+    if [[ "$LOCKSTEP" == 1 ]] && grep -q "SIM DONE" "$plant_log" 2>/dev/null; then
+        sdr_log "plant: $(grep -m 1 -o 'SIM DONE.*' "$plant_log")"
+        # the plant exits by itself after SIM DONE; give it a moment, then stop the rest
+        for (( i = 0; i < 100; i++ )); do
+            kill -0 "${SDR_PIDS[sim_plant_node]}" 2>/dev/null || break
+            sleep 0.05
+        done
+        break
+    fi
+    if ! sdr_check_alive; then
+        sdr_log "a node died during the run"
+        exit 1
+    fi
+    if (( $(date +%s%N) > limit_ns )); then
+        if [[ "$LOCKSTEP" == 1 ]]; then
+            sdr_log "lockstep run not done after ${WALL_TIMEOUT} s"
+            exit 1
+        fi
+        break
+    fi
+    sleep 0.1
+done
+exit "$RC"

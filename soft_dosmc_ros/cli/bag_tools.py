@@ -1,0 +1,176 @@
+"""``soft-dosmc analyze``: metrics and figures of any recorded run, from the bag alone.
+
+The bag needs the topics of the node graph (ARCHITECTURE.md): configuration
+(``/soft_arm/ground_truth/joint_states`` from the simulated plant when present, otherwise the
+estimate on ``/soft_arm/joint_states``: on hardware there is no ground truth), reference,
+generalized forces, and optionally pressure commands, disturbance estimate and truth. The
+time base is the header stamps (the mocap capture time, carried through the chain), so a
+lockstep run on sim time and a hardware run on wall time are analysed alike. Latency is the
+receive time of each pressure command minus the mocap stamp of the generalized forces that
+caused it.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+TOPICS = {
+    "truth": "/soft_arm/ground_truth/joint_states",
+    "estimate": "/soft_arm/joint_states",
+    "reference": "/soft_arm/reference",
+    "tau": "/soft_arm/generalized_forces",
+    "u": "/soft_arm/control_input",
+    "d_hat": "/soft_arm/disturbance_estimate",
+    "d": "/soft_arm/ground_truth/disturbance",
+    "pressure": "/soft_arm/pressure_command",
+}
+
+
+def _stamp(msg) -> float:
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
+def _joint_series(bag, topic, field):
+    stamps, names, values, recv = [], None, [], []
+    for raw, msg in bag.decoded(topic):
+        stamps.append(_stamp(msg))
+        names = list(msg.name)
+        values.append(np.asarray(getattr(msg, field), dtype=float))
+        recv.append(raw.recv_ns * 1e-9)
+    return np.asarray(stamps), names, values, np.asarray(recv)
+
+
+def _at(stamps, values, t, *, exact=False):
+    """Value with the latest stamp <= t (or exactly t within 0.1 ms when ``exact``)."""
+    i = np.searchsorted(stamps, t + 1e-4, side="right") - 1
+    if i < 0 or (exact and abs(stamps[i] - t) > 1e-4):
+        return None
+    return values[i]
+
+
+def load_run_from_bag(path: str, scenario_path: str | None = None) -> dict:
+    from ..bags import open_bag
+    from ..bags.errors import BagError
+    bag = open_bag(path)
+    available = set(bag.topics)
+    for key in ("reference", "tau"):
+        if TOPICS[key] not in available:
+            raise BagError(f"bag '{path}', topic '{TOPICS[key]}': missing; analyze needs the "
+                           "reference and the generalized forces")
+    q_topic = TOPICS["truth"] if TOPICS["truth"] in available else TOPICS["estimate"]
+    if q_topic not in available:
+        raise BagError(f"bag '{path}': neither {TOPICS['truth']} nor {TOPICS['estimate']} "
+                       "is recorded")
+    t_tau, names, tau_v, tau_recv = _joint_series(bag, TOPICS["tau"], "effort")
+    t_ref, ref_names, ref_v, _ = _joint_series(bag, TOPICS["reference"], "position")
+    t_q, q_names, q_v, _ = _joint_series(bag, q_topic, "position")
+    idx_q = [q_names.index(n) for n in names]
+    idx_r = [ref_names.index(n) for n in names]
+    optional = {}
+    for key in ("d_hat", "d"):
+        if TOPICS[key] in available:
+            ts, nm, vals, _ = _joint_series(bag, TOPICS[key], "effort")
+            optional[key] = (ts, [nm.index(n) for n in names], vals)
+    rows = {k: [] for k in ("time", "q", "q_d", "tau", "d", "d_hat")}
+    for k, t in enumerate(t_tau):
+        q = _at(t_q, q_v, t, exact=True)
+        r = _at(t_ref, ref_v, t)
+        if q is None or r is None:
+            continue
+        rows["time"].append(t)
+        rows["q"].append(q[idx_q])
+        rows["q_d"].append(r[idx_r])
+        rows["tau"].append(tau_v[k])
+        for key in ("d", "d_hat"):
+            if key in optional:
+                ts, ix, vals = optional[key]
+                v = _at(ts, vals, t, exact=True)
+                rows[key].append(v[ix] if v is not None else np.full(len(names), np.nan))
+    if not rows["time"]:
+        raise BagError(f"bag '{path}': no generalized-force message has a matching "
+                       f"configuration on {q_topic} and a reference")
+    series = {k: np.asarray(v) for k, v in rows.items() if len(v)}
+    series["zeta"] = np.zeros_like(series["q"])
+    # Latency: each pressure command against the latest generalized forces received before it.
+    latency = []
+    if TOPICS["pressure"] in available:
+        p_recv, p_vals = [], []
+        for raw, msg in bag.decoded(TOPICS["pressure"]):
+            p_recv.append(raw.recv_ns * 1e-9)
+            p_vals.append(np.asarray(msg.data, dtype=float))
+        p_recv = np.asarray(p_recv)
+        order = np.argsort(tau_recv)
+        for tr, pv in zip(p_recv, p_vals):
+            i = np.searchsorted(tau_recv[order], tr, side="right") - 1
+            if i >= 0:
+                latency.append(tr - t_tau[order][i])
+        series["pressure_cmd"] = np.asarray(p_vals)
+        series["pressure_time"] = p_recv
+    saturated = np.zeros(series["tau"].shape, dtype=bool)
+    if scenario_path is not None:
+        from ..core.simulation.scenario import load_scenario
+        act = load_scenario(scenario_path).controlled.actuation
+        if not act.is_box:
+            saturated = np.array([np.abs(act.saturate(t) - t) > 1e-9 for t in series["tau"]])
+        else:
+            tol = 1e-6 * np.maximum(np.abs(act.tau_upper), 1e-12)
+            saturated = ((series["tau"] >= act.tau_upper - tol)
+                         | (series["tau"] <= act.tau_lower + tol))
+    series["saturated"] = saturated
+    ref_arr = series["q_d"]
+    change = np.nonzero(np.any(np.abs(np.diff(ref_arr, axis=0)) > 1e-9, axis=1))[0]
+    # Steps are isolated jumps; a continuously moving reference (circle) has no steps.
+    steps = [] if len(change) > 0.2 * len(ref_arr) else [float(series["time"][i + 1]) for i in change]
+    bag.close()
+    return {"series": series, "names": names, "q_topic": q_topic, "latency": np.asarray(latency),
+            "steps": steps}
+
+
+def analyze_command(bag: str, out: str, *, scenario: str | None = None,
+                    overwrite: bool = False) -> int:
+    from ..core.simulation.metrics import compute_metrics, markdown_table, summary_row
+    from .report import plot_run, prepare_out_dir, write_json, write_timeseries_csv
+    run = load_run_from_bag(bag, scenario)
+    out_dir = prepare_out_dir(out, overwrite)
+    s = run["series"]
+    t0 = s["time"][0]
+    steps = [t - t0 for t in run["steps"]]
+    s = dict(s)
+    s["time"] = s["time"] - t0
+    metrics = compute_metrics(s["time"], s["q"], s["q_d"], s["tau"], s["saturated"],
+                              step_times=steps, names=run["names"])
+    metrics["controller"] = Path(bag).name
+    metrics["configuration_topic"] = run["q_topic"]
+    if scenario is None:
+        metrics["saturation_fraction"] = None
+    lat = run["latency"]
+    if lat.size:
+        metrics["latency_ms"] = {"p50": float(np.percentile(lat, 50) * 1e3),
+                                 "p99": float(np.percentile(lat, 99) * 1e3),
+                                 "max": float(lat.max() * 1e3), "count": int(lat.size)}
+    write_json(out_dir / "metrics.json", metrics)
+    write_timeseries_csv(out_dir / "timeseries.csv",
+                         {k: v for k, v in s.items() if k in ("time", "q", "q_d", "tau", "d",
+                                                             "d_hat")}, run["names"], 0)
+    plot_series = {k: v for k, v in s.items() if k != "pressure_cmd"}
+    plot_run(out_dir / "run.png", plot_series, run["names"], f"{Path(bag).name}",
+             is_pressure=False)
+    print(markdown_table([summary_row(metrics)]))
+    if lat.size:
+        print(f"latency mocap stamp -> pressure command: p50 {metrics['latency_ms']['p50']:.2f} ms, "
+              f"p99 {metrics['latency_ms']['p99']:.2f} ms over {lat.size} commands")
+    print(f"wrote {out_dir}/metrics.json, timeseries.csv, run.png")
+    return 0
+
+
+def add_parsers(sub) -> None:
+    analyze = sub.add_parser("analyze", help="metrics and plots of a recorded run (a bag)")
+    analyze.add_argument("bag")
+    analyze.add_argument("--out", required=True)
+    analyze.add_argument("--scenario", default=None,
+                         help="scenario file, for the input limits (saturation fraction)")
+    analyze.add_argument("--overwrite", action="store_true")
+    analyze.set_defaults(handler=lambda a: analyze_command(a.bag, a.out, scenario=a.scenario,
+                                                           overwrite=a.overwrite))
