@@ -165,7 +165,24 @@ def analyze_command(bag: str, out: str, *, scenario: str | None = None,
     return 0
 
 
+def compare_runs_command(metrics_files) -> int:
+    """A table of several runs' metrics.json (one row each, named by the run directory)."""
+    from ..core.simulation.metrics import markdown_table, summary_row
+    rows = []
+    for path in metrics_files:
+        path = Path(path)
+        data = json.loads(path.read_text(encoding="utf-8"))
+        data["controller"] = path.parent.parent.name if path.parent.name == "analysis" \
+            else path.parent.name
+        rows.append(summary_row(data))
+    print(markdown_table(rows))
+    return 0
+
+
 def add_parsers(sub) -> None:
+    cr = sub.add_parser("compare-runs", help="table of several runs' metrics.json files")
+    cr.add_argument("metrics", nargs="+")
+    cr.set_defaults(handler=lambda a: compare_runs_command(a.metrics))
     analyze = sub.add_parser("analyze", help="metrics and plots of a recorded run (a bag)")
     analyze.add_argument("bag")
     analyze.add_argument("--out", required=True)

@@ -26,7 +26,6 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.polynomial.legendre import leggauss
-from scipy.linalg import cho_factor, cho_solve
 
 from ..errors import DimensionError
 from .pcc import _scale13, local_jets, local_jets_first, local_transform
@@ -407,9 +406,14 @@ class Arm:
         B, Cqd, G = B[0], Cqd[0], G[0]
         Kq = self.K * q
         Dqd = self.D * qd
-        chol = cho_factor(B, lower=True, check_finite=False)
-        F = -cho_solve(chol, Cqd + G + Kq + Dqd, check_finite=False)
+        chol = np.linalg.cholesky(B)
+        F = -np.linalg.solve(B, Cqd + G + Kq + Dqd)
         return ModelTerms(B=B, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, chol=chol, F=F)
+
+    def accelerations(self, q, qd, tau_q) -> np.ndarray:
+        """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)`` with one solve (the plant's hot path)."""
+        B, Cqd, G = self._terms_batch(np.asarray(q, float)[None], np.asarray(qd, float)[None])
+        return np.linalg.solve(B[0], tau_q - Cqd[0] - G[0] - self.K * q - self.D * qd)
 
     def F(self, q, qd) -> np.ndarray:
         """Drift of the state form (3): ``-B^-1 (C qd + G + K q + D qd)``."""

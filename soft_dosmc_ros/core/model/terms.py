@@ -4,7 +4,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_solve
 
 
 @dataclass(frozen=True)
@@ -13,8 +12,12 @@ class ModelTerms:
 
     Attributes (``n`` coordinates): ``B`` (n, n) inertia; ``Cqd`` (n,) Coriolis/centrifugal
     vector ``C(q, qd) qd``; ``G`` (n,) gravity; ``Kq`` (n,) and ``Dqd`` (n,) elastic and damping
-    forces; ``chol`` the Cholesky factor of ``B`` (``scipy.linalg.cho_factor`` form);
-    ``F`` (n,) ``-B^-1 (Cqd + G + Kq + Dqd)``, the drift of the state form (3).
+    forces; ``chol`` the lower Cholesky factor of ``B`` (computing it also proves ``B`` is
+    positive definite); ``F`` (n,) ``-B^-1 (Cqd + G + Kq + Dqd)``, the drift of (3).
+
+    Solves go to LAPACK directly through ``numpy.linalg.solve``: for ``n <= 9`` that is
+    several times faster than scipy's ``cho_solve`` wrappers (measured), and no inverse is
+    ever formed.
     """
 
     B: np.ndarray
@@ -35,5 +38,5 @@ class ModelTerms:
         return self.Cqd + self.G + self.Kq + self.Dqd
 
     def solve(self, v: np.ndarray) -> np.ndarray:
-        """``B^-1 v`` by the Cholesky factor; ``v`` of shape (n,) or (n, k)."""
-        return cho_solve(self.chol, v, check_finite=False)
+        """``B^-1 v`` (a linear solve, no inverse); ``v`` of shape (n,) or (n, k)."""
+        return np.linalg.solve(self.B, v)

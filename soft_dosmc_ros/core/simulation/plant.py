@@ -84,8 +84,7 @@ class SimulatedPlant:
 
     def accelerations(self, t: float, q: np.ndarray, qd: np.ndarray, p: np.ndarray) -> np.ndarray:
         """``qdd`` of the true arm under delivered inputs ``p`` plus the disturbance."""
-        terms = self.arm.terms(q, qd)
-        qdd = terms.F + terms.solve(self._A @ p)
+        qdd = self.arm.accelerations(q, qd, self._A @ p)
         if self.disturbance is not None:
             qdd = qdd + self.disturbance(t)
         return qdd

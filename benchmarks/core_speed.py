@@ -1,0 +1,103 @@
+"""Timings of the numerical core on the paper's arms: prints figures, asserts nothing.
+
+    python benchmarks/core_speed.py [--repeat N] [--skip-sim]
+
+Median wall time of many calls (``time.perf_counter``), single-threaded. Figures:
+- 2-segment extensible arm (6 coordinates, paper simulation): B + C qd + G, F(q, qd),
+  a batch of 1000 states, one observer + DOSMC step including the model terms;
+- IK of 2 segments from mocap frames plus the velocity update (experiment arm);
+- the 25 s two-segment paper simulation, closed loop with DOSMC, 1 kHz plant substeps
+  (the scenario's 500 Hz chain), as a real-time factor.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from soft_dosmc_ros.core.control.common import Reference  # noqa: E402
+from soft_dosmc_ros.core.control.factory import make_gains, make_law  # noqa: E402
+from soft_dosmc_ros.core.estimation.configuration import ConfigurationEstimator  # noqa: E402
+from soft_dosmc_ros.core.observer import ObserverGains, SlidingModeObserver  # noqa: E402
+from soft_dosmc_ros.core.simulation.closed_loop import run_closed_loop  # noqa: E402
+from soft_dosmc_ros.core.simulation.mocap import MocapEmulator  # noqa: E402
+from soft_dosmc_ros.core.simulation.scenario import load_scenario  # noqa: E402
+
+
+def median_us(fn, repeat: int) -> float:
+    fn()
+    samples = np.empty(repeat)
+    for i in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        samples[i] = time.perf_counter() - t0
+    return float(np.median(samples) * 1e6)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeat", type=int, default=3000)
+    parser.add_argument("--skip-sim", action="store_true")
+    args = parser.parse_args(argv)
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}, "
+          f"numpy {np.__version__}")
+    sim2 = load_scenario(ROOT / "config" / "paper_sim_2seg.yaml")
+    arm = sim2.arm
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-1.0, 1.0, arm.n)
+    qd = rng.normal(size=arm.n)
+    rows = []
+    rows.append(("B, C qd, G (6 coords)", median_us(lambda: arm.dynamics_batch(q, qd), args.repeat),
+                 "<= 100 us"))
+    rows.append(("F(q, qd) incl. B, C qd, G", median_us(lambda: arm.terms(q, qd).F, args.repeat),
+                 "<= 150 us"))
+    qb = rng.uniform(-1.0, 1.0, (1000, arm.n))
+    qdb = rng.normal(size=(1000, arm.n))
+    rows.append(("batch of 1000: B, C qd, G",
+                 median_us(lambda: arm.dynamics_batch(qb, qdb), max(args.repeat // 100, 10)),
+                 "<= 20000 us"))
+    n = sim2.controlled.n
+    observer = SlidingModeObserver(ObserverGains.from_mapping(sim2.observer, n))
+    law = make_law("dosmc", make_gains("dosmc", sim2.gains_for("dosmc"), n),
+                   sim2.controlled.actuation.saturate)
+    ostate, lstate = observer.initial_state(n), law.initial_state(n)
+    ref = Reference(*sim2.reference.at(1.0))
+
+    def control_step():
+        terms = sim2.controlled.terms(q, qd)
+        obs, _ = observer.step(ostate, dt=0.002, qd=qd, F=terms.F, u=np.zeros(n))
+        law.step(lstate, dt=0.002, q=q, qd=qd, reference=ref, terms=terms, d_hat=obs.d_hat)
+
+    rows.append(("observer + DOSMC step incl. terms", median_us(control_step, args.repeat),
+                 "<= 200 us"))
+    exp = load_scenario(ROOT / "config" / "paper_experiment.yaml")
+    mocap = MocapEmulator(exp.arm, {})
+    est = ConfigurationEstimator(exp.arm, exp.velocity)
+    frame = mocap.capture(0.0, np.array([0.1, -0.2, 0.25, 0.05]), None)
+    state0 = est.update(est.initial_state(), 0.0, frame.poses)[1]
+    rows.append(("IK (2 segments) + velocity update",
+                 median_us(lambda: est.update(state0, 0.01, frame.poses), args.repeat),
+                 "<= 50 us"))
+    print()
+    print("| quantity | median | target |")
+    print("|---|---|---|")
+    for name, value, target in rows:
+        print(f"| {name} | {value:.1f} us | {target} |")
+    if not args.skip_sim:
+        t0 = time.perf_counter()
+        run_closed_loop(sim2, "dosmc")
+        wall = time.perf_counter() - t0
+        print(f"| paper_sim_2seg 25 s, DOSMC, 1 kHz plant | {wall:.2f} s wall, "
+              f"{sim2.duration_s / wall:.1f}x real time | >= 10x |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
