@@ -165,6 +165,117 @@ def analyze_command(bag: str, out: str, *, scenario: str | None = None,
     return 0
 
 
+def replay_offline(bag: str, scenario_path: str, controller: str | None = None, *,
+                   mocap_topic: str = "/vrpn_mocap/{rigid_body}/pose"):
+    """Run the nodes' core (IK + velocity, observer, law, pressure mapping) over a bag's
+    mocap, as fast as it computes. Returns ``(series, names, recorded_commands)``.
+
+    The reference is the recorded ``/soft_arm/reference`` when the bag has it (latest by stamp
+    at each frame, as the controller node sees it), else the scenario's schedule.
+    """
+    from ..bags import open_bag, read_mocap
+    from ..core.control.common import Reference
+    from ..core.estimation.configuration import ConfigurationEstimator
+    from ..core.simulation.closed_loop import ControlStack
+    from ..core.simulation.scenario import load_scenario
+    scenario = load_scenario(scenario_path)
+    controller = controller or scenario.controller
+    arm = scenario.arm
+    mapping = {seg.name: mocap_topic.format(rigid_body=seg.rigid_body) for seg in arm.segments}
+    mocap = read_mocap(bag, mapping)
+    with open_bag(bag) as handle:
+        available = set(handle.topics)
+        ref = None
+        if TOPICS["reference"] in available:
+            stamps, names, vals, _ = _joint_series(handle, TOPICS["reference"], "position")
+            order = [names.index(n) for n in scenario.controlled.coordinate_names]
+            ref = (stamps, [v[order] for v in vals])
+        recorded = None
+        if TOPICS["pressure"] in available:
+            recorded = np.array([np.asarray(m.data, dtype=float)
+                                 for _, m in handle.decoded(TOPICS["pressure"])])
+    estimator = ConfigurationEstimator(arm, scenario.velocity, scenario.ik_iterations)
+    stack = ControlStack(scenario, controller)
+    idx = scenario.controlled_index
+    est_state = estimator.initial_state()
+    complete = mocap.complete()
+    poses = np.stack([mocap.poses[s.name] for s in arm.segments], axis=1)
+    rows = {k: [] for k in ("time", "q", "q_d", "qd", "d_hat", "u", "tau", "zeta",
+                            "pressure_cmd", "saturated")}
+    last_t = None
+    for k, t in enumerate(mocap.stamps):
+        est, est_state = estimator.update(est_state, float(t), poses[k],
+                                          np.array([bool(complete[k])] * len(arm.segments)))
+        if est is None:
+            continue
+        if ref is not None:
+            r = _at(ref[0], ref[1], float(t))
+            if r is None:
+                continue
+            reference = Reference(r)
+        else:
+            reference = Reference(*scenario.reference.at(float(t)))
+        dt = scenario.dt if last_t is None else float(t) - last_t
+        last_t = float(t)
+        _, obs, out = stack.step(dt, est.q[idx], est.qd[idx], reference)
+        p, _ = stack.mapper.inputs(out.tau)
+        rows["time"].append(float(t))
+        rows["q"].append(est.q[idx])
+        rows["q_d"].append(reference.q_d)
+        rows["qd"].append(est.qd[idx])
+        rows["d_hat"].append(obs.d_hat)
+        rows["u"].append(out.u)
+        rows["tau"].append(out.tau)
+        rows["zeta"].append(np.asarray(out.extras.get("zeta", np.zeros(len(idx)))))
+        rows["pressure_cmd"].append(p)
+        rows["saturated"].append(out.saturated)
+    series = {k: np.asarray(v) for k, v in rows.items()}
+    return scenario, controller, series, recorded
+
+
+def replay_command(bag: str, scenario: str, out: str, *, controller: str | None = None,
+                   overwrite: bool = False) -> int:
+    import time as _time
+    from ..core.simulation.metrics import compute_metrics, markdown_table, summary_row
+    from .report import plot_run, prepare_out_dir, write_json, write_timeseries_csv
+    out_dir = prepare_out_dir(out, overwrite)
+    t0 = _time.perf_counter()
+    sc, controller, s, recorded = replay_offline(bag, scenario, controller)
+    wall = _time.perf_counter() - t0
+    if not len(s["time"]):
+        from ..bags.errors import BagError
+        raise BagError(f"bag '{bag}': no complete mocap frame to replay")
+    names = sc.controlled.coordinate_names
+    rel = s["time"] - s["time"][0]
+    steps = [t - s["time"][0] for t in sc.reference.step_times() if t > 0]
+    metrics = compute_metrics(rel, s["q"], s["q_d"], s["tau"], s["saturated"], step_times=steps,
+                              names=names)
+    metrics.update(controller=controller, scenario=sc.name, configuration_source="ik of the mocap",
+                   frames=int(len(rel)), wall_time_s=wall,
+                   real_time_factor=float(rel[-1] / wall) if wall > 0 else None)
+    if recorded is not None and len(recorded):
+        n = min(len(recorded), len(s["pressure_cmd"]))
+        diff = np.abs(recorded[:n] - s["pressure_cmd"][:n])
+        metrics["recorded_command_difference_pa"] = {"max": float(diff.max()),
+                                                     "compared": int(n),
+                                                     "recorded": int(len(recorded)),
+                                                     "recomputed": int(len(s["pressure_cmd"]))}
+    write_json(out_dir / "metrics.json", metrics)
+    s = dict(s)
+    s["time"] = rel
+    write_timeseries_csv(out_dir / "timeseries.csv", s, names, 0)
+    plot_run(out_dir / "run.png", s, names, f"replay of {Path(bag).name}: {controller}",
+             is_pressure=any(seg.actuation == "chambers" for seg in sc.arm.segments))
+    print(markdown_table([summary_row(metrics)]))
+    if "recorded_command_difference_pa" in metrics:
+        d = metrics["recorded_command_difference_pa"]
+        print(f"recomputed vs recorded pressure commands: max |difference| {d['max']:.3g} Pa "
+              f"over {d['compared']} commands")
+    print(f"replayed {len(rel)} frames in {wall:.2f} s ({metrics['real_time_factor']:.1f}x real "
+          f"time); wrote {out_dir}/metrics.json, timeseries.csv, run.png")
+    return 0
+
+
 def compare_runs_command(metrics_files) -> int:
     """A table of several runs' metrics.json (one row each, named by the run directory)."""
     from ..core.simulation.metrics import markdown_table, summary_row
@@ -180,6 +291,15 @@ def compare_runs_command(metrics_files) -> int:
 
 
 def add_parsers(sub) -> None:
+    rp = sub.add_parser("replay", help="run the control core over a bag's mocap, offline")
+    rp.add_argument("bag")
+    rp.add_argument("--scenario", required=True)
+    rp.add_argument("--controller", default=None)
+    rp.add_argument("--out", required=True)
+    rp.add_argument("--overwrite", action="store_true")
+    rp.set_defaults(handler=lambda a: replay_command(a.bag, a.scenario, a.out,
+                                                     controller=a.controller,
+                                                     overwrite=a.overwrite))
     cr = sub.add_parser("compare-runs", help="table of several runs' metrics.json files")
     cr.add_argument("metrics", nargs="+")
     cr.set_defaults(handler=lambda a: compare_runs_command(a.metrics))

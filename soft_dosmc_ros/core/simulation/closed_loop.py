@@ -85,8 +85,16 @@ def make_plant(scenario: Scenario) -> SimulatedPlant:
 
 def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
                     duration_s: float | None = None,
-                    progress: Callable[[int, int], None] | None = None) -> RunResult:
-    """Run a scenario offline with one controller; returns the recorded time series."""
+                    progress: Callable[[int, int], None] | None = None,
+                    record_frames: bool = False,
+                    fault: Callable[[float, np.ndarray], np.ndarray] | None = None) -> RunResult:
+    """Run a scenario offline with one controller; returns the recorded time series.
+
+    ``record_frames`` also keeps every mocap frame (``mocap_poses (K, n_seg, 4, 4)``,
+    ``mocap_valid (K, n_seg)``) and the full-arm estimate (``q_full_meas``, ``qd_full_est``),
+    enough to write the run as a bag. ``fault(t, tau) -> tau`` replaces the controller output
+    (e.g. NaN from some time on, to exercise the pressure side's venting).
+    """
     controller = controller or scenario.controller
     rng = np.random.default_rng(scenario.seed)
     plant = make_plant(scenario)
@@ -110,7 +118,9 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
     names = scenario.controlled.coordinate_names
     rec = {key: [] for key in ("time", "q", "q_full", "q_meas", "qd", "qd_est", "q_d", "qd_d",
                                "d", "d_hat", "u", "u_c", "tau", "tau_c", "pressure_cmd",
-                               "pressure_meas", "zeta", "saturated", "latency_s")}
+                               "pressure_meas", "zeta", "saturated", "latency_s",
+                               "mocap_poses", "mocap_valid", "q_full_meas", "qd_full_est",
+                               "vented")}
     skipped = 0
     p_meas = state.p_actual
     for k in range(n_ticks):
@@ -120,6 +130,7 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
         est, est_state = estimator.update(est_state, frame.stamp, frame.poses, frame.valid)
         q_d, qd_d, qdd_d = scenario.reference.at(t)
         zeta = np.zeros(len(idx))
+        vented = False
         if est is None:
             skipped += 1
             out = None
@@ -128,7 +139,8 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
             ctl_dt = dt if last_control_t is None else t - last_control_t
             last_control_t = t
             terms, obs, out = stack.step(ctl_dt, q_c, qd_c, Reference(q_d, qd_d, qdd_d))
-            new_command, _ = stack.mapper.inputs(out.tau)
+            tau_out = out.tau if fault is None else fault(t, out.tau)
+            new_command, vented = stack.mapper.inputs(tau_out)
             pending.append((t + latency, new_command))
             zeta = out.extras.get("zeta", zeta)
         # True lumped disturbance of (3) on the controlled coordinates at t_k: the true
@@ -165,10 +177,17 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
         rec["saturated"].append(out.saturated.copy() if out is not None
                                 else np.zeros(len(idx), dtype=bool))
         rec["latency_s"].append(latency)
+        if record_frames:
+            n_full = scenario.arm.n
+            rec["mocap_poses"].append(frame.poses)
+            rec["mocap_valid"].append(frame.valid)
+            rec["q_full_meas"].append(est.q if est is not None else np.full(n_full, np.nan))
+            rec["qd_full_est"].append(est.qd if est is not None else np.full(n_full, np.nan))
+            rec["vented"].append(bool(est is not None and vented))
         state = state_next
         if progress is not None:
             progress(k + 1, n_ticks)
-    series = {key: np.asarray(value) for key, value in rec.items()}
+    series = {key: np.asarray(value) for key, value in rec.items() if len(value)}
     return RunResult(scenario=scenario.name, controller=controller, coordinate_names=names,
                      full_names=scenario.arm.coordinate_names, series=series,
                      step_times=list(scenario.reference.step_times()),
