@@ -1,0 +1,131 @@
+"""scripts/run_sim.sh end to end: the whole graph in lockstep against the simulated plant
+(exit 0, one log per node, a bag, the ground truth converging to the reference, agreement with
+run_closed_loop), Ctrl-C in realtime mode (every node stopped, status 130), usage errors."""
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import ros_harness
+
+REPO = ros_harness.REPO_ROOT
+SCRIPT = REPO / "scripts" / "run_sim.sh"
+SCENARIO = REPO / "config" / "paper_experiment.yaml"
+GRAPH = ("sim_plant_node", "ik_node", "observer_node", "controller_node", "pressure_node",
+         "reference_node")
+NS = 1_000_000_000
+
+#: lockstep vs offline, max |q| difference over all ticks (rad). Measured: 1.7e-15 (same
+#: float operations; stamps quantised to ns are the only difference), so 1e-9 is loose.
+OFFLINE_TOL = 1e-9
+
+_missing = [n for n in GRAPH + ("recorder_node",)
+            if not (REPO / "soft_dosmc_ros" / "nodes" / f"{n}.py").is_file()]
+pytestmark = pytest.mark.skipif(bool(_missing), reason="run_sim.sh needs the whole graph; "
+                                f"missing node module(s): {', '.join(_missing)}")
+
+
+@pytest.fixture
+def script_env(ros_env):
+    env = dict(ros_env)
+    env["SDR_PYTHON"] = sys.executable
+    env.pop("VIRTUAL_ENV", None)   # resolve from the source tree (nothing is installed here)
+    return env
+
+
+def run_script(args, env, timeout):
+    return subprocess.run(["bash", str(SCRIPT), *map(str, args)], env=env, cwd=str(REPO),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def ground_truth(bag_dir):
+    from soft_dosmc_ros.bags import open_bag
+
+    rows = {}
+    with open_bag(bag_dir) as bag:
+        for _raw, msg in bag.decoded("/soft_arm/ground_truth/joint_states"):
+            k = round((msg.header.stamp.sec * NS + msg.header.stamp.nanosec) / (NS / 100))
+            rows[k] = np.array(msg.position)
+    return rows
+
+
+def test_lockstep_run_converges_and_matches_offline(script_env, tmp_path):
+    from soft_dosmc_ros.core.simulation.closed_loop import run_closed_loop
+    from soft_dosmc_ros.core.simulation.scenario import load_scenario
+
+    logs, bag = tmp_path / "logs", tmp_path / "bag"
+    result = run_script([SCENARIO, "--lockstep", "--duration", "3", "--log-dir", logs,
+                         "--record", bag], script_env, timeout=100)
+    assert result.returncode == 0, result.stderr[-4000:]
+    for node in GRAPH + ("recorder_node",):
+        assert (logs / f"{node}.log").is_file(), node
+        assert f"READY {node}" in (logs / f"{node}.log").read_text()
+    plant_log = (logs / "sim_plant_node.log").read_text()
+    done = re.search(r"SIM DONE t=([\d.]+) s ticks=(\d+).*wall=([\d.]+) s", plant_log)
+    assert done and int(done.group(2)) == 300, plant_log[-2000:]
+    assert "unanswered" not in plant_log
+    print(f"lockstep: 3.0 sim s in {done.group(3)} wall s")
+    assert f"logs: {logs}" in result.stderr and f"bag: {bag}" in result.stderr
+
+    sc = load_scenario(SCENARIO)
+    offline = run_closed_loop(sc, duration_s=3.0)
+    q_off = offline.series["q_full"]
+    rows = ground_truth(bag)
+    assert len(rows) > 250                    # the recorder may miss the very first samples
+    diff = max(np.abs(rows[k] - q_off[k]).max() for k in rows)
+    print(f"lockstep vs run_closed_loop: max |dq| = {diff:.3g} rad over {len(rows)} ticks")
+    assert diff < OFFLINE_TOL
+
+    # converging toward the reference: seg2 error at the end well below the initial one
+    idx = sc.controlled_index
+    q_d = sc.reference.at(0.0)[0]
+    first, last = min(rows), max(rows)
+    e0 = np.linalg.norm(rows[first][idx] - q_d)
+    e1 = np.linalg.norm(rows[last][idx] - q_d)
+    assert e1 < 0.1 * e0, (e0, e1)
+
+
+def test_realtime_ctrl_c_stops_every_node(script_env, tmp_path):
+    logs = tmp_path / "logs"
+    proc = subprocess.Popen(["bash", str(SCRIPT), str(SCENARIO), "--duration", "60",
+                             "--log-dir", str(logs)], env=script_env, cwd=str(REPO),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        ros_harness.wait_until(lambda: (logs / "sim_plant_node.log").is_file()
+                               and "READY sim_plant_node" in (logs / "sim_plant_node.log").read_text(),
+                               60.0, interval=0.1, message="the plant READY")
+        time.sleep(1.0)   # let it run a little in realtime
+        os.kill(proc.pid, signal.SIGINT)
+        _out, err = proc.communicate(timeout=40)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+    assert proc.returncode == 130, err[-3000:]
+    pids = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)", err)]
+    assert len(pids) == len(GRAPH)
+    for pid in pids:
+        assert not os.path.exists(f"/proc/{pid}"), f"pid {pid} still running"
+    for node in GRAPH:
+        assert "shutdown requested by SIGINT" in (logs / f"{node}.log").read_text(), node
+
+
+def test_usage_errors(script_env, tmp_path):
+    missing = run_script([tmp_path / "nope.yaml"], script_env, timeout=30)
+    assert missing.returncode == 2 and "no such file" in missing.stderr
+    existing = tmp_path / "bag"
+    existing.mkdir()
+    refused = run_script([SCENARIO, "--record", existing], script_env, timeout=30)
+    assert refused.returncode == 2 and "refuses to overwrite" in refused.stderr
+    bad = run_script([SCENARIO, "--duration", "-1"], script_env, timeout=30)
+    assert bad.returncode == 2 and "--duration" in bad.stderr
+    unknown = run_script([SCENARIO, "--bogus"], script_env, timeout=30)
+    assert unknown.returncode == 2 and "unknown option" in unknown.stderr
