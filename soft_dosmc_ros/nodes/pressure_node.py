@@ -1,0 +1,205 @@
+"""Generalized forces of the controlled coordinates -> chamber pressures (``PressureMapper``).
+
+Input: ``topics.generalized_forces`` (``/soft_arm/generalized_forces``, ``JointState``, effort =
+``tau`` of the controlled coordinates, by name). Output: ``topics.pressure_command``
+(``/soft_arm/pressure_command``, ``std_msgs/Float64MultiArray``, Pa, one value per actuator of
+the FULL arm; actuators the controller does not see get the base pressure).
+
+Every valid ``tau`` is mapped and published at once (event-driven, no added delay). Safety:
+
+* a non-finite or malformed ``tau`` publishes the vent command (all zeros) at once and does
+  not count as a valid input for the watchdog;
+* watchdog on the steady clock (``time.monotonic``, independent of ``use_sim_time``): once a
+  valid ``tau`` has been seen, if none arrives for ``pressure.watchdog_timeout_s`` (0.1 s) the
+  node publishes the safe command (``pressure.on_stale``: ``vent`` = zeros, default, or
+  ``hold`` = the last valid command) immediately and then every ``1 / scenario.rate_hz`` until
+  valid ``tau`` returns; the check runs every quarter period, so the safe command follows the
+  last valid ``tau`` within ``timeout + period / 4``. Before the first valid ``tau`` nothing is
+  published (the pressure driver starts vented and has its own watchdog; unsolicited commands
+  would also confuse a lockstep simulation);
+* no non-finite value is ever published (each outgoing command is checked; vent otherwise);
+* on shutdown (SIGINT/SIGTERM) the vent command is published and its delivery awaited.
+
+Parameters: ``/**`` ``scenario.rate_hz``, ``scenario.controlled_segments``, ``arm.*``; own
+``pressure.base_pressure_bar`` (0.0), ``pressure.watchdog_timeout_s`` (0.1),
+``pressure.on_stale`` (vent | hold); ``topics.*``. All start-up only.
+
+Run: ``python -m soft_dosmc_ros.nodes.pressure_node --ros-args --params-file FILE``.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+from rcl_interfaces.msg import SetParametersResult
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from ..core.actuation.mapper import PressureMapper
+from ..core.config import Section
+from ..core.errors import ConfigError
+from ..core.model import arm_from_section
+from ..core.params import ParamSpec
+from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node
+from .conversions import float_array, from_joint_state, stamp_to_ns
+
+NODE_NAME = "pressure_node"
+BAR = 1.0e5
+GROUPS = {"scenario", "arm", "pressure", "topics", "use_sim_time", "qos_overrides",
+          "start_type_description_service"}
+
+SPECS = (
+    ParamSpec("base_pressure_bar", "float", 0.0, "pressure of chambers at zero torque and of "
+              "chambers outside the controlled segments, bar", low=0.0, high=100.0),
+    ParamSpec("watchdog_timeout_s", "float", 0.1, "no valid generalized forces for this long "
+              "(steady clock) -> safe command", low=0.0, high=60.0, positive=True),
+    ParamSpec("on_stale", "str", "vent", "safe command when stale: vent (zeros) or hold (last "
+              "valid command)", choices=("vent", "hold")),
+)
+
+
+def _reject_unknown_groups(node: SoftArmNode, allowed: set) -> None:
+    extra = sorted({name.split(".")[0] for name in node.get_parameters_by_prefix("")} - allowed)
+    if extra:
+        raise ConfigError(f"unknown parameter group(s) for {node.get_name()}: "
+                          + ", ".join(extra) + f" (expected {sorted(allowed)})")
+
+
+class PressureNode(SoftArmNode):
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
+        _reject_unknown_groups(self, GROUPS)
+        arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
+        scenario = Section(self.param_tree("scenario"), "scenario")
+        self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
+        segments = scenario.str_list("controlled_segments", list(arm.segment_names))
+        controlled = arm.subarm(segments)
+        self.names = list(controlled.coordinate_names)
+        index = [arm.coordinate_names.index(c) for c in controlled.coordinate_names]
+        cfg = self.declare_specs("pressure", SPECS)
+        self.mapper = PressureMapper(arm, index, cfg["base_pressure_bar"] * BAR)
+        self.timeout_ns = int(cfg["watchdog_timeout_s"] * 1e9)
+        self.hold = cfg["on_stale"] == "hold"
+        self.period_ns = int(round(1e9 / self.rate_hz))
+        self.vent = self.mapper.vent()
+
+        self.pub = self.create_publisher(
+            Float64MultiArray, self.declare_topic("pressure_command", "/soft_arm/pressure_command"),
+            CONTROL_QOS)
+        self.subscribe(JointState, self.declare_topic("generalized_forces",
+                                                      "/soft_arm/generalized_forces"),
+                       self._on_tau, watch_timeout_s=cfg["watchdog_timeout_s"],
+                       watch_name="generalized_forces")
+        self.last_valid_ns = None          # steady clock of the last valid tau
+        self.last_command = None           # last command computed from a valid tau
+        self.stale = False
+        self.last_safe_ns = 0
+        self.published = None
+        self.counts = {"commands": 0, "invalid_tau": 0, "vented_invalid": 0, "stale_events": 0,
+                       "safe_commands": 0, "non_finite_blocked": 0}
+        check = min(self.period_ns, self.timeout_ns) / 4.0 * 1e-9
+        self.every(check, self._watchdog, steady=True, name="watchdog")
+        self.diagnostics = Diagnostics(self)
+        self.diagnostics.add_watch(self.watches["generalized_forces"])
+        self.diagnostics.add_task(self._diag)
+        self.add_on_set_parameters_callback(self._read_only)
+
+    def _read_only(self, parameters) -> SetParametersResult:
+        for p in parameters:
+            if p.name != "use_sim_time":
+                return SetParametersResult(successful=False, reason=(
+                    f"{p.name}: read at start-up only; restart {NODE_NAME} to change it"))
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ output
+    def _publish(self, command: np.ndarray) -> None:
+        if command.shape != (self.mapper.m,) or not np.isfinite(command).all():
+            self.counts["non_finite_blocked"] += 1
+            command = self.vent
+        self.pub.publish(float_array(command))
+        self.published = command
+
+    def _safe_command(self) -> np.ndarray:
+        if self.hold and self.last_command is not None:
+            return self.last_command
+        return self.vent
+
+    # ------------------------------------------------------------------ input
+    def _on_tau(self, msg: JointState) -> None:
+        now = time.monotonic_ns()
+        watch = self.watches["generalized_forces"]
+        latency = (self.get_clock().now().nanoseconds - stamp_to_ns(msg.header.stamp)) * 1e-9
+        if math.isfinite(latency):
+            watch.latency_s = latency if watch.latency_s is None else \
+                watch.latency_s + watch.alpha * (latency - watch.latency_s)
+        try:
+            tau = from_joint_state(msg, self.names).effort
+        except ValueError:
+            tau = None
+        if tau is None or not np.isfinite(tau).all():
+            self.counts["invalid_tau"] += 1
+            self.counts["vented_invalid"] += 1
+            self.last_command = None          # "hold" must not re-apply a pre-fault command
+            self._publish(self.vent)          # never let a bad request reach a valve
+            return
+        command, vented = self.mapper.inputs(tau)
+        if vented or not np.isfinite(command).all():
+            self.counts["invalid_tau"] += 1
+            self.counts["vented_invalid"] += 1
+            self.last_command = None
+            self._publish(self.vent)
+            return
+        self.last_valid_ns = now
+        self.last_command = command
+        if self.stale:
+            self.get_logger().info("generalized forces back: resuming commands")
+            self.stale = False
+        self._publish(command)
+        self.counts["commands"] += 1
+
+    def _watchdog(self) -> None:
+        if self.last_valid_ns is None:
+            return                                # not armed before the first valid tau
+        now = time.monotonic_ns()
+        if now - self.last_valid_ns <= self.timeout_ns:
+            return
+        if not self.stale:
+            self.stale = True
+            self.counts["stale_events"] += 1
+            self.get_logger().warn(f"no valid generalized forces for "
+                                   f"{(now - self.last_valid_ns) * 1e-9:.3f} s: "
+                                   f"{'holding' if self.hold else 'venting'}")
+        elif now - self.last_safe_ns < self.period_ns * 0.9:
+            return
+        self.last_safe_ns = now
+        self._publish(self._safe_command())
+        self.counts["safe_commands"] += 1
+
+    def on_shutdown(self) -> None:
+        self.publish_final(self.pub, float_array(self.vent))
+
+    def _diag(self):
+        values = dict(self.counts)
+        values["stale"] = str(self.stale).lower()
+        values["on_stale"] = "hold" if self.hold else "vent"
+        values["pressure_command.subscribers"] = self.pub.get_subscription_count()
+        if self.published is not None:
+            values["last_command_pa"] = np.array2string(self.published, precision=1)
+        if self.last_valid_ns is None:
+            return Diagnostics.WARN, "waiting for the first generalized forces", values
+        if self.stale:
+            return Diagnostics.ERROR, ("stale generalized forces: "
+                                       + ("holding the last command" if self.hold else "vented")), values
+        return Diagnostics.OK, "", values
+
+
+def main(args=None) -> int:
+    return run_node(PressureNode, args=args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
