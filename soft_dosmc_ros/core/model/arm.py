@@ -28,7 +28,7 @@ import numpy as np
 from numpy.polynomial.legendre import leggauss
 
 from ..errors import DimensionError
-from .pcc import _scale13, local_jets, local_jets_first, local_transform
+from .pcc import _scale13, local_jets_first, local_jets_rates, local_transform
 from .terms import ModelTerms
 
 _TRACKED_ALL = [0, 1, 3]   # columns of the 4x4 transform: R e_x, R e_y, position
@@ -162,11 +162,15 @@ class Arm:
             per_col = {0: rot, 1: rot, 3: seg.mass_kg}
             weights.append(np.outer(gw, [per_col[c] for c in tracked]))
         self._w = np.concatenate(weights)                           # (N_total, n_cols)
-        self._sqrt_w = np.sqrt(self._w)[:, None, None, :]          # for (N, n, 3, cols)
+        self._sqrt_w = np.sqrt(self._w)[:, None, :]                # for (..., N, 3, cols)
         pos = tracked.index(3)
         self._pos_col = pos
         mass_w = self._w[:, pos]
         self._grav_w = mass_w[:, None] * self.gravity_base[None, :]  # (N_total, 3)
+        # -sqrt(w) g on the position column, zero on the rotation columns: (N*3*c,)
+        grav = np.zeros((len(mass_w), 3, len(tracked)))
+        grav[:, :, pos] = -np.sqrt(mass_w)[:, None] * self.gravity_base[None, :]
+        self._grav_rhs = grav.reshape(-1)
         # Segments sharing extensibility are evaluated in one vectorised call.
         self._groups = []
         self._group_index = {}
@@ -307,16 +311,18 @@ class Arm:
         n, nq = self.n, self._nq
         n_nodes = nq * len(self.segments)
         T_all = np.empty((M, n_nodes, 4, 4))
-        dT_all = np.zeros((M, n_nodes, n, 4, 4))
+        # Partials are stored coordinate-major, (M, n, N, 4, 4), so that the flattened
+        # Jacobian used for B is a contiguous reshape.
+        dT_all = np.zeros((M, n, n_nodes, 4, 4))
         Tdd_all = np.empty((M, n_nodes, 4, 4))
-        Jd_all = np.zeros((M, n_nodes, n, 4, 4)) if jdot else None
+        Jd_all = np.zeros((M, n, n_nodes, 4, 4)) if jdot else None
         local = [None] * len(self.segments)
+        last = len(self.segments) - 1
         for ext, idx, L0, d in self._groups:
             ql = q[:, self._group_index[ext]].reshape(M, len(idx), -1)
             qdl = qd[:, self._group_index[ext]].reshape(M, len(idx), -1)
-            L, dL, dLd = local_jets(ql, qdl, self._sigma, L0, d, ext, self._scale13[ext])
-            Ld = np.einsum("mgNkab,mgk->mgNab", dL, qdl)
-            Ldd = np.einsum("mgNkab,mgk->mgNab", dLd, qdl)
+            L, dL, dLd, Ld, Ldd = local_jets_rates(ql, qdl, self._sigma, L0, d, ext,
+                                                   self._scale13[ext])
             for j, i in enumerate(idx):
                 local[i] = (L[:, j], dL[:, j], dLd[:, j], Ld[:, j], Ldd[:, j])
         left = None        # stacked [X, dX_0 .. dX_{p-1}, Xdd, Xd] of the previous tip
@@ -327,33 +333,34 @@ class Arm:
             nodes = slice(i * nq, (i + 1) * nq)
             sl = self.slices[i]
             if left is None:
-                XL, own, Tdd, Td = L, dL, Ldd, Ld
+                XL, own, Tdd, Td = L, dL, Ldd, Ld[:, nq]
                 prior = None
             else:
                 T = left[:, None] @ L[:, :, None]                 # (M, N+1, p+3, 4, 4)
                 XL = T[:, :, 0]
                 prior = T[:, :, 1:p + 1]
                 X, Xd = left[:, 0], left[:, p + 2]
-                right = np.concatenate([dL, Ldd[:, :, None], (2.0 * Ld)[:, :, None]], axis=2)
+                right = np.concatenate([dL, Ldd[:, :, None], Ld[:, :, None]], axis=2)
                 XR = X[:, None, None] @ right                     # (M, N+1, k+2, 4, 4)
                 own = XR[:, :, :k]
-                Tdd = T[:, :, p + 1] + XR[:, :, k] + Xd[:, None] @ (2.0 * Ld)
-                Td = T[:, :, p + 2] + 0.5 * XR[:, :, k + 1]
-                dT_all[:, nodes, :p] = prior[:, :nq]
+                Tdd = T[:, :, p + 1] + XR[:, :, k] + 2.0 * (Xd[:, None] @ Ld)
+                Td = None if i == last else T[:, nq, p + 2] + XR[:, nq, k + 1]
+                dT_all[:, :p, nodes] = np.moveaxis(prior[:, :nq], 2, 1)
             T_all[:, nodes] = XL[:, :nq]
             Tdd_all[:, nodes] = Tdd[:, :nq]
-            dT_all[:, nodes, sl] = own[:, :nq]
+            dT_all[:, sl, nodes] = np.moveaxis(own[:, :nq], 2, 1)
             if jdot:
                 dXd = self._jdot_segment(Jd_all, i, nodes, left, p, L, dL, dLd, Ld, dXd)
-            tip = [XL[:, nq, None]]
-            if prior is not None:
-                tip.append(prior[:, nq])
-            tip += [own[:, nq], Tdd[:, nq, None], Td[:, nq, None]]
-            left = np.concatenate(tip, axis=1)
+            if i < last:                        # the tip is the prefix of the next segment
+                tip = [XL[:, nq, None]]
+                if prior is not None:
+                    tip.append(prior[:, nq])
+                tip += [own[:, nq], Tdd[:, nq, None], Td[:, None]]
+                left = np.concatenate(tip, axis=1)
             p += k
         cols = self._cols
         V = T_all[..., :3, :][..., cols]
-        J = dT_all[..., :3, :][..., cols]
+        J = dT_all[..., :3, :][..., cols]                  # (M, n, N, 3, c), contiguous
         Acc = Tdd_all[..., :3, :][..., cols]
         Jd = Jd_all[..., :3, :][..., cols] if jdot else None
         return V, J, Acc, Jd
@@ -364,14 +371,14 @@ class Arm:
         nq = self._nq
         if left is None:
             own = dLd
-            Jd[:, nodes, self.slices[i]] = own[:, :nq]
+            Jd[:, self.slices[i], nodes] = np.moveaxis(own[:, :nq], 2, 1)
             return own[:, nq]
         X, Xd = left[:, 0], left[:, p + 2]
         dX_prev = left[:, 1:p + 1]
         prior = dXd_prev[:, None] @ L[:, :, None] + dX_prev[:, None] @ Ld[:, :, None]
         own = Xd[:, None, None] @ dL + X[:, None, None] @ dLd
-        Jd[:, nodes, :p] = prior[:, :nq]
-        Jd[:, nodes, self.slices[i]] = own[:, :nq]
+        Jd[:, :p, nodes] = np.moveaxis(prior[:, :nq], 2, 1)
+        Jd[:, self.slices[i], nodes] = np.moveaxis(own[:, :nq], 2, 1)
         return np.concatenate([prior[:, nq], own[:, nq]], axis=1)
 
     def node_kinematics(self, q, qd) -> NodeKinematics:
@@ -379,18 +386,19 @@ class Arm:
         q = self._check("q", q)
         qd = self._check("qd", qd)
         V, J, A, _ = self._chain(q[None], qd[None])
-        return NodeKinematics(V[0], J[0], A[0])
+        return NodeKinematics(V[0], np.moveaxis(J[0], 0, 1), A[0])
 
     def _terms_batch(self, q: np.ndarray, qd: np.ndarray):
         _, J, Acc, _ = self._chain(q, qd)
         M = q.shape[0]
-        Jw = J * self._sqrt_w                                        # (M, N, n, 3, c)
-        Jf = np.moveaxis(Jw, 2, 1).reshape(M, self.n, -1)
+        Jf = (J * self._sqrt_w).reshape(M, self.n, -1)              # (M, n, N*3*c)
         B = Jf @ np.swapaxes(Jf, 1, 2)
-        Aw = (Acc * self._sqrt_w[:, 0]).reshape(M, -1, 1)
-        Cqd = (Jf @ Aw)[..., 0]
-        G = -np.einsum("mNir,Nr->mi", J[..., self._pos_col], self._grav_w)
-        return B, Cqd, G
+        # C qd = sum w J^T acc and G = -sum m J_t^T g share one product with sqrt(w) J.
+        rhs = np.empty((M, Jf.shape[2], 2))
+        rhs[..., 0] = (Acc * self._sqrt_w).reshape(M, -1)
+        rhs[..., 1] = self._grav_rhs
+        out = Jf @ rhs
+        return B, out[..., 0], out[..., 1]
 
     def dynamics_batch(self, q, qd):
         """``B (M, n, n)``, ``Cqd (M, n)``, ``G (M, n)`` for a batch of states ``(M, n)``."""
@@ -437,8 +445,8 @@ class Arm:
         q = self._check("q", q)
         qd = self._check("qd", qd)
         _, J, _, Jd = self._chain(q[None], qd[None], jdot=True)
-        w = self._w[None, :, None, None, :]
-        return np.einsum("mNirc,mNjrc->mij", J * w, Jd)[0]
+        w = self._w[None, None, :, None, :]
+        return np.einsum("miNrc,mjNrc->mij", J * w, Jd)[0]
 
     def dynamics(self, q, qd) -> dict:
         """``B, C, G, K, D, A`` of equation (1) as a dict (``K``, ``D`` diagonal matrices)."""
@@ -463,6 +471,18 @@ class Arm:
 
 
 # ----------------------------------------------------------------------- local IK
+def _solve_small_spd(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve a batch of 2x2 (closed form) or larger (LAPACK) SPD systems ``A x = b``."""
+    if A.shape[-1] == 2:
+        a, c, e = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
+        det = a * e - c * c
+        x = np.empty_like(b)
+        x[:, 0] = (e[:, None] * b[:, 0] - c[:, None] * b[:, 1]) / det[:, None]
+        x[:, 1] = (a[:, None] * b[:, 1] - c[:, None] * b[:, 0]) / det[:, None]
+        return x
+    return np.linalg.solve(A, b)
+
+
 def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, iterations: int,
               hint: np.ndarray | None = None):
     """Segment-local IK for a group ``rel (g, 4, 4)``; returns ``q (g, k)``, residual (g,).
@@ -482,9 +502,11 @@ def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, 
     k = 3 if extensible else 2
     q = np.empty((len(rel), k))
     q[:, :2] = (d * ratio)[:, None] * v
-    if hint is not None:
+    if hint is not None and np.any(np.einsum("gi,gi->g", hint[:, :2], hint[:, :2])
+                                   > (0.5 * np.pi * d) ** 2):
         # The mirror branch: bend the other way by 2 pi - theta. Keep whichever is closer to
-        # the previous estimate (continuity through theta = pi).
+        # the previous estimate (continuity through theta = pi); only relevant when the
+        # previous estimate was bent more than a quarter turn.
         D = np.hypot(q[:, 0], q[:, 1])
         unit = np.where(D[:, None] > 1e-12, q[:, :2] / np.where(D > 1e-12, D, 1.0)[:, None], 0.0)
         mirror = -unit * (2.0 * np.pi * d - D)[:, None]
@@ -512,7 +534,7 @@ def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, 
                             axis=2)                                 # (g, k, 12)
         JJ = Jr @ np.swapaxes(Jr, 1, 2)
         Jtr = Jr @ r[:, :, None]
-        delta = np.linalg.solve(JJ + 1e-14 * np.eye(k), Jtr)
+        delta = _solve_small_spd(JJ, Jtr)
         q = q - delta[:, :, 0]
         if step == iterations - 1:
             r = r - (np.swapaxes(Jr, 1, 2) @ delta)[:, :, 0]

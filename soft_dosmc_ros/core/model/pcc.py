@@ -215,6 +215,15 @@ _TAYLOR13[:, 7:13] = _TAYLOR.T
 _ORDER13 = np.r_[0, 1:7, 1:7]
 
 
+def _powers(x: np.ndarray, count: int) -> np.ndarray:
+    """``[1, x, x^2, ..., x^(count-1)]`` on a new last axis, by repeated products (one
+    ``multiply.accumulate`` call instead of ``count`` float powers)."""
+    out = np.empty(x.shape + (count,))
+    out[..., 0] = 1.0
+    out[..., 1:] = x[..., None]
+    return np.multiply.accumulate(out, axis=-1)
+
+
 def _scale13(d: np.ndarray) -> np.ndarray:
     """Factors turning ``[1, f1.., g1..]`` of ``x = u/d^2`` into ``[1, F, F', F'', G, G', G'']``
     of ``u`` and the same times ``d``: shape ``d.shape + (13,)``. Depends on ``d`` only."""
@@ -233,13 +242,13 @@ def _jets(a, b, ell, d, first_only: bool = False, scale13=None) -> np.ndarray:
         scale13 = _scale13(d)
     x = (a * a + b * b) / (d * d)
     if x.size and x.max() < _X_SERIES_ONLY:
-        fx = (x[..., None] ** _POWERS) @ _TAYLOR13
+        fx = _powers(x, _N_TAYLOR) @ _TAYLOR13
     else:
         fx = np.moveaxis(bend_functions(x), 0, -1)[..., _ORDER13 - 1]
         fx[..., 0] = 1.0
     lf1 = fx * scale13
     lf = np.concatenate([lf1, lf1 * ell[..., None]], axis=-1)
-    ab = ((a[..., None] ** _POW)[..., :, None] * (b[..., None] ** _POW)[..., None, :])
+    ab = _powers(a, 5)[..., :, None] * _powers(b, 5)[..., None, :]
     f = ab.reshape(a.shape + (25,))[..., _FLAT[0]] * lf[..., _FLAT[1]]
     if first_only:
         return (f @ _FEATURES_FIRST).reshape(f.shape[:-1] + (4, 4, 4))
@@ -285,6 +294,18 @@ def local_jets(q_local: np.ndarray, qd_local: np.ndarray, sigma: np.ndarray, len
     dLd = (Rm @ flat).reshape(Rm.shape[:-1] + (4, 4))
     dL = E[..., 1:1 + k, :, :] * sigma[:, None, None, None]
     return E[..., 0, :, :], dL, dLd
+
+
+def local_jets_rates(q_local, qd_local, sigma, length, d, extensible, scale13=None):
+    """:func:`local_jets` plus the contractions along ``qd_local``: returns
+    ``L, dL, dLd, Ld, Ldd`` with ``Ld = sum_j dL_j qd_j`` and ``Ldd = sum_j dLd_j qd_j``
+    (each ``(..., N, 4, 4)``), computed as small matrix products."""
+    L, dL, dLd = local_jets(q_local, qd_local, sigma, length, d, extensible, scale13)
+    k = dL.shape[-3]
+    w = np.broadcast_to(qd_local[..., None, None, :], dL.shape[:-3] + (1, k))
+    Ld = (w @ dL.reshape(dL.shape[:-2] + (16,))).reshape(dL.shape[:-3] + (4, 4))
+    Ldd = (w @ dLd.reshape(dLd.shape[:-2] + (16,))).reshape(dL.shape[:-3] + (4, 4))
+    return L, dL, dLd, Ld, Ldd
 
 
 def local_jets_first(q_local: np.ndarray, length: np.ndarray, d: np.ndarray, extensible: bool):

@@ -27,6 +27,26 @@ from ..model import Arm, arm_from_section
 from .reference import ReferenceSchedule, load_reference
 
 CONTROLLERS = ("dosmc", "dosmc_nosat", "gc_pid", "ismc")
+# Keys a node reads itself (timing, safety, topics): allowed in the file, not used offline.
+_NODE_ONLY = {
+    "ik_node": ("topics", "use_sim_time"),
+    "observer_node": ("topics", "use_sim_time"),
+    "controller_node": ("topics", "use_sim_time", "sync_reference", "reference_timeout_s"),
+    "pressure_node": ("topics", "use_sim_time"),
+    "reference_node": ("topics", "use_sim_time", "publish_mode", "time_origin"),
+    "sim_plant_node": ("topics", "use_sim_time", "lockstep"),
+}
+_PRESSURE_NODE_ONLY = ("watchdog_timeout_s", "on_stale")
+_PLANT_NODE_ONLY = ("mode", "duration_s", "exit_at_end", "command_timeout_s",
+                    "lockstep_timeout_s", "reference_timeout_s", "wait_for_reference",
+                    "skip_incomplete", "start_delay_s", "frame_id")
+
+
+def _node_section(document: dict, node: str) -> Section:
+    section = Section(_section(document, node), "")
+    for key in _NODE_ONLY.get(node, ()):
+        section.raw(key, None)
+    return section
 NODE_SECTIONS = ("ik_node", "observer_node", "controller_node", "pressure_node",
                  "reference_node", "sim_plant_node")
 BAR = 1.0e5
@@ -123,29 +143,31 @@ def load_scenario(source: Any) -> Scenario:
     controlled = arm.subarm(controlled_segments)
     index = np.array([arm.coordinate_names.index(c) for c in controlled.coordinate_names])
 
-    ik = Section(_section(document, "ik_node"), "")
+    ik = _node_section(document, "ik_node")
     velocity = dict(ik.raw("velocity", {}) or {})
     ik_section = ik.section("ik", optional=True)
     ik_iterations = ik_section.int("iterations", 1, min=0, max=20)
     ik_section.finish()
     ik.finish()
 
-    obs = Section(_section(document, "observer_node"), "")
+    obs = _node_section(document, "observer_node")
     observer = dict(obs.raw("observer", {}) or {})
     obs.finish()
 
-    ctl = Section(_section(document, "controller_node"), "")
+    ctl = _node_section(document, "controller_node")
     controller = ctl.str("controller", "dosmc", choices=CONTROLLERS)
     gains = {law: dict(ctl.raw(law, {}) or {}) for law in ("dosmc", "gc_pid", "ismc")}
     ctl.finish()
 
-    pr = Section(_section(document, "pressure_node"), "")
+    pr = _node_section(document, "pressure_node")
     pressure = pr.section("pressure", optional=True)
     base = pressure.float("base_pressure_bar", 0.0, min=0.0) * BAR
+    for key in _PRESSURE_NODE_ONLY:
+        pressure.raw(key, None)
     pressure.finish()
     pr.finish()
 
-    ref = Section(_section(document, "reference_node"), "")
+    ref = _node_section(document, "reference_node")
     reference = load_reference(ref.section("reference"))
     ref.finish()
     unknown = set(reference.coordinates) - set(controlled.coordinate_names)
@@ -156,7 +178,7 @@ def load_scenario(source: Any) -> Scenario:
         raise ConfigError(f"reference.coordinates: expected {list(controlled.coordinate_names)} "
                           f"(the controlled coordinates, in order), got {list(reference.coordinates)}")
 
-    pl = Section(_section(document, "sim_plant_node"), "")
+    pl = _node_section(document, "sim_plant_node")
     plant = _plant(pl.section("plant", optional=True), arm)
     pl.finish()
 
@@ -182,6 +204,8 @@ def _plant(section: Section, arm: Arm) -> PlantConfig:
         initial = section.vector("initial_q", size=arm.n, broadcast=False)
     regulator = dict(section.raw("regulator", {}) or {})
     mocap = dict(section.raw("mocap", {}) or {})
+    for key in _PLANT_NODE_ONLY:
+        section.raw(key, None)
     section.finish()
     if disturbance == "paper" and not all(s.extensible for s in arm.segments):
         raise ConfigError("plant.disturbance: 'paper' is defined for the paper's extensible "

@@ -1,0 +1,155 @@
+"""Latency and load of the node graph in real time: prints figures, asserts nothing.
+
+    python benchmarks/node_latency.py [--scenario FILE] [--duration S] [--controller NAME]
+
+Starts sim_plant_node (real-time mode), ik_node, observer_node, controller_node,
+pressure_node and reference_node on the scenario, on a private ROS_DOMAIN_ID, and listens in
+this process to the mocap of the last segment and to /soft_arm/pressure_command. For each
+pressure command, the latency is its arrival time minus the header stamp of the newest mocap
+frame received before it (both on the system clock: the plant stamps with the wall clock in
+real-time mode). A *missed tick* is a mocap frame followed by the next one with no pressure
+command in between. CPU per node is user+system time from /proc over the measured window.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from soft_dosmc_ros.core.simulation.scenario import load_scenario  # noqa: E402
+from soft_dosmc_ros.nodes import resolve_executable  # noqa: E402
+
+NODES = ("reference_node", "pressure_node", "controller_node", "observer_node", "ik_node",
+         "sim_plant_node")
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenario", default=str(ROOT / "config" / "paper_experiment.yaml"))
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--controller", default="dosmc")
+    parser.add_argument("--warmup", type=float, default=3.0)
+    args = parser.parse_args(argv)
+    scenario = load_scenario(args.scenario)
+    last_body = scenario.arm.segments[-1].rigid_body
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", str(random.randint(150, 200)))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"],
+                      ROS_AUTOMATIC_DISCOVERY_RANGE=env["ROS_AUTOMATIC_DISCOVERY_RANGE"])
+    logs = Path(tempfile.mkdtemp(prefix="node_latency."))
+    total = args.warmup + args.duration + 5.0
+    procs = {}
+    for name in NODES:
+        cmd = resolve_executable(name) + ["--ros-args", "--params-file", args.scenario]
+        if name == "controller_node":
+            cmd += ["-p", f"controller:={args.controller}"]
+        if name == "sim_plant_node":
+            cmd += ["-p", f"plant.duration_s:={total}"]
+        log = (logs / f"{name}.log").open("w")
+        procs[name] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                       start_new_session=True)
+
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import qos_profile_sensor_data
+    from std_msgs.msg import Float64MultiArray
+
+    rclpy.init()
+    node = rclpy.create_node("latency_probe")
+    lock = threading.Lock()
+    frames, commands = [], []
+
+    def on_pose(msg):
+        with lock:
+            frames.append((time.time(), msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec))
+
+    def on_command(msg):
+        with lock:
+            commands.append(time.time())
+
+    node.create_subscription(PoseStamped, f"/vrpn_mocap/{last_body}/pose", on_pose,
+                             qos_profile_sensor_data)
+    node.create_subscription(Float64MultiArray, "/soft_arm/pressure_command", on_command, 50)
+    from rclpy.executors import SingleThreadedExecutor
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
+    try:
+        deadline = time.time() + 60.0
+        while time.time() < deadline and len(commands) < 10:
+            time.sleep(0.1)
+        if not commands:
+            print(f"no pressure command arrived; node logs in {logs}")
+            return 1
+        time.sleep(args.warmup)
+        with lock:
+            frames.clear()
+            commands.clear()
+        cpu0 = {n: cpu_seconds(p.pid) for n, p in procs.items()}
+        t0 = time.time()
+        time.sleep(args.duration)
+        t1 = time.time()
+        cpu1 = {n: cpu_seconds(p.pid) for n, p in procs.items()}
+        with lock:
+            f = np.array(frames)
+            c = np.array(commands)
+    finally:
+        for p in procs.values():
+            try:
+                os.killpg(p.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+        for p in procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    recv, stamps = f[:, 0], f[:, 1]
+    lat = []
+    for tc in c:
+        i = np.searchsorted(recv, tc) - 1
+        if i >= 0:
+            lat.append(tc - stamps[i])
+    lat = np.array(lat) * 1e3
+    answered = np.searchsorted(c, recv)               # index of first command after frame i
+    missed = int(np.sum(answered[1:] == answered[:-1]))
+    rate = len(f) / (t1 - t0)
+    print(f"scenario {scenario.name}, controller {args.controller}, {args.duration:.0f} s, "
+          f"mocap {rate:.1f} Hz ({len(f)} frames), {len(c)} pressure commands")
+    print("| figure | value |")
+    print("|---|---|")
+    print(f"| latency mocap stamp -> pressure command, p50 | {np.percentile(lat, 50):.2f} ms |")
+    print(f"| latency p99 | {np.percentile(lat, 99):.2f} ms |")
+    print(f"| latency max | {lat.max():.2f} ms |")
+    print(f"| missed ticks (frames with no command) | {missed} of {len(f)} |")
+    for name in NODES:
+        share = (cpu1[name] - cpu0[name]) / (t1 - t0) * 100.0
+        print(f"| CPU {name} | {share:.1f} % of one core |")
+    print(f"(node logs in {logs})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
