@@ -145,3 +145,13 @@ sim_plant_node:
         rotation_noise_rad: 0.002
         latency_s: 0.004
         drop_probability: 0.01
+
+# Hardware only (scripts/run_hardware.sh): valve channels of the four chambers p1..p4 on the
+# Festo VTEM and the hard pressure ceiling the driver never exceeds (the scenario's limits).
+vtem_driver_node:
+  ros__parameters:
+    vtem:
+      port: 502
+      valves: [0, 1, 2, 3]
+      max_pressure_mbar: [550.0, 550.0, 450.0, 450.0]
+      watchdog_timeout_s: 0.1

@@ -1,0 +1,129 @@
+#!/usr/bin/env bash
+# scripts/run_hardware.sh - the control graph on the real arm: vtem_driver_node replaces
+# sim_plant_node, mocap comes from the lab's driver; nothing else changes.
+#
+# Usage
+#   scripts/run_hardware.sh SCENARIO --vtem HOST[:PORT] [--controller NAME] [--record DIR]
+#                           [--duration S] [--log-dir DIR] [--mocap-timeout S]
+#   scripts/run_hardware.sh SCENARIO --emulate [--controller NAME] [--record DIR] ...
+#
+# Contract
+#   * Starts (own process groups, `--ros-args --params-file SCENARIO`, one log each):
+#     [recorder_node], reference_node, pressure_node, controller_node, observer_node,
+#     ik_node, then vtem_driver_node (-p vtem.host/port from --vtem); the driver vents,
+#     acknowledges errors and enables regulation before it reports READY.
+#   * Refuses to start the controller (exit 3) unless every mocap topic of the scenario
+#     (/vrpn_mocap/<rigid_body>/pose, best effort) delivers frames within --mocap-timeout
+#     (default 5 s).
+#   * --emulate: runs vtem_emulator on a free loopback port and a mocap stand-in: the
+#     simulated arm (sim_plant_node, real time) driven by the *emulator's actual pressures*
+#     (/soft_arm/pressure_measured from the driver), so the whole hardware path runs here.
+#   * Runs for --duration seconds (default: until Ctrl-C). On Ctrl-C, SIGTERM or when any
+#     node dies it stops everything; the driver's shutdown vents all chambers, waits for
+#     them to exhaust and switches regulation off before it exits.
+#   * Exit status: 0 clean stop, 1 a node died or failed to start, 2 usage, 3 no mocap.
+set -o errexit -o nounset -o pipefail
+
+SCRIPT_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+# shellcheck source=lib.sh
+. "$SCRIPT_DIR/lib.sh"
+
+usage() { sed -n '5,7p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
+SCENARIO="" VTEM="" EMULATE=0 CONTROLLER="" RECORD="" DURATION="" LOG_DIR="" MOCAP_TIMEOUT=5
+while [[ $# -gt 0 ]]; do
+    case "$1" in
+        --vtem) VTEM="${2:?--vtem needs HOST[:PORT]}"; shift 2 ;;
+        --emulate) EMULATE=1; shift ;;
+        --controller) CONTROLLER="${2:?}"; shift 2 ;;
+        --record) RECORD="${2:?}"; shift 2 ;;
+        --duration) DURATION="${2:?}"; shift 2 ;;
+        --log-dir) LOG_DIR="${2:?}"; shift 2 ;;
+        --mocap-timeout) MOCAP_TIMEOUT="${2:?}"; shift 2 ;;
+        -h|--help) usage ;;
+        -*) sdr_log "unknown option: $1"; usage ;;
+        *) SCENARIO="$1"; shift ;;
+    esac
+done
+[[ -f "$SCENARIO" ]] || { sdr_log "SCENARIO: no such file: '$SCENARIO'"; usage; }
+[[ -n "$VTEM" || "$EMULATE" == 1 ]] || { sdr_log "give --vtem HOST[:PORT] or --emulate"; usage; }
+[[ -z "$RECORD" || ! -e "$RECORD" ]] || { sdr_log "--record: $RECORD exists"; exit 2; }
+SCENARIO="$(cd "$(dirname "$SCENARIO")" && pwd)/$(basename "$SCENARIO")"
+LOG_DIR="${LOG_DIR:-$(mktemp -d /tmp/run_hardware.XXXXXX)}"
+mkdir -p "$LOG_DIR"
+
+MOCAP_TOPICS="$("$SDR_PYTHON" - "$SCENARIO" <<'PY'
+import sys, yaml
+arm = ((yaml.safe_load(open(sys.argv[1])) .get("/**") or {}).get("ros__parameters") or {}).get("arm") or {}
+print(",".join(f"/vrpn_mocap/{((arm.get(s) or {}).get('mocap') or {}).get('rigid_body', s)}/pose"
+               for s in arm.get("segments", [])))
+PY
+)"
+
+finish() {
+    local status=$? stop_rc=0
+    trap - EXIT INT TERM
+    sdr_stop_all 15 || stop_rc=$?
+    [[ "$status" != 0 || "$stop_rc" == 0 ]] || status=1
+    sdr_log "logs: $LOG_DIR"; [[ -z "$RECORD" ]] || sdr_log "bag: $RECORD"
+    exit "$status"
+}
+trap finish EXIT
+INTERRUPTED=""
+trap 'INTERRUPTED=130' INT
+trap 'INTERRUPTED=143' TERM
+
+start() {   # start NAME [args...]: resolve, start, wait READY
+    local name="$1"; shift
+    local cmd; cmd="$(sdr_resolve "$name")" || { sdr_log "cannot resolve $name"; exit 2; }
+    read -r -a argv <<< "$cmd"
+    sdr_start "$name" "$LOG_DIR" "${argv[@]}" "$@"
+    sdr_wait_ready "$name" 30 || { sdr_log "$name failed to start (see $LOG_DIR/$name.log)"; exit 1; }
+}
+
+if [[ "$EMULATE" == 1 ]]; then
+    cmd="$(sdr_resolve vtem_emulator)" || { sdr_log "cannot resolve vtem_emulator"; exit 2; }
+    read -r -a argv <<< "$cmd"
+    sdr_start vtem_emulator "$LOG_DIR" "${argv[@]}" --host 127.0.0.1 --port 0
+    for (( i = 0; i < 200; i++ )); do
+        port="$(grep -o 'listening on 127.0.0.1:[0-9]*' "$LOG_DIR/vtem_emulator.log" 2>/dev/null | grep -o '[0-9]*$' || true)"
+        [[ -z "$port" ]] || break
+        sleep 0.05
+    done
+    [[ -n "${port:-}" ]] || { sdr_log "vtem_emulator did not start"; exit 1; }
+    VTEM="127.0.0.1:$port"
+    # Mocap stand-in: the simulated arm driven by the pressures the emulator delivers.
+    start sim_plant_node --ros-args --params-file "$SCENARIO" \
+        -p topics.pressure_command:=/soft_arm/pressure_measured \
+        -p topics.pressure_measured:=/soft_arm/emulated_arm/pressure_measured \
+        -p plant.regulator.time_constant_s:=0.0 -p plant.command_timeout_s:=1.0
+fi
+HOST="${VTEM%%:*}"; PORT=502; [[ "$VTEM" != *:* ]] || PORT="${VTEM##*:}"
+
+sdr_log "waiting for mocap on $MOCAP_TOPICS (${MOCAP_TIMEOUT} s)"
+if ! "$SDR_PYTHON" -m soft_dosmc_ros.nodes.mocap_probe --topics "$MOCAP_TOPICS" \
+        --timeout "$MOCAP_TIMEOUT" >"$LOG_DIR/mocap_probe.log" 2>&1; then
+    sdr_log "no mocap: $(tail -n 1 "$LOG_DIR/mocap_probe.log"); refusing to start the controller"
+    exit 3
+fi
+if [[ -n "$RECORD" ]]; then
+    topics="/diagnostics,/soft_arm/joint_states,/soft_arm/reference,/soft_arm/disturbance_estimate"
+    topics+=",/soft_arm/control_input,/soft_arm/generalized_forces,/soft_arm/saturation_law"
+    topics+=",/soft_arm/pressure_command,/soft_arm/pressure_measured,$MOCAP_TOPICS"
+    start recorder_node --ros-args -p "recorder.output:=$RECORD" -p "recorder.topics:=[$topics]"
+fi
+start vtem_driver_node --ros-args --params-file "$SCENARIO" -p "vtem.host:=$HOST" -p "vtem.port:=$PORT"
+for node in reference_node pressure_node observer_node ik_node; do
+    start "$node" --ros-args --params-file "$SCENARIO"
+done
+ctl=(--ros-args --params-file "$SCENARIO")
+[[ -z "$CONTROLLER" ]] || ctl+=(-p "controller:=$CONTROLLER")
+start controller_node "${ctl[@]}"
+sdr_log "running on VTEM $HOST:$PORT; Ctrl-C stops and vents"
+deadline=""
+[[ -z "$DURATION" ]] || deadline=$(sdr_deadline_ns "$DURATION")
+while :; do
+    [[ -z "$INTERRUPTED" ]] || { sdr_log "stopping (vent, exhaust, regulation off)"; exit 0; }
+    sdr_check_alive || { sdr_log "a node died: stopping everything (the driver vents)"; exit 1; }
+    if [[ -n "$deadline" ]] && (( $(date +%s%N) > deadline )); then exit 0; fi
+    sleep 0.1
+done
