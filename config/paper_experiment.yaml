@@ -151,7 +151,6 @@ sim_plant_node:
 vtem_driver_node:
   ros__parameters:
     vtem:
-      port: 502
       valves: [0, 1, 2, 3]
       max_pressure_mbar: [550.0, 550.0, 450.0, 450.0]
       watchdog_timeout_s: 0.1

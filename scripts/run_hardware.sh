@@ -60,8 +60,15 @@ PY
 )"
 
 finish() {
-    local status=$? stop_rc=0
+    local status=$? stop_rc=0 pid
     trap - EXIT INT TERM
+    # The driver first and alone: it vents, waits for the chambers to exhaust and switches
+    # regulation off while the link (and, with --emulate, the emulator) is still up.
+    pid="${SDR_PIDS[vtem_driver_node]:-}"
+    if [[ -n "$pid" ]] && kill -0 "$pid" 2>/dev/null; then
+        kill -INT -- "-${SDR_PGIDS[vtem_driver_node]}" 2>/dev/null || true
+        for (( i = 0; i < 200; i++ )); do kill -0 "$pid" 2>/dev/null || break; sleep 0.05; done
+    fi
     sdr_stop_all 15 || stop_rc=$?
     [[ "$status" != 0 || "$stop_rc" == 0 ]] || status=1
     sdr_log "logs: $LOG_DIR"; [[ -z "$RECORD" ]] || sdr_log "bag: $RECORD"
@@ -83,7 +90,7 @@ start() {   # start NAME [args...]: resolve, start, wait READY
 if [[ "$EMULATE" == 1 ]]; then
     cmd="$(sdr_resolve vtem_emulator)" || { sdr_log "cannot resolve vtem_emulator"; exit 2; }
     read -r -a argv <<< "$cmd"
-    sdr_start vtem_emulator "$LOG_DIR" "${argv[@]}" --host 127.0.0.1 --port 0
+    sdr_start vtem_emulator "$LOG_DIR" "${argv[@]}" --host 127.0.0.1 --port 0 --rate 200
     for (( i = 0; i < 200; i++ )); do
         port="$(grep -o 'listening on 127.0.0.1:[0-9]*' "$LOG_DIR/vtem_emulator.log" 2>/dev/null | grep -o '[0-9]*$' || true)"
         [[ -z "$port" ]] || break
@@ -98,6 +105,10 @@ if [[ "$EMULATE" == 1 ]]; then
         -p plant.regulator.time_constant_s:=0.0 -p plant.command_timeout_s:=1.0
 fi
 HOST="${VTEM%%:*}"; PORT=502; [[ "$VTEM" != *:* ]] || PORT="${VTEM##*:}"
+DRIVER_ARGS=()
+# The emulator is a Python server sharing two cores with the whole graph: give its link the
+# slack a loaded laptop needs (a real VTEM answers in about a millisecond).
+[[ "$EMULATE" == 0 ]] || DRIVER_ARGS=(-p vtem.timeout_s:=1.0)
 
 sdr_log "waiting for mocap on $MOCAP_TOPICS (${MOCAP_TIMEOUT} s)"
 if ! "$SDR_PYTHON" -m soft_dosmc_ros.nodes.mocap_probe --topics "$MOCAP_TOPICS" \
@@ -111,7 +122,8 @@ if [[ -n "$RECORD" ]]; then
     topics+=",/soft_arm/pressure_command,/soft_arm/pressure_measured,$MOCAP_TOPICS"
     start recorder_node --ros-args -p "recorder.output:=$RECORD" -p "recorder.topics:=[$topics]"
 fi
-start vtem_driver_node --ros-args --params-file "$SCENARIO" -p "vtem.host:=$HOST" -p "vtem.port:=$PORT"
+start vtem_driver_node --ros-args --params-file "$SCENARIO" -p "vtem.host:=$HOST" \
+    -p "vtem.port:=$PORT" "${DRIVER_ARGS[@]}"
 for node in reference_node pressure_node observer_node ik_node; do
     start "$node" --ros-args --params-file "$SCENARIO"
 done

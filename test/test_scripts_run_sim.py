@@ -26,11 +26,6 @@ NS = 1_000_000_000
 #: float operations; stamps quantised to ns are the only difference), so 1e-9 is loose.
 OFFLINE_TOL = 1e-9
 
-_missing = [n for n in GRAPH + ("recorder_node",)
-            if not (REPO / "soft_dosmc_ros" / "nodes" / f"{n}.py").is_file()]
-pytestmark = pytest.mark.skipif(bool(_missing), reason="run_sim.sh needs the whole graph; "
-                                f"missing node module(s): {', '.join(_missing)}")
-
 
 @pytest.fixture
 def script_env(ros_env):

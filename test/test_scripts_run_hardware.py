@@ -1,0 +1,58 @@
+"""scripts/run_hardware.sh --emulate: the hardware path end to end on loopback.
+
+vtem_driver_node talks Modbus TCP to vtem_emulator on 127.0.0.1; the mocap stand-in is the
+simulated arm driven by the emulator's *actual* pressures. The closed loop must converge, and
+on stop the driver must vent, wait for the exhaust and switch regulation off before exiting.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+
+import ros_harness
+
+REPO = ros_harness.REPO_ROOT
+SCRIPT = REPO / "scripts" / "run_hardware.sh"
+SCENARIO = REPO / "config" / "paper_experiment.yaml"
+
+
+def _run(args, env, timeout):
+    return subprocess.run(["bash", str(SCRIPT), *map(str, args)], env=env, cwd=str(REPO),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_emulated_hardware_loop_converges_and_vents_on_stop(ros_env, tmp_path):
+    from soft_dosmc_ros.cli.bag_tools import load_run_from_bag
+
+    env = dict(ros_env, SDR_PYTHON=sys.executable)
+    bag = tmp_path / "bag"
+    logs = tmp_path / "logs"
+    result = _run([SCENARIO, "--emulate", "--duration", "22", "--record", bag,
+                   "--log-dir", logs], env, timeout=240)
+    assert result.returncode == 0, result.stderr[-3000:]
+    driver_log = (logs / "vtem_driver_node.log").read_text()
+    assert "switch-off not written" not in driver_log
+    run = load_run_from_bag(str(bag), str(SCENARIO))
+    s = run["series"]
+    # The estimate (no ground truth on hardware) follows the reference 6 to 9 s after the
+    # step to 0.2 (well before the stop, which vents).
+    t = s["time"]
+    assert run["steps"], "the reference step was not recorded"
+    t_step = run["steps"][-1]
+    window = (t > t_step + 6.0) & (t < t_step + 9.0)
+    err = np.abs(s["q"][window] - s["q_d"][window])
+    assert window.sum() > 100
+    assert err.mean() < 0.05, f"mean |e| {err.mean():.3f} over the last seconds"
+    # Every command that went to the valves stayed within the scenario's pressure limits.
+    p = s["pressure_cmd"]
+    assert np.isfinite(p).all() and (p >= 0).all() and (p <= 0.55e5 + 1e-6).all()
+
+
+def test_refuses_to_start_without_mocap(ros_env, tmp_path):
+    env = dict(ros_env, SDR_PYTHON=sys.executable)
+    result = _run([SCENARIO, "--vtem", "127.0.0.1:1", "--mocap-timeout", "1",
+                   "--log-dir", tmp_path / "logs"], env, timeout=60)
+    assert result.returncode == 3, result.stderr[-2000:]
+    assert "no mocap" in result.stderr
