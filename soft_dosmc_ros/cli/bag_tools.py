@@ -1,4 +1,10 @@
-"""``soft-dosmc analyze``: metrics and figures of any recorded run, from the bag alone.
+"""Bag subcommands of ``soft-dosmc``: ``analyze``, ``replay``, ``compare-runs``, ``record-sim``.
+
+``record-sim`` writes a simulated run (or an open-loop pressure sweep) as a bag of the node
+graph's topics (:mod:`soft_dosmc_ros.bags.simulated`); ``replay`` runs the control core over a
+bag's mocap offline (:func:`replay_offline`).
+
+``soft-dosmc analyze``: metrics and figures of any recorded run, from the bag alone.
 
 The bag needs the topics of the node graph (ARCHITECTURE.md): configuration
 (``/soft_arm/ground_truth/joint_states`` from the simulated plant when present, otherwise the
@@ -32,6 +38,21 @@ def _stamp(msg) -> float:
     return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
 
 
+def _stamp_ns(msg) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _print_warnings(caught) -> None:
+    """Warnings of the bag reader (e.g. a recovered, not cleanly closed bag) as one line each."""
+    import sys
+    seen = set()
+    for w in caught:
+        text = str(w.message).splitlines()[0] if str(w.message) else type(w.message).__name__
+        if text not in seen:
+            seen.add(text)
+            print(f"warning: {text}", file=sys.stderr)
+
+
 def _joint_series(bag, topic, field):
     stamps, names, values, recv = [], None, [], []
     for raw, msg in bag.decoded(topic):
@@ -52,8 +73,20 @@ def _at(stamps, values, t, *, exact=False):
 
 def load_run_from_bag(path: str, scenario_path: str | None = None) -> dict:
     from ..bags import open_bag
+    with open_bag(path) as bag:
+        return _load_run(bag, path, scenario_path)
+
+
+def _names_index(path, topic, have, wanted) -> list:
     from ..bags.errors import BagError
-    bag = open_bag(path)
+    missing = [n for n in wanted if n not in have]
+    if missing:
+        raise BagError(f"bag '{path}', topic '{topic}': no joint names {missing} (has {have})")
+    return [have.index(n) for n in wanted]
+
+
+def _load_run(bag, path: str, scenario_path: str | None) -> dict:
+    from ..bags.errors import BagError
     available = set(bag.topics)
     for key in ("reference", "tau"):
         if TOPICS[key] not in available:
@@ -66,13 +99,17 @@ def load_run_from_bag(path: str, scenario_path: str | None = None) -> dict:
     t_tau, names, tau_v, tau_recv = _joint_series(bag, TOPICS["tau"], "effort")
     t_ref, ref_names, ref_v, _ = _joint_series(bag, TOPICS["reference"], "position")
     t_q, q_names, q_v, _ = _joint_series(bag, q_topic, "position")
-    idx_q = [q_names.index(n) for n in names]
-    idx_r = [ref_names.index(n) for n in names]
+    if not len(t_tau) or not len(t_ref) or not len(t_q):
+        raise BagError(f"bag '{path}': {TOPICS['tau']}, {TOPICS['reference']} and {q_topic} "
+                       "must each hold at least one message")
+    idx_q = _names_index(path, q_topic, q_names, names)
+    idx_r = _names_index(path, TOPICS["reference"], ref_names, names)
     optional = {}
     for key in ("d_hat", "d"):
         if TOPICS[key] in available:
             ts, nm, vals, _ = _joint_series(bag, TOPICS[key], "effort")
-            optional[key] = (ts, [nm.index(n) for n in names], vals)
+            if len(ts):
+                optional[key] = (ts, _names_index(path, TOPICS[key], nm, names), vals)
     rows = {k: [] for k in ("time", "q", "q_d", "tau", "d", "d_hat")}
     for k, t in enumerate(t_tau):
         q = _at(t_q, q_v, t, exact=True)
@@ -123,7 +160,6 @@ def load_run_from_bag(path: str, scenario_path: str | None = None) -> dict:
     change = np.nonzero(np.any(np.abs(np.diff(ref_arr, axis=0)) > 1e-9, axis=1))[0]
     # Steps are isolated jumps; a continuously moving reference (circle) has no steps.
     steps = [] if len(change) > 0.2 * len(ref_arr) else [float(series["time"][i + 1]) for i in change]
-    bag.close()
     return {"series": series, "names": names, "q_topic": q_topic, "latency": np.asarray(latency),
             "steps": steps}
 
@@ -131,8 +167,12 @@ def load_run_from_bag(path: str, scenario_path: str | None = None) -> dict:
 def analyze_command(bag: str, out: str, *, scenario: str | None = None,
                     overwrite: bool = False) -> int:
     from ..core.simulation.metrics import compute_metrics, markdown_table, summary_row
+    import warnings
     from .report import plot_run, prepare_out_dir, write_json, write_timeseries_csv
-    run = load_run_from_bag(bag, scenario)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run = load_run_from_bag(bag, scenario)
+    _print_warnings(caught)
     out_dir = prepare_out_dir(out, overwrite)
     s = run["series"]
     t0 = s["time"][0]
@@ -165,61 +205,109 @@ def analyze_command(bag: str, out: str, *, scenario: str | None = None,
     return 0
 
 
+def _validate_controller(controller: str | None, bag: str) -> None:
+    from ..core.errors import ConfigError
+    from ..core.simulation.scenario import CONTROLLERS
+    if controller is not None and controller not in CONTROLLERS:
+        raise ConfigError(f"bag '{bag}': controller: expected one of {list(CONTROLLERS)}, got "
+                          f"{controller!r}")
+
+
 def replay_offline(bag: str, scenario_path: str, controller: str | None = None, *,
                    mocap_topic: str = "/vrpn_mocap/{rigid_body}/pose"):
     """Run the nodes' core (IK + velocity, observer, law, pressure mapping) over a bag's
-    mocap, as fast as it computes. Returns ``(series, names, recorded_commands)``.
+    mocap, as fast as it computes. Returns ``(scenario, controller, series, recorded)``.
 
-    The reference is the recorded ``/soft_arm/reference`` when the bag has it (latest by stamp
-    at each frame, as the controller node sees it), else the scenario's schedule.
+    ``series`` has one row per replayed (complete) mocap frame: ``time`` (header stamp, s
+    since the Unix epoch), ``elapsed`` (s since the bag's first mocap frame), ``stamp_ns``,
+    ``recv_time`` (latest receive time of the frame's poses, s), ``q``, ``q_d``, ``qd``,
+    ``d_hat``, ``u``, ``tau``, ``zeta``, ``pressure_cmd``, ``saturated``. ``recorded`` is
+    ``None`` or ``(recv_time (N,), commands (N, m))`` of the bag's
+    ``/soft_arm/pressure_command``.
+
+    The core computes in seconds since the first mocap frame, from the integer-nanosecond
+    stamps (as the nodes take ``dt`` from stamp differences): absolute epoch seconds as
+    floats carry only ~2.4e-7 s resolution, which would perturb every ``dt`` by ~1e-5
+    relative. The reference is the recorded ``/soft_arm/reference`` when the bag has it (the
+    newest stamped at or before each frame, as the controller node picks it), else the
+    scenario's schedule on the time since the first frame.
     """
-    from ..bags import open_bag, read_mocap
+    from ..bags import BagError, open_bag, read_mocap
     from ..core.control.common import Reference
     from ..core.estimation.configuration import ConfigurationEstimator
     from ..core.simulation.closed_loop import ControlStack
     from ..core.simulation.scenario import load_scenario
+    _validate_controller(controller, bag)
     scenario = load_scenario(scenario_path)
     controller = controller or scenario.controller
     arm = scenario.arm
     mapping = {seg.name: mocap_topic.format(rigid_body=seg.rigid_body) for seg in arm.segments}
     mocap = read_mocap(bag, mapping)
+    wanted = list(scenario.controlled.coordinate_names)
+    ref_ns, ref_vals, rec_t, rec_p = [], [], [], []
     with open_bag(bag) as handle:
-        available = set(handle.topics)
-        ref = None
-        if TOPICS["reference"] in available:
-            stamps, names, vals, _ = _joint_series(handle, TOPICS["reference"], "position")
-            order = [names.index(n) for n in scenario.controlled.coordinate_names]
-            ref = (stamps, [v[order] for v in vals])
-        recorded = None
-        if TOPICS["pressure"] in available:
-            recorded = np.array([np.asarray(m.data, dtype=float)
-                                 for _, m in handle.decoded(TOPICS["pressure"])])
+        topics = [TOPICS[k] for k in ("reference", "pressure") if TOPICS[k] in handle.topics]
+        order_of: dict = {}
+        for raw, msg in (handle.decoded(topics) if topics else ()):   # one pass for both
+            if raw.topic == TOPICS["pressure"]:
+                rec_t.append(raw.recv_ns * 1e-9)
+                rec_p.append(np.asarray(msg.data, dtype=float))
+                continue
+            names = tuple(msg.name)
+            index = order_of.get(names)
+            if index is None:
+                missing = [n for n in wanted if n not in names]
+                if missing:
+                    raise BagError(f"bag '{bag}', topic '{TOPICS['reference']}': reference "
+                                   f"lacks coordinates {missing} (has {list(names)})")
+                index = order_of[names] = [names.index(n) for n in wanted]
+            position = np.asarray(msg.position, dtype=float)
+            if position.shape != (len(names),):
+                raise BagError(f"bag '{bag}', topic '{TOPICS['reference']}': {position.size} "
+                               f"positions for {len(names)} names at recv_ns={raw.recv_ns}")
+            ref_ns.append(_stamp_ns(msg))
+            ref_vals.append(position[index])
+        has_ref = TOPICS["reference"] in topics
+        has_pressure = TOPICS["pressure"] in topics
+    ref = None
+    if has_ref:
+        ref_order = np.argsort(np.asarray(ref_ns, dtype=np.int64), kind="stable")
+        ref = (np.asarray(ref_ns, dtype=np.int64)[ref_order], [ref_vals[i] for i in ref_order])
+    recorded = (np.asarray(rec_t), rec_p) if has_pressure else None
     estimator = ConfigurationEstimator(arm, scenario.velocity, scenario.ik_iterations)
     stack = ControlStack(scenario, controller)
     idx = scenario.controlled_index
     est_state = estimator.initial_state()
     complete = mocap.complete()
     poses = np.stack([mocap.poses[s.name] for s in arm.segments], axis=1)
-    rows = {k: [] for k in ("time", "q", "q_d", "qd", "d_hat", "u", "tau", "zeta",
-                            "pressure_cmd", "saturated")}
+    stamp_ns = np.asarray(mocap.stamp_ns, dtype=np.int64)
+    origin = int(stamp_ns[0])
+    rows = {k: [] for k in ("time", "elapsed", "stamp_ns", "recv_time", "q", "q_d", "qd",
+                            "d_hat", "u", "tau", "zeta", "pressure_cmd", "saturated")}
     last_t = None
-    for k, t in enumerate(mocap.stamps):
-        est, est_state = estimator.update(est_state, float(t), poses[k],
-                                          np.array([bool(complete[k])] * len(arm.segments)))
+    n_seg = len(arm.segments)
+    for k in range(len(stamp_ns)):
+        ns = int(stamp_ns[k])
+        t = (ns - origin) / 1e9          # exact from integers, like the nodes' stamp arithmetic
+        est, est_state = estimator.update(est_state, t, poses[k],
+                                          np.full(n_seg, bool(complete[k])))
         if est is None:
             continue
         if ref is not None:
-            r = _at(ref[0], ref[1], float(t))
-            if r is None:
-                continue
-            reference = Reference(r)
+            i = int(np.searchsorted(ref[0], ns, side="right")) - 1
+            if i < 0:
+                continue                   # the controller node publishes nothing before it
+            reference = Reference(ref[1][i])
         else:
-            reference = Reference(*scenario.reference.at(float(t)))
-        dt = scenario.dt if last_t is None else float(t) - last_t
-        last_t = float(t)
+            reference = Reference(*scenario.reference.at(t))
+        dt = scenario.dt if last_t is None else t - last_t
+        last_t = t
         _, obs, out = stack.step(dt, est.q[idx], est.qd[idx], reference)
         p, _ = stack.mapper.inputs(out.tau)
-        rows["time"].append(float(t))
+        rows["time"].append(ns * 1e-9)
+        rows["elapsed"].append(t)
+        rows["stamp_ns"].append(ns)
+        rows["recv_time"].append(float(mocap.recv_time[k]))
         rows["q"].append(est.q[idx])
         rows["q_d"].append(reference.q_d)
         rows["qd"].append(est.qd[idx])
@@ -230,38 +318,70 @@ def replay_offline(bag: str, scenario_path: str, controller: str | None = None, 
         rows["pressure_cmd"].append(p)
         rows["saturated"].append(out.saturated)
     series = {k: np.asarray(v) for k, v in rows.items()}
+    if recorded is not None:
+        recorded = (recorded[0], np.asarray(recorded[1]) if recorded[1] else np.empty((0, 0)))
     return scenario, controller, series, recorded
+
+
+def match_commands(frame_recv: np.ndarray, command_recv: np.ndarray) -> np.ndarray:
+    """For each replayed frame, the index of the recorded command that answers it, or -1.
+
+    Float64MultiArray carries no stamp, so the rule is arrival order (as ``sim_plant_node``
+    matches answers): the first command received after the frame's poses and before the
+    next replayed frame's poses. Robust to dropped frames and to commands recorded before
+    the first frame or after the last one (unlike matching by index).
+    """
+    frame_recv = np.asarray(frame_recv, dtype=float)
+    command_recv = np.asarray(command_recv, dtype=float)
+    out = np.full(frame_recv.shape[0], -1, dtype=np.int64)
+    if not command_recv.size:
+        return out
+    first = np.searchsorted(command_recv, frame_recv, side="right")
+    nxt = np.append(frame_recv[1:], np.inf)
+    ok = (first < command_recv.size)
+    ok[ok] &= command_recv[first[ok]] < nxt[ok]
+    out[ok] = first[ok]
+    return out
 
 
 def replay_command(bag: str, scenario: str, out: str, *, controller: str | None = None,
                    overwrite: bool = False) -> int:
     import time as _time
+    import warnings
+    from ..bags.errors import BagError
     from ..core.simulation.metrics import compute_metrics, markdown_table, summary_row
     from .report import plot_run, prepare_out_dir, write_json, write_timeseries_csv
+    from ..bags import read_mocap  # noqa: F401 - imported before the clock starts:
+    from ..core.simulation import closed_loop  # noqa: F401 - the speed is the replay's
+    _validate_controller(controller, bag)
     out_dir = prepare_out_dir(out, overwrite)
     t0 = _time.perf_counter()
-    sc, controller, s, recorded = replay_offline(bag, scenario, controller)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sc, controller, s, recorded = replay_offline(bag, scenario, controller)
+    _print_warnings(caught)
     wall = _time.perf_counter() - t0
     if not len(s["time"]):
-        from ..bags.errors import BagError
         raise BagError(f"bag '{bag}': no complete mocap frame to replay")
     names = sc.controlled.coordinate_names
-    rel = s["time"] - s["time"][0]
-    steps = [t - s["time"][0] for t in sc.reference.step_times() if t > 0]
+    rel = s["elapsed"]
+    steps = [t for t in sc.reference.step_times() if t > 0]
     metrics = compute_metrics(rel, s["q"], s["q_d"], s["tau"], s["saturated"], step_times=steps,
                               names=names)
     metrics.update(controller=controller, scenario=sc.name, configuration_source="ik of the mocap",
                    frames=int(len(rel)), wall_time_s=wall,
                    real_time_factor=float(rel[-1] / wall) if wall > 0 else None)
-    if recorded is not None and len(recorded):
-        n = min(len(recorded), len(s["pressure_cmd"]))
-        diff = np.abs(recorded[:n] - s["pressure_cmd"][:n])
-        metrics["recorded_command_difference_pa"] = {"max": float(diff.max()),
-                                                     "compared": int(n),
-                                                     "recorded": int(len(recorded)),
-                                                     "recomputed": int(len(s["pressure_cmd"]))}
+    if recorded is not None and len(recorded[0]):
+        match = match_commands(s["recv_time"], recorded[0])
+        ok = match >= 0
+        if ok.any():
+            diff = np.abs(recorded[1][match[ok]] - s["pressure_cmd"][ok])
+            metrics["recorded_command_difference_pa"] = {
+                "max": float(diff.max()), "compared": int(ok.sum()),
+                "recorded": int(len(recorded[0])), "recomputed": int(len(s["pressure_cmd"])),
+                "unmatched_frames": int((~ok).sum())}
     write_json(out_dir / "metrics.json", metrics)
-    s = dict(s)
+    s = {k: v for k, v in s.items() if k not in ("elapsed", "stamp_ns", "recv_time")}
     s["time"] = rel
     write_timeseries_csv(out_dir / "timeseries.csv", s, names, 0)
     plot_run(out_dir / "run.png", s, names, f"replay of {Path(bag).name}: {controller}",
@@ -271,8 +391,61 @@ def replay_command(bag: str, scenario: str, out: str, *, controller: str | None 
         d = metrics["recorded_command_difference_pa"]
         print(f"recomputed vs recorded pressure commands: max |difference| {d['max']:.3g} Pa "
               f"over {d['compared']} commands")
-    print(f"replayed {len(rel)} frames in {wall:.2f} s ({metrics['real_time_factor']:.1f}x real "
-          f"time); wrote {out_dir}/metrics.json, timeseries.csv, run.png")
+    rtf = metrics["real_time_factor"]
+    print(f"replayed {len(rel)} frames in {wall:.2f} s "
+          f"({'-' if rtf is None else format(rtf, '.1f')}x real time); wrote "
+          f"{out_dir}/metrics.json, timeseries.csv, run.png")
+    return 0
+
+
+def record_sim_command(scenario: str, out: str, *, controller: str | None = None,
+                       duration: float | None = None, fault_at: float | None = None,
+                       kind: str = "run", overwrite: bool = False) -> int:
+    """``soft-dosmc record-sim``: a simulated run (or a pressure sweep) written as a bag.
+
+    ``run``: :func:`~soft_dosmc_ros.core.simulation.closed_loop.run_closed_loop` with
+    ``record_frames=True`` (``--fault-at S``: from ``S`` on the controller output is NaN, so
+    the pressure side vents), written by :func:`soft_dosmc_ros.bags.simulated.write_run_bag`.
+    ``sweep``: :func:`soft_dosmc_ros.bags.simulated.sweep_bag` (default 8 s).
+    """
+    import time as _time
+    from ..bags.simulated import sweep_bag, write_run_bag
+    from ..core.errors import ConfigError
+    from ..core.simulation.closed_loop import run_closed_loop
+    from ..core.simulation.scenario import load_scenario
+    if kind not in ("run", "sweep"):
+        raise ConfigError(f"--kind: expected 'run' or 'sweep', got {kind!r}")
+    _validate_controller(controller, out)
+    if duration is not None and not duration > 0.0:
+        raise ConfigError(f"--duration: expected a positive number of seconds, got {duration!r}")
+    if kind == "sweep" and (controller is not None or fault_at is not None):
+        raise ConfigError("--kind sweep is open loop: --controller and --fault-at do not apply")
+    if fault_at is not None and not fault_at >= 0.0:
+        raise ConfigError(f"--fault-at: expected a non-negative time in s, got {fault_at!r}")
+    sc = load_scenario(scenario)
+    t0 = _time.perf_counter()
+    if kind == "sweep":
+        counts = sweep_bag(sc, out, duration_s=8.0 if duration is None else duration,
+                           overwrite=overwrite)
+        what = f"pressure sweep of {sc.name}"
+    else:
+        from ..bags.writer import BagWriter
+        BagWriter(out, overwrite=overwrite)       # refuse an existing target before the run
+        fault = None
+        if fault_at is not None:
+            t_fault = float(fault_at)
+
+            def fault(t, tau):
+                return np.full_like(tau, np.nan) if t >= t_fault - 1e-9 else tau
+
+        result = run_closed_loop(sc, controller, duration_s=duration, record_frames=True,
+                                 fault=fault)
+        counts = write_run_bag(result, sc, out, overwrite=overwrite)
+        what = (f"{sc.name} with {result.controller}"
+                + (f", controller fault from {fault_at:g} s" if fault_at is not None else ""))
+    wall = _time.perf_counter() - t0
+    print(f"wrote {out}: {what}, {sum(counts.values())} messages on {len(counts)} topics "
+          f"({wall:.1f} s)")
     return 0
 
 
@@ -290,6 +463,31 @@ def compare_runs_command(metrics_files) -> int:
     return 0
 
 
+def _guarded(handler, what):
+    """Wrap a subcommand: failures that ``cli.main`` does not translate (``OSError`` such as
+    permission denied, or a library error on a damaged bag) become one ``error: ...`` line and
+    exit status 1 instead of a traceback. ``SOFT_DOSMC_DEBUG=1`` re-raises them."""
+    import os
+    import sys
+
+    from ..core.errors import ConfigError
+
+    def run(args):
+        try:
+            return handler(args)
+        except (ConfigError, FileExistsError, FileNotFoundError, ValueError):
+            raise                                   # cli.main prints these as "error: ..."
+        except Exception as err:  # noqa: BLE001 - the CLI contract: no traceback
+            if os.environ.get("SOFT_DOSMC_DEBUG"):
+                raise
+            target = getattr(args, what, None)
+            where = f"bag '{target}': " if target else ""
+            text = str(err).splitlines()[0] if str(err) else ""
+            print(f"error: {where}{type(err).__name__}: {text}".rstrip(": "), file=sys.stderr)
+            return 1
+    return run
+
+
 def add_parsers(sub) -> None:
     rp = sub.add_parser("replay", help="run the control core over a bag's mocap, offline")
     rp.add_argument("bag")
@@ -297,9 +495,8 @@ def add_parsers(sub) -> None:
     rp.add_argument("--controller", default=None)
     rp.add_argument("--out", required=True)
     rp.add_argument("--overwrite", action="store_true")
-    rp.set_defaults(handler=lambda a: replay_command(a.bag, a.scenario, a.out,
-                                                     controller=a.controller,
-                                                     overwrite=a.overwrite))
+    rp.set_defaults(handler=_guarded(lambda a: replay_command(
+        a.bag, a.scenario, a.out, controller=a.controller, overwrite=a.overwrite), "bag"))
     cr = sub.add_parser("compare-runs", help="table of several runs' metrics.json files")
     cr.add_argument("metrics", nargs="+")
     cr.set_defaults(handler=lambda a: compare_runs_command(a.metrics))
@@ -309,5 +506,20 @@ def add_parsers(sub) -> None:
     analyze.add_argument("--scenario", default=None,
                          help="scenario file, for the input limits (saturation fraction)")
     analyze.add_argument("--overwrite", action="store_true")
-    analyze.set_defaults(handler=lambda a: analyze_command(a.bag, a.out, scenario=a.scenario,
-                                                           overwrite=a.overwrite))
+    analyze.set_defaults(handler=_guarded(lambda a: analyze_command(
+        a.bag, a.out, scenario=a.scenario, overwrite=a.overwrite), "bag"))
+    rs = sub.add_parser("record-sim", help="write a simulated run (or pressure sweep) as a bag "
+                                           "that looks like ros2 bag record of the node graph")
+    rs.add_argument("--scenario", required=True, help="scenario parameter file (config/*.yaml)")
+    rs.add_argument("--controller", default=None,
+                    help="law to run (default: the scenario's controller_node.controller)")
+    rs.add_argument("--duration", type=float, default=None,
+                    help="seconds (default: scenario.duration_s; sweep: 8)")
+    rs.add_argument("--fault-at", type=float, default=None, dest="fault_at",
+                    help="from this time (s) on the controller output is NaN (pressure side vents)")
+    rs.add_argument("--kind", default="run", choices=("run", "sweep"))
+    rs.add_argument("--out", required=True, help="bag directory to write")
+    rs.add_argument("--overwrite", action="store_true", help="replace an existing bag")
+    rs.set_defaults(handler=_guarded(lambda a: record_sim_command(
+        a.scenario, a.out, controller=a.controller, duration=a.duration, fault_at=a.fault_at,
+        kind=a.kind, overwrite=a.overwrite), "out"))

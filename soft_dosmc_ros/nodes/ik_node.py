@@ -78,6 +78,7 @@ class IkNode(SoftArmNode):
         scenario = Section(self.param_tree("scenario"), "scenario")
         self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
         self.period_ns = int(round(1e9 / self.rate_hz))
+        self.origin_ns = None
         ik = Section(self.param_tree("ik"), "ik")
         iterations = ik.int("iterations", 1, min=0, max=20)
         ik.finish()
@@ -156,8 +157,12 @@ class IkNode(SoftArmNode):
                 self.counts["dropped_incomplete"] += 1
             del self.frames[older]
         start = time.perf_counter()
-        estimate, self.est_state = self.estimator.update(self.est_state, stamp * 1e-9,
-                                                         frame.poses)
+        # Seconds since the first frame, from integer nanoseconds: absolute epoch seconds as a
+        # float resolve only ~2.4e-7 s, which would put a 1e-5 relative error on every dt.
+        if self.origin_ns is None:
+            self.origin_ns = stamp
+        estimate, self.est_state = self.estimator.update(
+            self.est_state, (stamp - self.origin_ns) * 1e-9, frame.poses)
         if estimate is None:
             self.counts["rejected"] += 1
             return
