@@ -10,6 +10,7 @@ venv="$("$root/scripts/setup_env.sh" | tail -n 1)"
 # shellcheck disable=SC1091
 source "$venv/bin/activate"
 cd "$root"
+mkdir -p build
 # The ROS-workspace layout (install/soft_dosmc_ros/lib/soft_dosmc_ros/<exe> + ament index),
 # so the tests resolve executables exactly as `ros2 run soft_dosmc_ros <exe>` does.
 colcon --log-base build/colcon-log build --base-paths "$root" --build-base build/colcon \
