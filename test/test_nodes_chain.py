@@ -351,7 +351,9 @@ def test_pressure_watchdog_nan_and_finite(start_node, listener, scenario):
     when, _ = first_after(nan_sent, lambda d: not d.any())
     assert when - nan_sent < 0.09, f"NaN vented after {when - nan_sent:.3f} s"
 
-    # valid again, then the source dies: vent within timeout + one period of the last tau
+    # valid again, then the source dies: the default watchdog (80 ms, checked every quarter
+    # period) vents within the required 100 ms of the last tau; one period of slack for
+    # delivery and scheduling on a loaded machine.
     resumed = time.monotonic()
     last = stream(0.3)
     first_after(resumed, lambda d: np.allclose(d, expected))

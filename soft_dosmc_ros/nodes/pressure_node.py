@@ -53,7 +53,7 @@ GROUPS = {"scenario", "arm", "pressure", "topics", "use_sim_time", "qos_override
 SPECS = (
     ParamSpec("base_pressure_bar", "float", 0.0, "pressure of chambers at zero torque and of "
               "chambers outside the controlled segments, bar", low=0.0, high=100.0),
-    ParamSpec("watchdog_timeout_s", "float", 0.1, "no valid generalized forces for this long "
+    ParamSpec("watchdog_timeout_s", "float", 0.08, "no valid generalized forces for this long "
               "(steady clock) -> safe command", low=0.0, high=60.0, positive=True),
     ParamSpec("on_stale", "str", "vent", "safe command when stale: vent (zeros) or hold (last "
               "valid command)", choices=("vent", "hold")),
