@@ -108,7 +108,9 @@ HOST="${VTEM%%:*}"; PORT=502; [[ "$VTEM" != *:* ]] || PORT="${VTEM##*:}"
 DRIVER_ARGS=()
 # The emulator is a Python server sharing two cores with the whole graph: give its link the
 # slack a loaded laptop needs (a real VTEM answers in about a millisecond).
-[[ "$EMULATE" == 0 ]] || DRIVER_ARGS=(-p vtem.timeout_s:=1.0)
+# The same holds for the command watchdog: the graph itself can stall for more than 100 ms on
+# a loaded 2-core machine, and a latched driver stays vented until re-armed.
+[[ "$EMULATE" == 0 ]] || DRIVER_ARGS=(-p vtem.timeout_s:=1.0 -p vtem.watchdog_timeout_s:=0.5)
 
 sdr_log "waiting for mocap on $MOCAP_TOPICS (${MOCAP_TIMEOUT} s)"
 if ! "$SDR_PYTHON" -m soft_dosmc_ros.nodes.mocap_probe --topics "$MOCAP_TOPICS" \

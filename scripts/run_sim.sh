@@ -119,7 +119,14 @@ node_args() {   # extra --ros-args of one node
     if [[ "$LOCKSTEP" == 1 && "$node" != sim_plant_node ]]; then args+=(-p use_sim_time:=true); fi
     case "$node" in
         sim_plant_node)
-            if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p lockstep:=true -p plant.exit_at_end:=true); fi
+            if [[ "$LOCKSTEP" == 1 ]]; then
+                args+=(-p lockstep:=true -p plant.exit_at_end:=true)
+                # Tick 0 only once every link inside the chain is in the graph (its messages
+                # would be lost otherwise). /clock: the five sim-time nodes (+ recorder).
+                local clock_subs=5
+                if [[ -n "$RECORD" ]]; then clock_subs=6; fi
+                args+=(-p "wait_for_graph:=['/soft_arm/joint_states:1:2','/soft_arm/disturbance_estimate:1:1','/soft_arm/control_input:1:1','/soft_arm/generalized_forces:1:1','/soft_arm/reference:1:2','/clock:1:${clock_subs}']")
+            fi
             if [[ -n "$RECORD" ]]; then args+=(-p plant.start_delay_s:=1.0); fi
             if [[ -n "$DURATION" ]]; then args+=(-p "plant.duration_s:=$DURATION"); fi ;;
         controller_node)

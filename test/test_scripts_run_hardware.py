@@ -44,7 +44,8 @@ def test_emulated_hardware_loop_converges_and_vents_on_stop(ros_env, tmp_path):
     window = (t > t_step + 6.0) & (t < t_step + 9.0)
     err = np.abs(s["q"][window] - s["q_d"][window])
     assert window.sum() > 100
-    assert err.mean() < 0.05, f"mean |e| {err.mean():.3f} over the last seconds"
+    assert err.mean() < 0.05, (f"mean |e| {err.mean():.3f} 6-9 s after the step; driver log:\n"
+                               + driver_log[-2000:])
     # Every command that went to the valves stayed within the scenario's pressure limits.
     p = s["pressure_cmd"]
     assert np.isfinite(p).all() and (p >= 0).all() and (p <= 0.55e5 + 1e-6).all()

@@ -51,6 +51,9 @@ def resolve_executable(name: str, modules: Optional[Mapping[str, str]] = None,
     ``modules`` defaults to :data:`NODE_MODULES`; ``env`` defaults to ``os.environ``.
     Raises ``FileNotFoundError`` listing every place searched.
     """
+    # The running interpreter's prefix counts only for the real environment: an explicit
+    # ``env`` describes another machine state completely.
+    own_prefix = [sys.prefix] if env is None else []
     env = os.environ if env is None else env
     modules = NODE_MODULES if modules is None else modules
     searched: list[str] = []
@@ -59,7 +62,7 @@ def resolve_executable(name: str, modules: Optional[Mapping[str, str]] = None,
         searched.append(str(candidate))
         if _is_executable(candidate):
             return [str(candidate)]
-    venvs = [env.get("VIRTUAL_ENV", ""), sys.prefix]
+    venvs = [env.get("VIRTUAL_ENV", ""), *own_prefix]
     for venv in dict.fromkeys(filter(None, venvs)):
         candidate = Path(venv) / "bin" / name
         searched.append(str(candidate))

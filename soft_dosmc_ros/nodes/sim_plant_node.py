@@ -147,6 +147,17 @@ class SimPlantNode(SoftArmNode):
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", self.NODE_NAME), **kwargs)
         lockstep_flag = bool(self.declare_value("lockstep", False, "shorthand for plant.mode:=lockstep"))
+        self._wait_for_graph = []
+        for entry in self.declare_value("wait_for_graph", [""], "lockstep: topic:publishers:"
+                                        "subscribers that must be in the graph before tick 0"):
+            if not entry:
+                continue
+            try:
+                topic, pubs, subs = entry.rsplit(":", 2)
+                self._wait_for_graph.append((topic, int(pubs), int(subs)))
+            except ValueError as err:
+                raise ValueError(f"wait_for_graph: expected 'topic:publishers:subscribers', "
+                                 f"got {entry!r}") from err
         self.cfg = self.declare_specs("plant", NODE_SPECS, strict=False)
         self.lockstep = lockstep_flag or self.cfg["mode"] == "lockstep"
         if self.get_parameter("use_sim_time").value:
@@ -357,11 +368,21 @@ class SimPlantNode(SoftArmNode):
     def _tick_ns(self, k: int) -> int:
         return int(round(k * self.dt * _NS))
 
+    def _graph_ready(self) -> bool:
+        """Every ``topic:publishers:subscribers`` of ``wait_for_graph`` is in the graph: the
+        links inside the chain (ik -> observer -> controller -> pressure, reference, /clock)
+        must exist before tick 0, or its messages are lost and tick 0 goes unanswered."""
+        for topic, pubs, subs in self._wait_for_graph:
+            if self.count_publishers(topic) < pubs or self.count_subscribers(topic) < subs:
+                return False
+        return True
+
     def _lockstep_poll(self) -> None:
         now = time.monotonic()
         if self.phase == "starting":
             matched = (self.command_sub.get_publisher_count() > 0
-                       and all(pub.get_subscription_count() > 0 for pub in self.mocap_pubs))
+                       and all(pub.get_subscription_count() > 0 for pub in self.mocap_pubs)
+                       and self._graph_ready())
             if not matched:
                 self._matched_since = None
                 if now - self._last_wait_log > 5.0:

@@ -34,7 +34,7 @@ _NODE_ONLY = {
     "controller_node": ("topics", "use_sim_time", "sync_reference", "reference_timeout_s"),
     "pressure_node": ("topics", "use_sim_time"),
     "reference_node": ("topics", "use_sim_time", "publish_mode", "time_origin"),
-    "sim_plant_node": ("topics", "use_sim_time", "lockstep"),
+    "sim_plant_node": ("topics", "use_sim_time", "lockstep", "wait_for_graph"),
 }
 _PRESSURE_NODE_ONLY = ("watchdog_timeout_s", "on_stale")
 _PLANT_NODE_ONLY = ("mode", "duration_s", "exit_at_end", "command_timeout_s",
