@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from ..core.errors import ConfigError
 from ..core.simulation.scenario import CONTROLLERS

@@ -412,6 +412,34 @@ class _ParamGroup:
 # the node base class
 
 
+def reject_unknown_groups(node: Node, allowed: set) -> None:
+    """Refuse a parameter file that sets groups this node does not read (typos, wrong
+    section): a ``ConfigError`` naming the groups and the allowed ones."""
+    extra = sorted({name.split(".")[0] for name in node.get_parameters_by_prefix("")} - allowed)
+    if extra:
+        raise ConfigError(f"unknown parameter group(s) for {node.get_name()}: "
+                          + ", ".join(extra) + f" (expected {sorted(allowed)})")
+
+
+def ewma_latency(watch, value: float) -> None:
+    """Fold one latency sample (s) into ``watch.latency_s`` (EWMA with ``watch.alpha``)."""
+    if math.isfinite(value):
+        watch.latency_s = value if watch.latency_s is None else \
+            watch.latency_s + watch.alpha * (value - watch.latency_s)
+
+
+def read_only_except(node_name: str, live_prefixes: tuple = ()) -> Callable:
+    """A set-parameters callback that rejects every change except ``use_sim_time`` and
+    names starting with ``live_prefixes`` (those are validated elsewhere)."""
+    def callback(parameters) -> SetParametersResult:
+        for p in parameters:
+            if p.name != "use_sim_time" and not (live_prefixes and p.name.startswith(live_prefixes)):
+                return SetParametersResult(successful=False, reason=(
+                    f"{p.name}: read at start-up only; restart {node_name} to change it"))
+        return SetParametersResult(successful=True)
+    return callback
+
+
 class SoftArmNode(Node):
     """Base class of every node of this package.
 

@@ -45,7 +45,6 @@ Run: ``python -m soft_dosmc_ros.nodes.controller_node --ros-args --params-file F
 from __future__ import annotations
 
 import bisect
-import math
 import sys
 import time
 from collections import deque
@@ -59,7 +58,7 @@ from ..core.control.common import Reference
 from ..core.control.factory import GAIN_SECTIONS, LAWS, make_gains, make_law
 from ..core.errors import ConfigError
 from ..core.model import arm_from_section
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node
+from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
 from .conversions import from_joint_state, joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "controller_node"
@@ -71,17 +70,8 @@ MAX_PENDING = 32
 MAX_REFERENCES = 256
 
 
-def _reject_unknown_groups(node: SoftArmNode, allowed: set) -> None:
-    extra = sorted({name.split(".")[0] for name in node.get_parameters_by_prefix("")} - allowed)
-    if extra:
-        raise ConfigError(f"unknown parameter group(s) for {node.get_name()}: "
-                          + ", ".join(extra) + f" (expected {sorted(allowed)})")
 
 
-def _ewma_latency(watch, value: float) -> None:
-    if math.isfinite(value):
-        watch.latency_s = value if watch.latency_s is None else \
-            watch.latency_s + watch.alpha * (value - watch.latency_s)
 
 
 class ControllerNode(SoftArmNode):
@@ -89,7 +79,7 @@ class ControllerNode(SoftArmNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
-        _reject_unknown_groups(self, GROUPS)
+        reject_unknown_groups(self, GROUPS)
         arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
         scenario = Section(self.param_tree("scenario"), "scenario")
         self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
@@ -201,7 +191,7 @@ class ControllerNode(SoftArmNode):
         return entry
 
     def _latency(self, watch_name: str, stamp: int) -> None:
-        _ewma_latency(self.watches[watch_name], (self.get_clock().now().nanoseconds - stamp) * 1e-9)
+        ewma_latency(self.watches[watch_name], (self.get_clock().now().nanoseconds - stamp) * 1e-9)
 
     def _on_state(self, msg: JointState) -> None:
         stamp = stamp_to_ns(msg.header.stamp)

@@ -24,20 +24,18 @@ Run: ``python -m soft_dosmc_ros.nodes.ik_node --ros-args --params-file config/pa
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
 
 from ..core.config import Section
 from ..core.errors import ConfigError
 from ..core.estimation.configuration import ConfigurationEstimator
 from ..core.model import arm_from_section
-from .common import CONTROL_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node
+from .common import CONTROL_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
 from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns
 
 NODE_NAME = "ik_node"
@@ -47,17 +45,8 @@ GROUPS = {"scenario", "arm", "velocity", "ik", "topics", "use_sim_time", "qos_ov
 MAX_PENDING = 16
 
 
-def _reject_unknown_groups(node: SoftArmNode, allowed: set) -> None:
-    extra = sorted({name.split(".")[0] for name in node.get_parameters_by_prefix("")} - allowed)
-    if extra:
-        raise ConfigError(f"unknown parameter group(s) for {node.get_name()}: "
-                          + ", ".join(extra) + f" (expected {sorted(allowed)})")
 
 
-def _ewma_latency(watch, value: float) -> None:
-    if math.isfinite(value):
-        watch.latency_s = value if watch.latency_s is None else \
-            watch.latency_s + watch.alpha * (value - watch.latency_s)
 
 
 class _Frame:
@@ -73,7 +62,7 @@ class IkNode(SoftArmNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
-        _reject_unknown_groups(self, GROUPS)
+        reject_unknown_groups(self, GROUPS)
         self.arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
         scenario = Section(self.param_tree("scenario"), "scenario")
         self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
@@ -108,20 +97,13 @@ class IkNode(SoftArmNode):
         self.residual = 0.0
         self.compute_s = 0.0
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(self._read_only)
+        self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
 
     # ------------------------------------------------------------------ parameters
-    def _read_only(self, parameters) -> SetParametersResult:
-        for p in parameters:
-            if p.name != "use_sim_time":
-                return SetParametersResult(successful=False, reason=(
-                    f"{p.name}: read at start-up only; restart {NODE_NAME} to change it"))
-        return SetParametersResult(successful=True)
-
     # ------------------------------------------------------------------ frames
     def _on_pose(self, index: int, msg: PoseStamped) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
-        _ewma_latency(self.watches[self.arm.segments[index].name],
+        ewma_latency(self.watches[self.arm.segments[index].name],
                       (self.get_clock().now().nanoseconds - stamp) * 1e-9)
         if self.last_ns is not None and stamp <= self.last_ns:
             self.counts["late"] += 1

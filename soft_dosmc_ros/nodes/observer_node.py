@@ -28,19 +28,16 @@ Run: ``python -m soft_dosmc_ros.nodes.observer_node --ros-args --params-file FIL
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
 
 from ..core.config import Section
-from ..core.errors import ConfigError
 from ..core.model import arm_from_section
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node
+from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
 from .conversions import from_joint_state, joint_state, stamp_to_ns
 
 NODE_NAME = "observer_node"
@@ -49,17 +46,8 @@ GROUPS = {"scenario", "arm", "observer", "topics", "use_sim_time", "qos_override
 LIVE_PREFIXES = ("observer.",)
 
 
-def _reject_unknown_groups(node: SoftArmNode, allowed: set) -> None:
-    extra = sorted({name.split(".")[0] for name in node.get_parameters_by_prefix("")} - allowed)
-    if extra:
-        raise ConfigError(f"unknown parameter group(s) for {node.get_name()}: "
-                          + ", ".join(extra) + f" (expected {sorted(allowed)})")
 
 
-def _ewma_latency(watch, value: float) -> None:
-    if math.isfinite(value):
-        watch.latency_s = value if watch.latency_s is None else \
-            watch.latency_s + watch.alpha * (value - watch.latency_s)
 
 
 class ObserverNode(SoftArmNode):
@@ -67,7 +55,7 @@ class ObserverNode(SoftArmNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
-        _reject_unknown_groups(self, GROUPS)
+        reject_unknown_groups(self, GROUPS)
         arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
         scenario = Section(self.param_tree("scenario"), "scenario")
         self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
@@ -98,14 +86,7 @@ class ObserverNode(SoftArmNode):
         self.diagnostics.add_watch(self.watches["joint_states"])
         self.diagnostics.add_watch(self.watches["control_input"])
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(self._read_only)
-
-    def _read_only(self, parameters) -> SetParametersResult:
-        for p in parameters:
-            if p.name != "use_sim_time" and not p.name.startswith(LIVE_PREFIXES):
-                return SetParametersResult(successful=False, reason=(
-                    f"{p.name}: read at start-up only; restart {NODE_NAME} to change it"))
-        return SetParametersResult(successful=True)
+        self.add_on_set_parameters_callback(read_only_except(NODE_NAME, LIVE_PREFIXES))
 
     # ------------------------------------------------------------------ inputs
     def _on_input(self, msg: JointState) -> None:
@@ -118,7 +99,7 @@ class ObserverNode(SoftArmNode):
 
     def _on_state(self, msg: JointState) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
-        _ewma_latency(self.watches["joint_states"],
+        ewma_latency(self.watches["joint_states"],
                       (self.get_clock().now().nanoseconds - stamp) * 1e-9)
         pending = self.take_pending_params("observer")
         if pending is not None:

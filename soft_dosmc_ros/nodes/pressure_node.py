@@ -33,16 +33,14 @@ import sys
 import time
 
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from ..core.actuation.mapper import PressureMapper
 from ..core.config import Section
-from ..core.errors import ConfigError
 from ..core.model import arm_from_section
 from ..core.params import ParamSpec
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node
+from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
 from .conversions import float_array, from_joint_state, stamp_to_ns
 
 NODE_NAME = "pressure_node"
@@ -60,11 +58,6 @@ SPECS = (
 )
 
 
-def _reject_unknown_groups(node: SoftArmNode, allowed: set) -> None:
-    extra = sorted({name.split(".")[0] for name in node.get_parameters_by_prefix("")} - allowed)
-    if extra:
-        raise ConfigError(f"unknown parameter group(s) for {node.get_name()}: "
-                          + ", ".join(extra) + f" (expected {sorted(allowed)})")
 
 
 class PressureNode(SoftArmNode):
@@ -72,7 +65,7 @@ class PressureNode(SoftArmNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
-        _reject_unknown_groups(self, GROUPS)
+        reject_unknown_groups(self, GROUPS)
         arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
         scenario = Section(self.param_tree("scenario"), "scenario")
         self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
@@ -106,14 +99,7 @@ class PressureNode(SoftArmNode):
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add_watch(self.watches["generalized_forces"])
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(self._read_only)
-
-    def _read_only(self, parameters) -> SetParametersResult:
-        for p in parameters:
-            if p.name != "use_sim_time":
-                return SetParametersResult(successful=False, reason=(
-                    f"{p.name}: read at start-up only; restart {NODE_NAME} to change it"))
-        return SetParametersResult(successful=True)
+        self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
 
     # ------------------------------------------------------------------ output
     def _publish(self, command: np.ndarray) -> None:

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import sys
 
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -40,7 +39,7 @@ from ..core.config import Section
 from ..core.errors import ConfigError
 from ..core.model import arm_from_section
 from ..core.simulation.reference import load_reference
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node
+from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "reference_node"
@@ -50,11 +49,6 @@ CLOCK_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=Histor
                        depth=10, durability=DurabilityPolicy.VOLATILE)
 
 
-def _reject_unknown_groups(node: SoftArmNode, allowed: set) -> None:
-    extra = sorted({name.split(".")[0] for name in node.get_parameters_by_prefix("")} - allowed)
-    if extra:
-        raise ConfigError(f"unknown parameter group(s) for {node.get_name()}: "
-                          + ", ".join(extra) + f" (expected {sorted(allowed)})")
 
 
 def _choice(node: SoftArmNode, name: str, choices: tuple, description: str) -> str:
@@ -69,7 +63,7 @@ class ReferenceNode(SoftArmNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
-        _reject_unknown_groups(self, GROUPS)
+        reject_unknown_groups(self, GROUPS)
         arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
         scenario = Section(self.param_tree("scenario"), "scenario")
         self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
@@ -103,14 +97,7 @@ class ReferenceNode(SoftArmNode):
         if "clock" in self.watches:
             self.diagnostics.add_watch(self.watches["clock"])
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(self._read_only)
-
-    def _read_only(self, parameters) -> SetParametersResult:
-        for p in parameters:
-            if p.name != "use_sim_time":
-                return SetParametersResult(successful=False, reason=(
-                    f"{p.name}: read at start-up only; restart {NODE_NAME} to change it"))
-        return SetParametersResult(successful=True)
+        self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
 
     def _publish_at(self, now_ns: int) -> None:
         if self.last_ns is not None and now_ns < self.last_ns:
