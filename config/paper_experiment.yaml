@@ -153,4 +153,3 @@ vtem_driver_node:
     vtem:
       valves: [0, 1, 2, 3]
       max_pressure_mbar: [550.0, 550.0, 450.0, 450.0]
-      watchdog_timeout_s: 0.1
