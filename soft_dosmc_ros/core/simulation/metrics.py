@@ -8,6 +8,8 @@ All are computed on the controlled coordinates from ``time``, ``q`` (true config
 - ``settling_time_s``: per reference step, the time after the step until every coordinate
   stays inside 2 % of its step size for the rest of that step's interval (``null`` if it
   never does); the initial transient from the starting pose counts as the step at ``t = 0``;
+- ``settling_time_5pct_s``: the same with a 5 % band (with mocap noise of a few 1e-3 the
+  2 % band of a 0.3 step is inside the noise);
 - ``overshoot_pct``: per step, the largest excursion beyond the new target in the step's
   direction, in % of the step size (0 when it never crosses);
 - ``disturbance_window_rmse``: the RMSE on the scenario's disturbance window, if any;
@@ -21,6 +23,7 @@ import math
 import numpy as np
 
 SETTLING_BAND = 0.02
+SETTLING_BAND_WIDE = 0.05
 
 
 def _finite(x):
@@ -43,7 +46,7 @@ def compute_metrics(time, q, q_d, tau, saturated, *, step_times=(), names=(),
     }
     # No steps (a trajectory to track): settling and overshoot do not apply.
     steps = sorted(set([0.0] + [float(s) for s in step_times])) if len(step_times) else []
-    settling, overshoot = [], []
+    settling, settling5, overshoot = [], [], []
     for i, t0 in enumerate(steps):
         t1 = steps[i + 1] if i + 1 < len(steps) else time[-1] + dt
         window = (time >= t0 - 1e-9) & (time < t1 - 1e-9)
@@ -56,24 +59,29 @@ def compute_metrics(time, q, q_d, tau, saturated, *, step_times=(), names=(),
         moving = np.abs(size) > 1e-12
         if not moving.any():
             settling.append({"t_step_s": t0, "settling_time_s": 0.0})
+            settling5.append({"t_step_s": t0, "settling_time_s": 0.0})
             overshoot.append({"t_step_s": t0, "overshoot_pct": 0.0})
             continue
-        band = SETTLING_BAND * np.abs(size)
         err = np.abs(q[window] - target)
-        outside = np.any(err[:, moving] > band[moving], axis=1)
         tw = time[window]
-        if not outside.any():
-            ts = 0.0
-        elif outside[-1]:
-            ts = None
-        else:
-            last = np.nonzero(outside)[0][-1]
-            ts = float(tw[last + 1] - t0)
+
+        def settle(fraction):
+            band = fraction * np.abs(size)
+            outside = np.any(err[:, moving] > band[moving], axis=1)
+            if not outside.any():
+                return 0.0
+            if outside[-1]:
+                return None
+            return float(tw[np.nonzero(outside)[0][-1] + 1] - t0)
+
+        ts = settle(SETTLING_BAND)
+        settling5.append({"t_step_s": t0, "settling_time_s": settle(SETTLING_BAND_WIDE)})
         excess = (q[window][:, moving] - target[moving]) * np.sign(size[moving])
         pct = float(max(0.0, np.max(excess / np.abs(size[moving])) * 100.0))
         settling.append({"t_step_s": t0, "settling_time_s": ts})
         overshoot.append({"t_step_s": t0, "overshoot_pct": pct})
     out["settling_time_s"] = settling
+    out["settling_time_5pct_s"] = settling5
     out["overshoot_pct"] = overshoot
     if disturbance_window is not None:
         w = (time >= disturbance_window[0]) & (time < disturbance_window[1])
@@ -102,12 +110,16 @@ def metrics_of_run(result) -> dict:
 
 def summary_row(metrics: dict) -> dict:
     """Scalars for a comparison table: the worst settling time and overshoot over steps."""
-    settle = [s["settling_time_s"] for s in metrics["settling_time_s"]]
+    def worst(key):
+        values = [s["settling_time_s"] for s in metrics.get(key, [])]
+        return None if any(v is None for v in values) else max(values, default=None)
+
     return {
         "controller": metrics["controller"],
         "rmse": metrics["rmse"],
         "iae": metrics["iae"],
-        "settling_time_s": None if any(v is None for v in settle) else max(settle, default=0.0),
+        "settling_time_s": worst("settling_time_s"),
+        "settling_5pct_s": worst("settling_time_5pct_s"),
         "overshoot_pct": max((o["overshoot_pct"] for o in metrics["overshoot_pct"]), default=0.0),
         "disturbance_window_rmse": metrics["disturbance_window_rmse"],
         "saturation_fraction": metrics["saturation_fraction"],
@@ -117,7 +129,7 @@ def summary_row(metrics: dict) -> dict:
 
 
 def markdown_table(rows: list[dict]) -> str:
-    cols = ["controller", "rmse", "iae", "settling_time_s", "overshoot_pct",
+    cols = ["controller", "rmse", "iae", "settling_time_s", "settling_5pct_s", "overshoot_pct",
             "disturbance_window_rmse", "saturation_fraction", "max_abs_tau",
             "tau_total_variation"]
 
