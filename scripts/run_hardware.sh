@@ -124,13 +124,19 @@ if [[ -n "$RECORD" ]]; then
     topics+=",/soft_arm/pressure_command,/soft_arm/pressure_measured,$MOCAP_TOPICS"
     start recorder_node --ros-args -p "recorder.output:=$RECORD" -p "recorder.topics:=[$topics]"
 fi
-start vtem_driver_node --ros-args --params-file "$SCENARIO" -p "vtem.host:=$HOST" \
-    -p "vtem.port:=$PORT" "${DRIVER_ARGS[@]}"
+printf 'vtem_driver_node:\n  ros__parameters:\n    vtem:\n      host: "%s"\n      port: %d\n' \
+    "$HOST" "$PORT" > "$LOG_DIR/vtem_override.yaml"
+start vtem_driver_node --ros-args --params-file "$SCENARIO" \
+    --params-file "$LOG_DIR/vtem_override.yaml" "${DRIVER_ARGS[@]}"
 for node in reference_node pressure_node observer_node ik_node; do
     start "$node" --ros-args --params-file "$SCENARIO"
 done
 ctl=(--ros-args --params-file "$SCENARIO")
-[[ -z "$CONTROLLER" ]] || ctl+=(-p "controller:=$CONTROLLER")
+if [[ -n "$CONTROLLER" ]]; then   # node-specific, after the scenario (a global -p would lose)
+    printf 'controller_node:\n  ros__parameters:\n    controller: "%s"\n' "$CONTROLLER" \
+        > "$LOG_DIR/controller_override.yaml"
+    ctl+=(--params-file "$LOG_DIR/controller_override.yaml")
+fi
 start controller_node "${ctl[@]}"
 sdr_log "running on VTEM $HOST:$PORT; Ctrl-C stops and vents"
 deadline=""

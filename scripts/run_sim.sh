@@ -130,7 +130,13 @@ node_args() {   # extra --ros-args of one node
             if [[ -n "$RECORD" ]]; then args+=(-p plant.start_delay_s:=1.0); fi
             if [[ -n "$DURATION" ]]; then args+=(-p "plant.duration_s:=$DURATION"); fi ;;
         controller_node)
-            if [[ -n "$CONTROLLER" ]]; then args+=(-p "controller:=$CONTROLLER"); fi ;;
+            # A node-specific file, after the scenario: a command-line -p is global and loses
+            # to the scenario's own `controller_node: controller:` entry.
+            if [[ -n "$CONTROLLER" ]]; then
+                printf 'controller_node:\n  ros__parameters:\n    controller: "%s"\n' \
+                    "$CONTROLLER" > "$LOG_DIR/controller_override.yaml"
+                args+=(--params-file "$LOG_DIR/controller_override.yaml")
+            fi ;;
         pressure_node)
             if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p pressure.watchdog_timeout_s:=60.0); fi ;;
         recorder_node)

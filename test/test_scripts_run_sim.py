@@ -124,3 +124,26 @@ def test_usage_errors(script_env, tmp_path):
     assert bad.returncode == 2 and "--duration" in bad.stderr
     unknown = run_script([SCENARIO, "--bogus"], script_env, timeout=30)
     assert unknown.returncode == 2 and "unknown option" in unknown.stderr
+
+
+@pytest.mark.parametrize("controller", ["dosmc_nosat", "gc_pid", "ismc"])
+def test_lockstep_graph_equals_offline_for_every_controller(script_env, tmp_path, controller):
+    """The DDS graph runs exactly the core for each law: a lockstep run through every node
+    gives the offline trajectory of the same controller (DOSMC is covered above)."""
+    from soft_dosmc_ros.core.simulation.closed_loop import run_closed_loop
+    from soft_dosmc_ros.core.simulation.scenario import load_scenario
+
+    logs, bag = tmp_path / "logs", tmp_path / "bag"
+    result = run_script([SCENARIO, "--lockstep", "--duration", "1.5", "--controller",
+                         controller, "--log-dir", logs, "--record", bag], script_env,
+                        timeout=100)
+    assert result.returncode == 0, result.stderr[-4000:]
+    assert f"running {controller} on" in (logs / "controller_node.log").read_text()
+    assert "unanswered" not in (logs / "sim_plant_node.log").read_text()
+    offline = run_closed_loop(load_scenario(SCENARIO), controller, duration_s=1.5)
+    rows = ground_truth(bag)
+    assert len(rows) > 120
+    diff = max(np.abs(rows[k] - offline.series["q_full"][k]).max() for k in rows)
+    moved = max(np.abs(r).max() for r in rows.values())
+    print(f"{controller}: lockstep vs offline max |dq| = {diff:.3g} rad")
+    assert moved > 0.005 and diff < OFFLINE_TOL     # the arm moved: not a trivial match

@@ -99,6 +99,7 @@ class ControllerNode(SoftArmNode):
         self.law = make_law(self.controller, make_gains(self.controller, self.params(self.section), n),
                             self.model.actuation.saturate)
         self.law_state = self.law.initial_state(n)
+        self.get_logger().info(f"running {self.controller} on {self.names}")
 
         use_sim_time = bool(self.get_parameter("use_sim_time").value)
         self.sync = bool(self.declare_value(
