@@ -8,7 +8,7 @@
 #   * Call sdr_start in the script's own shell, never inside $(...) or a pipeline: the
 #     process table (SDR_PIDS, SDR_PGIDS, SDR_LOGS) lives in shell variables.
 #   * Recommended:  trap sdr_stop_all EXIT
-#   * Environment defaults (only when unset): ROS_DOMAIN_ID random in 1..100,
+#   * Environment defaults (only when unset): ROS_DOMAIN_ID a free one in 1..100 (locked),
 #     ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (unless ROS_LOCALHOST_ONLY is set),
 #     PYTHONUNBUFFERED=1 and RCUTILS_LOGGING_BUFFERED_STREAM=0 so READY lines reach logs.
 #
@@ -45,7 +45,23 @@ declare -gA SDR_PIDS=() SDR_PGIDS=() SDR_LOGS=() SDR_STATUS=()
 declare -ga SDR_ORDER=()
 
 if [[ -z "${ROS_DOMAIN_ID:-}" ]]; then
-    ROS_DOMAIN_ID=$(( (RANDOM % 100) + 1 ))
+    # Claim a free domain with the same flock'ed files the test harness uses
+    # (test/ros_harness.py), held on fd 9 for this shell's lifetime: two graphs started at
+    # the same time on this machine never share a domain.
+    SDR_LOCK_DIR="${SOFT_DOSMC_LOCK_DIR:-/tmp/soft_dosmc_ros_domains}"
+    mkdir -p "$SDR_LOCK_DIR"
+    start=$(( RANDOM % 100 ))
+    for (( step = 0; step < 100; step++ )); do
+        candidate=$(( (start + step) % 100 + 1 ))
+        exec 9>>"$SDR_LOCK_DIR/$candidate.lock"
+        if flock -n 9; then ROS_DOMAIN_ID=$candidate; break; fi
+        exec 9>&-
+    done
+    unset start step candidate
+    if [[ -z "${ROS_DOMAIN_ID:-}" ]]; then
+        ROS_DOMAIN_ID=$(( (RANDOM % 100) + 1 ))
+        printf '[sdr] no free domain in %s; using %s unlocked\n' "$SDR_LOCK_DIR" "$ROS_DOMAIN_ID" >&2
+    fi
 fi
 export ROS_DOMAIN_ID
 if [[ -z "${ROS_LOCALHOST_ONLY:-}" && -z "${ROS_AUTOMATIC_DISCOVERY_RANGE:-}" ]]; then

@@ -4,6 +4,7 @@
 # Usage
 #   scripts/replay.sh BAG SCENARIO [--controller NAME] [--rate R] [--record DIR]
 #                     [--log-dir DIR] [--ready-timeout S] [--wall-timeout S] [--drain S]
+#                     [--start-delay S]
 #
 # Contract
 #   * Checks before anything starts (exit 2, one line naming the bag or topic): BAG exists and
@@ -23,7 +24,10 @@
 #     the bag's own /soft_arm/joint_states, disturbance_estimate, ... would collide with what
 #     the replayed nodes publish. It starts only when the graph is wired (every link of the
 #     chain, the recorder's subscriptions and the /clock subscriptions of the sim-time nodes
-#     are visible; --ready-timeout), and it waits for one matched subscriber per topic.
+#     are visible; --ready-timeout), waits for one matched subscriber per topic, then
+#     --start-delay more (default 1.0 s): without it the replay node's own warm-up made the
+#     first messages ~0.3 s late, and the catch-up burst overflowed ik_node's 5-deep
+#     best-effort mocap queue (the first ~60 frames were lost in a measured run).
 #   * Clock: every node but the replay node uses the bag's time (use_sim_time), so stamps,
 #     latencies and the recorder's receive times are bag times; the controller then runs
 #     with sync_reference (its default under use_sim_time).
@@ -33,8 +37,9 @@
 #     recorded run never sent.
 #   * --record DIR: recorder_node records what the chain produces: /soft_arm/joint_states,
 #     disturbance_estimate, control_input, generalized_forces, saturation_law,
-#     pressure_command, and the /soft_arm/reference the controller used (so
-#     `soft-dosmc analyze DIR` works). DIR must not exist.
+#     pressure_command, /diagnostics, and the /soft_arm/reference the controller used (so
+#     `soft-dosmc analyze DIR` works; a replayed reference is subscribed once the replay
+#     publishes it, so its first messages may be missing). DIR must not exist.
 #   * Waits until every node logged READY (--ready-timeout, default 30 s each), then until the
 #     replay node logs REPLAY DONE and exits (--wall-timeout, default bag length / R + 60 s,
 #     which is a failure), then lets the chain drain (--drain, default 1.0 s: the last frame's
@@ -54,7 +59,7 @@ SCRIPT_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 . "$SCRIPT_DIR/lib.sh"
 
 usage() {
-    sed -n '4,6p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2
+    sed -n '4,7p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2
     exit 2
 }
 
@@ -70,6 +75,7 @@ LOG_DIR=""
 READY_TIMEOUT=30
 WALL_TIMEOUT=""
 DRAIN=1.0
+START_DELAY=1.0
 
 is_number() { [[ "$1" =~ ^[0-9]+([.][0-9]+)?$ ]]; }
 
@@ -82,6 +88,7 @@ while [[ $# -gt 0 ]]; do
         --ready-timeout) [[ $# -ge 2 ]] || die_usage "--ready-timeout needs seconds"; READY_TIMEOUT="$2"; shift 2 ;;
         --wall-timeout) [[ $# -ge 2 ]] || die_usage "--wall-timeout needs seconds"; WALL_TIMEOUT="$2"; shift 2 ;;
         --drain) [[ $# -ge 2 ]] || die_usage "--drain needs seconds"; DRAIN="$2"; shift 2 ;;
+        --start-delay) [[ $# -ge 2 ]] || die_usage "--start-delay needs seconds"; START_DELAY="$2"; shift 2 ;;
         -h|--help) usage ;;
         -*) die_usage "unknown option: $1" ;;
         *)
@@ -102,9 +109,10 @@ if ! { is_number "$RATE" && awk -v r="$RATE" 'BEGIN { exit !(r > 0 && r <= 1000)
     die_usage "--rate: expected a number in (0, 1000], got '$RATE'"
 fi
 if [[ "$RATE" != *.* ]]; then RATE="$RATE.0"; fi   # ROS float parameter
-for value in "$READY_TIMEOUT" "$DRAIN" ${WALL_TIMEOUT:+"$WALL_TIMEOUT"}; do
+for value in "$READY_TIMEOUT" "$DRAIN" "$START_DELAY" ${WALL_TIMEOUT:+"$WALL_TIMEOUT"}; do
     is_number "$value" || die_usage "timeouts: expected a number of seconds, got '$value'"
 done
+if [[ "$START_DELAY" != *.* ]]; then START_DELAY="$START_DELAY.0"; fi
 if [[ -n "$RECORD" && ( -e "$RECORD" || -L "$RECORD" ) ]]; then
     die_usage "--record: $RECORD exists; the recorder refuses to overwrite a bag"
 fi
@@ -183,7 +191,7 @@ node_args() {   # extra --ros-args of one node
     if [[ "$node" == bag_replay_node ]]; then
         args+=(-p "replay.bag:=$BAG" -p "replay.rate:=$RATE" -p replay.publish_clock:=true
                -p "replay.topics:=[${REPLAY_TOPICS}]" -p replay.min_subscribers:=1
-               -p "replay.wait_for_subscribers_s:=${READY_TIMEOUT}.0")
+               -p "replay.wait_for_subscribers_s:=${READY_TIMEOUT}.0" -p "replay.start_delay_s:=${START_DELAY}")
         printf '%s\n' "${args[@]}"
         return
     fi

@@ -181,15 +181,23 @@ def analyze_command(bag: str, out: str, *, scenario: str | None = None,
     s["time"] = s["time"] - t0
     metrics = compute_metrics(s["time"], s["q"], s["q_d"], s["tau"], s["saturated"],
                               step_times=steps, names=run["names"])
-    metrics["controller"] = Path(bag).name
+    bag_path = Path(bag).resolve()
+    metrics["controller"] = bag_path.parent.name if bag_path.name == "bag" else bag_path.name
     metrics["configuration_topic"] = run["q_topic"]
     if scenario is None:
         metrics["saturation_fraction"] = None
     lat = run["latency"]
-    if lat.size:
+    # Receive times and stamps share a clock only on a wall-clock run; on simulated time (a
+    # lockstep run answers in zero simulated time) the figure would mean nothing.
+    plausible = lat[(lat >= 0.0) & (lat < 10.0)]
+    if lat.size and plausible.size >= 0.9 * lat.size and np.median(plausible) > 0.0:
+        lat = plausible
         metrics["latency_ms"] = {"p50": float(np.percentile(lat, 50) * 1e3),
                                  "p99": float(np.percentile(lat, 99) * 1e3),
                                  "max": float(lat.max() * 1e3), "count": int(lat.size)}
+    else:
+        metrics["latency_ms"] = None
+        lat = np.empty(0)
     write_json(out_dir / "metrics.json", metrics)
     write_timeseries_csv(out_dir / "timeseries.csv",
                          {k: v for k, v in s.items() if k in ("time", "q", "q_d", "tau", "d",

@@ -85,7 +85,7 @@ __all__ = [
 #: mocap and other high-rate measurements: best effort (vrpn_mocap publishes best effort; a
 #: reliable subscriber would receive nothing), newest samples only.
 SENSOR_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
-                        depth=5, durability=DurabilityPolicy.VOLATILE)
+                        depth=20, durability=DurabilityPolicy.VOLATILE)
 
 #: states, references, commands between our nodes: reliable, small queue, volatile.
 CONTROL_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
