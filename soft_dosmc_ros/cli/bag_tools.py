@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+TOPICS_CLOCK = "/clock"          # present: the run was on simulated time (lockstep, replay)
 TOPICS = {
     "truth": "/soft_arm/ground_truth/joint_states",
     "estimate": "/soft_arm/joint_states",
@@ -161,7 +162,7 @@ def _load_run(bag, path: str, scenario_path: str | None) -> dict:
     # Steps are isolated jumps; a continuously moving reference (circle) has no steps.
     steps = [] if len(change) > 0.2 * len(ref_arr) else [float(series["time"][i + 1]) for i in change]
     return {"series": series, "names": names, "q_topic": q_topic, "latency": np.asarray(latency),
-            "steps": steps}
+            "steps": steps, "sim_time": TOPICS_CLOCK in available}
 
 
 def analyze_command(bag: str, out: str, *, scenario: str | None = None,
@@ -190,7 +191,8 @@ def analyze_command(bag: str, out: str, *, scenario: str | None = None,
     # Receive times and stamps share a clock only on a wall-clock run; on simulated time (a
     # lockstep run answers in zero simulated time) the figure would mean nothing.
     plausible = lat[(lat >= 0.0) & (lat < 10.0)]
-    if lat.size and plausible.size >= 0.9 * lat.size and np.median(plausible) > 0.0:
+    if (lat.size and not run["sim_time"] and plausible.size >= 0.9 * lat.size
+            and np.median(plausible) > 0.0):
         lat = plausible
         metrics["latency_ms"] = {"p50": float(np.percentile(lat, 50) * 1e3),
                                  "p99": float(np.percentile(lat, 99) * 1e3),
