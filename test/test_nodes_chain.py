@@ -6,6 +6,8 @@ pressure_node and reference_node started with config/paper_experiment.yaml.
 * observer -> controller -> pressure equals ControlStack + PressureMapper in this process for
   the same inputs, tick by tick, including irregular stamps, a dropped non-finite measurement
   and a live gain change; invalid live changes are rejected with a reason;
+* observer_node pairs each joint_states(t_k) with the control_input stamped t_{k-1} even when
+  the measurement arrives first (held), and falls back to the newest u after its timeout;
 * a bad gain in the parameter file makes controller_node exit 2 naming the parameter;
 * pressure_node vents within timeout + one period after tau stops, vents at once on NaN, never
   publishes a non-finite value;
@@ -268,6 +270,98 @@ def test_chain_equals_control_stack(start_node, listener, scenario):
     assert "parameter update accepted: dosmc.kappa1" in ctl_log
     for proc in procs:
         assert proc.stop(signal.SIGINT, timeout=15.0) == 0, proc.tail()
+
+
+def test_observer_pairs_input_by_stamp(start_node, listener, scenario):
+    """joint_states(t_k) arriving BEFORE control_input(t_{k-1}) is held and stepped with
+    u(t_{k-1}), as ControlStack does (not with the stale u(t_{k-2})); a tick whose u never
+    comes falls back to the newest u after sync_input_timeout_s and is counted."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from soft_dosmc_ros.core.observer import ObserverGains, SlidingModeObserver
+    from soft_dosmc_ros.nodes.conversions import joint_state
+
+    timeout_s = 1.0
+    proc = start_node("observer_node", name="observer_node", params=CONFIG,
+                      ros_args=["-p", "sync_input:=true",
+                                "-p", f"sync_input_timeout_s:={timeout_s}"])
+    listener.wait_for_publishers(DHAT, JointState)
+    listener.wait_for_subscribers(JS, JointState)
+    listener.wait_for_subscribers(U, JointState)
+    wait_matched(listener, "observer_node", {"disturbance_estimate.subscribers": 1})
+
+    model = scenario.controlled
+    n = model.n
+    observer = SlidingModeObserver(ObserverGains.from_mapping(scenario.observer, n))
+    state = observer.initial_state(n)
+    full = list(scenario.arm.coordinate_names)
+    ctl = list(model.coordinate_names)
+    idx = scenario.controlled_index
+    rng = np.random.default_rng(11)
+    t0 = 70 * NS
+    stamps = [t0 + k * 10_000_000 for k in range(12)]
+    stamps[5] += 7_000_000                       # one irregular interval
+    us = {s: rng.normal(0.0, 20.0, n) for s in stamps}
+    missing = 8                                  # u(t_7) is never published
+    newest_u = None
+
+    def measurement(k):
+        q_full = np.array([0.02, -0.01, -0.25, -0.2]) + 0.03 * np.sin(0.4 * k + np.arange(4))
+        qd_full = 0.2 * np.cos(0.3 * k + np.arange(4)) + 0.01 * rng.standard_normal(4)
+        return q_full, qd_full
+
+    last = None
+    for k, stamp in enumerate(stamps):
+        q_full, qd_full = measurement(k)
+        dt = 1.0 / scenario.rate_hz if last is None else (stamp - last) * 1e-9
+        terms = model.terms(q_full[idx], qd_full[idx])
+        since = listener.count(DHAT)
+        if k == 0:
+            u_core = np.zeros(n)                 # the first step: nothing applied before
+        elif k == missing:
+            u_core = newest_u                    # the fallback after the timeout: u(t_{k-2})
+        else:
+            u_core = us[last]
+        # deliberately out of order: the measurement of t_k first ...
+        sent = time.monotonic()
+        listener.publish(JS, joint_state(full, stamp, position=q_full, velocity=qd_full))
+        if 0 < k != missing:
+            time.sleep(0.15)                     # ... it reaches the observer, which holds it
+            assert listener.count(DHAT) == since, f"tick {k} stepped before its u arrived"
+            # ... then the input of t_{k-1}
+            listener.publish(U, joint_state(ctl, last, effort=us[last], velocity=us[last]))
+            newest_u = us[last]
+        got = listener.wait_for(DHAT, JointState, lambda m: stamp_ns(m) == stamp,
+                                timeout=5.0 + timeout_s, since=since)
+        waited = time.monotonic() - sent
+        if k == missing:
+            assert waited >= 0.9 * timeout_s, f"fell back after {waited:.3f} s"
+        out, new_state = observer.step(state, dt=dt, qd=qd_full[idx], F=terms.F, u=u_core)
+        np.testing.assert_allclose(got.effort, out.d_hat, rtol=1e-9, atol=1e-9,
+                                   err_msg=f"d_hat at tick {k}")
+        np.testing.assert_allclose(got.velocity, out.qd_hat, rtol=1e-9, atol=1e-9,
+                                   err_msg=f"qd_hat at tick {k}")
+        if 1 < k != missing:                     # the stale input would have given another d_hat
+            stale, _ = observer.step(state, dt=dt, qd=qd_full[idx], F=terms.F,
+                                     u=us[stamps[k - 2]])
+            assert not np.allclose(stale.d_hat, out.d_hat, rtol=1e-6, atol=1e-6), k
+        state, last = new_state, stamp
+
+    def counted(msg):
+        for status in msg.status:
+            if status.name.endswith("observer_node"):
+                values = {kv.key: kv.value for kv in status.values}
+                return values.get("steps") == str(len(stamps))
+        return False
+
+    diag = listener.wait_for("/diagnostics", DiagnosticArray, counted, timeout=10.0)
+    values = {kv.key: kv.value for s in diag.status if s.name.endswith("observer_node")
+              for kv in s.values}
+    assert values["u_not_previous"] == "1" and values["u_timeout"] == "1", values
+    assert values["u_forced"] == "0" and values["sync_input"] == "true", values
+    assert int(values["held"]) >= len(stamps) - 2, values
+    assert proc.stop(signal.SIGINT, timeout=15.0) == 0, proc.tail()
+    assert "Traceback" not in proc.log()
 
 
 @pytest.mark.parametrize("key, value, expected", [

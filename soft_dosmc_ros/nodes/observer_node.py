@@ -3,26 +3,40 @@
 Inputs (reliable, ``CONTROL_QOS``):
 
 * ``topics.control_input`` (``/soft_arm/control_input``, ``JointState``): effort = the applied
-  virtual input ``u`` of the controlled coordinates, published by ``controller_node``; the
-  last one received is kept (zeros before any);
+  virtual input ``u`` of the controlled coordinates, published by ``controller_node`` with the
+  stamp of the ``joint_states`` tick that produced it;
 * ``topics.joint_states`` (``/soft_arm/joint_states``): every message is one observer step.
 
 One step per ``joint_states`` message, as ``ControlStack.step`` does offline: the controlled
 coordinates are selected by name, the nominal terms of the controlled sub-arm are evaluated at
 ``(q, qd)``, and the observer integrates over ``dt`` = the stamp difference to the previous
-step (``1 / scenario.rate_hz`` for the first) with the LAST received ``u`` (the input applied
-during that interval). The result goes out on ``topics.disturbance_estimate``
+step (``1 / scenario.rate_hz`` for the first) with the input applied during that interval,
+``u(t_{k-1})``: the ``control_input`` stamped with the previous step's stamp (zeros for the
+first step). The result goes out on ``topics.disturbance_estimate``
 (``/soft_arm/disturbance_estimate``): effort = ``d_hat``, velocity = ``qd_hat``, names = the
 controlled coordinates, stamp = the ``joint_states`` stamp (the controller joins on it).
 
-The ``control_input`` subscription is created first so that, when both inputs are waiting,
-``u`` of the previous tick is taken before the next measurement. Diagnostics count steps where
-the held ``u`` was not stamped with the previous step's stamp (``u_not_previous``).
+Input pairing (``sync_input``, default true): the DDS chain has no flow control, so in a burst
+``joint_states(t_k)`` can arrive before ``control_input(t_{k-1})``. A tick whose ``u(t_{k-1})``
+has not arrived is held (pending ticks are kept and stepped in stamp order; the observer state
+is never reordered) until that ``u`` arrives, or until ``sync_input_timeout_s`` (steady clock,
+counted from when the tick could first be stepped: its arrival or the previous step, whichever
+is later) has passed; then it is stepped with the newest ``u`` received (by stamp) and counted
+(``u_not_previous``, ``u_timeout``; ``held`` counts the holds, ``hold_max_ms`` the longest
+one that ended with the right ``u``). More than ``MAX_PENDING`` held ticks force the oldest out
+the same way (``u_forced``). Default timeout: ``0.5 / scenario.rate_hz`` on the wall clock (the
+hold delays the next command; half a period keeps the observer ahead of the measurement rate
+even when the controller publishes nothing), ``0.1`` s under ``use_sim_time`` (lockstep or a
+bag replay: the plant waits or nothing is actuated, so latency is cheap and a late ``u`` is
+far more likely than a lost one). ``sync_input: false``: every tick is stepped at once with the
+last ``u`` received (zeros before any), the steps whose ``u`` was not stamped with the previous
+step's stamp are counted (``u_not_previous``).
 
 Non-finite or malformed measurements, and stamps that do not advance, are dropped and counted
 (the observer state is unchanged). Gains: ``observer.*`` (``core.observer.PARAMS``, vectors of
-the controlled size), live-changeable; a change is applied at the next message with
-``with_gains`` and the observer state kept. Everything else is read at start-up only.
+the controlled size), live-changeable; a change is applied at the next step with
+``with_gains`` and the observer state kept. Everything else (``sync_input``,
+``sync_input_timeout_s``, ``topics.*``) is read at start-up only.
 
 Run: ``python -m soft_dosmc_ros.nodes.observer_node --ros-args --params-file FILE``.
 """
@@ -35,15 +49,22 @@ import numpy as np
 from sensor_msgs.msg import JointState
 
 from ..core.config import Section
+from ..core.errors import ConfigError
 from ..core.model import arm_from_section
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
 from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
 from .conversions import from_joint_state, joint_state, stamp_to_ns
 
 NODE_NAME = "observer_node"
-GROUPS = {"scenario", "arm", "observer", "topics", "use_sim_time", "qos_overrides",
-          "start_type_description_service"}
+GROUPS = {"scenario", "arm", "observer", "sync_input", "sync_input_timeout_s", "topics",
+          "use_sim_time", "qos_overrides", "start_type_description_service"}
 LIVE_PREFIXES = ("observer.",)
+#: held ticks at most (beyond: the oldest is stepped with the latest u)
+MAX_PENDING = 32                 # = controller_node.MAX_PENDING: its join buffer
+#: inputs kept by stamp at most (only the one of the last step is ever needed)
+MAX_INPUTS = 64
+#: sync_input_timeout_s default under use_sim_time, s
+SIM_TIME_TIMEOUT_S = 0.1
 
 
 
@@ -67,12 +88,29 @@ class ObserverNode(SoftArmNode):
         self.observer = SlidingModeObserver(ObserverGains.from_mapping(values, n))
         self.state = self.observer.initial_state(n)
 
-        self.u = np.zeros(n)
+        use_sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.sync = bool(self.declare_value(
+            "sync_input", False, "step tick t_k with the control_input stamped t_{k-1} (hold it)"))
+        self.sync_timeout_s = float(self.declare_value(
+            "sync_input_timeout_s", SIM_TIME_TIMEOUT_S if use_sim_time else 0.5 / self.rate_hz,
+            "sync_input: longest hold of a tick for its input (steady s); default 0.5 / "
+            f"scenario.rate_hz, {SIM_TIME_TIMEOUT_S} under use_sim_time"))
+        if not self.sync_timeout_s > 0.0:
+            raise ConfigError(f"sync_input_timeout_s: expected a positive value, got "
+                              f"{self.sync_timeout_s!r}")
+
+        self.u = np.zeros(n)                 # latest received
         self.u_stamp = None
+        self.inputs: dict[int, np.ndarray] = {}     # stamp -> u (sync_input)
+        self.pending: dict[int, tuple] = {}         # stamp -> (header stamp, q, qd, arrival ns)
         self.last_ns = None
+        self.last_step_mono = 0             # steady ns of the last step (sync_input)
+        self.pending_held = False           # the oldest pending tick is held (counted once)
         self.counts = {"steps": 0, "bad_measurement": 0, "bad_input": 0, "stamp_not_advancing": 0,
-                       "u_not_previous": 0, "gain_updates": 0}
+                       "u_not_previous": 0, "held": 0, "u_timeout": 0, "u_forced": 0,
+                       "gain_updates": 0}
         self.compute_s = 0.0
+        self.hold_max_s = 0.0               # longest hold that ended with the right u
 
         self.pub = self.create_publisher(
             JointState, self.declare_topic("disturbance_estimate", "/soft_arm/disturbance_estimate"),
@@ -82,6 +120,9 @@ class ObserverNode(SoftArmNode):
                        self._on_input, watch_timeout_s=0.5, watch_name="control_input")
         self.subscribe(JointState, self.declare_topic("joint_states", "/soft_arm/joint_states"),
                        self._on_state, watch_timeout_s=0.1, watch_name="joint_states")
+        if self.sync:
+            self.every(max(self.sync_timeout_s / 2.0, 1e-3), self._flush, steady=True,
+                       name="input wait")
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add_watch(self.watches["joint_states"])
         self.diagnostics.add_watch(self.watches["control_input"])
@@ -94,17 +135,22 @@ class ObserverNode(SoftArmNode):
         if effort is None or not np.isfinite(effort).all():
             self.counts["bad_input"] += 1
             raise ValueError("control_input: effort (u) missing or not finite")
-        self.u = effort
-        self.u_stamp = stamp_to_ns(msg.header.stamp)
+        stamp = stamp_to_ns(msg.header.stamp)
+        if not self.sync:
+            self.u, self.u_stamp = effort, stamp
+            return
+        if self.u_stamp is None or stamp >= self.u_stamp:    # the fallback: the newest u
+            self.u, self.u_stamp = effort, stamp
+        if self.last_ns is None or stamp >= self.last_ns:    # older ones are never needed
+            self.inputs[stamp] = effort
+            while len(self.inputs) > MAX_INPUTS:
+                del self.inputs[min(self.inputs)]
+        self._flush()
 
     def _on_state(self, msg: JointState) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
         ewma_latency(self.watches["joint_states"],
                       (self.get_clock().now().nanoseconds - stamp) * 1e-9)
-        pending = self.take_pending_params("observer")
-        if pending is not None:
-            self.observer = self.observer.with_gains(ObserverGains.from_mapping(pending, self.model.n))
-            self.counts["gain_updates"] += 1
         try:
             arrays = from_joint_state(msg, self.names)
         except ValueError:
@@ -114,23 +160,71 @@ class ObserverNode(SoftArmNode):
         if q is None or qd is None or not (np.isfinite(q).all() and np.isfinite(qd).all()):
             self.counts["bad_measurement"] += 1
             return
-        if self.last_ns is not None and stamp <= self.last_ns:
+        if (self.last_ns is not None and stamp <= self.last_ns) or stamp in self.pending:
             self.counts["stamp_not_advancing"] += 1
             return
-        dt = 1.0 / self.rate_hz if self.last_ns is None else (stamp - self.last_ns) * 1e-9
-        if self.last_ns is not None and self.u_stamp != self.last_ns:
-            self.counts["u_not_previous"] += 1
+        if not self.sync:
+            if self.last_ns is not None and self.u_stamp != self.last_ns:
+                self.counts["u_not_previous"] += 1
+            self._step(stamp, msg.header.stamp, q, qd, self.u)
+            return
+        self.pending[stamp] = (msg.header.stamp, q, qd, time.monotonic_ns())
+        self._flush()
+
+    # ------------------------------------------------------------------ ticks
+    def _flush(self) -> None:
+        """Step the held ticks in stamp order while each has its input (or has waited out)."""
+        while self.pending:
+            stamp = min(self.pending)
+            header, q, qd, arrival_ns = self.pending[stamp]
+            if self.last_ns is None:
+                u = np.zeros(self.model.n)             # the first step: nothing applied before
+            elif self.last_ns in self.inputs:
+                u = self.inputs[self.last_ns]
+                if self.pending_held:
+                    self.hold_max_s = max(self.hold_max_s, 1e-9 * (
+                        time.monotonic_ns() - max(arrival_ns, self.last_step_mono)))
+            else:
+                waited_ns = time.monotonic_ns() - max(arrival_ns, self.last_step_mono)
+                if len(self.pending) > MAX_PENDING:
+                    self.counts["u_forced"] += 1
+                elif waited_ns >= self.sync_timeout_s * 1e9:
+                    self.counts["u_timeout"] += 1
+                else:
+                    if not self.pending_held:
+                        self.pending_held = True
+                        self.counts["held"] += 1
+                    return                            # later ticks wait behind this one
+                self.counts["u_not_previous"] += 1
+                u = self.u
+            del self.pending[stamp]
+            self.pending_held = False
+            self._step(stamp, header, q, qd, u)
+
+    def _step(self, stamp: int, header, q: np.ndarray, qd: np.ndarray, u: np.ndarray) -> None:
         start = time.perf_counter()
+        pending = self.take_pending_params("observer")
+        if pending is not None:
+            self.observer = self.observer.with_gains(ObserverGains.from_mapping(pending, self.model.n))
+            self.counts["gain_updates"] += 1
+        dt = 1.0 / self.rate_hz if self.last_ns is None else (stamp - self.last_ns) * 1e-9
         terms = self.model.terms(q, qd)
-        out, self.state = self.observer.step(self.state, dt=dt, qd=qd, F=terms.F, u=self.u)
+        out, self.state = self.observer.step(self.state, dt=dt, qd=qd, F=terms.F, u=u)
         self.last_ns = stamp
-        self.pub.publish(joint_state(self.names, msg.header.stamp, velocity=out.qd_hat,
-                                     effort=out.d_hat))
+        self.pub.publish(joint_state(self.names, header, velocity=out.qd_hat, effort=out.d_hat))
         self.counts["steps"] += 1
+        if self.sync:
+            for old in [s for s in self.inputs if s < stamp]:
+                del self.inputs[old]
+            self.last_step_mono = time.monotonic_ns()
         self.compute_s = time.perf_counter() - start
 
     def _diag(self):
         values = dict(self.counts)
+        values["sync_input"] = str(self.sync).lower()
+        values["sync_input_timeout_ms"] = f"{self.sync_timeout_s * 1e3:.1f}"
+        values["pending_ticks"] = len(self.pending)
+        values["hold_max_ms"] = f"{self.hold_max_s * 1e3:.2f}"
         values["compute_ms"] = f"{self.compute_s * 1e3:.3f}"
         values["disturbance_estimate.subscribers"] = self.pub.get_subscription_count()
         values["d_hat"] = np.array2string(np.asarray(self.state.d_hat), precision=4)

@@ -30,7 +30,7 @@ CONTROLLERS = ("dosmc", "dosmc_nosat", "gc_pid", "ismc")
 # Keys a node reads itself (timing, safety, topics): allowed in the file, not used offline.
 _NODE_ONLY = {
     "ik_node": ("topics", "use_sim_time"),
-    "observer_node": ("topics", "use_sim_time"),
+    "observer_node": ("topics", "use_sim_time", "sync_input", "sync_input_timeout_s"),
     "controller_node": ("topics", "use_sim_time", "sync_reference", "reference_timeout_s"),
     "pressure_node": ("topics", "use_sim_time"),
     "reference_node": ("topics", "use_sim_time", "publish_mode", "time_origin"),
