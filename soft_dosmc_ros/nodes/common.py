@@ -540,6 +540,17 @@ class SoftArmNode(Node):
         self._groups[prefix] = group
         return dict(values)
 
+    def scenario_arm(self):
+        """``(arm, rate_hz, controlled)`` from the shared ``/**`` section: the nominal arm,
+        the scenario rate and the sub-arm of ``scenario.controlled_segments``."""
+        from ..core.config import Section
+        from ..core.model import arm_from_section
+        arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
+        scenario = Section(self.param_tree("scenario"), "scenario")
+        rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
+        segments = scenario.str_list("controlled_segments", list(arm.segment_names))
+        return arm, rate_hz, arm.subarm(segments)
+
     def params(self, prefix: str) -> dict:
         """The currently applied values of a ``declare_specs`` group."""
         return dict(self._groups[prefix].values)

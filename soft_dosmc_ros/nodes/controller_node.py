@@ -53,11 +53,9 @@ import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
 
-from ..core.config import Section
 from ..core.control.common import Reference
 from ..core.control.factory import GAIN_SECTIONS, LAWS, make_gains, make_law
 from ..core.errors import ConfigError
-from ..core.model import arm_from_section
 from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
 from .conversions import from_joint_state, joint_state, ns_to_stamp, stamp_to_ns
 
@@ -70,21 +68,14 @@ MAX_PENDING = 32
 MAX_REFERENCES = 256
 
 
-
-
-
-
 class ControllerNode(SoftArmNode):
     NODE_NAME = NODE_NAME
 
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
         reject_unknown_groups(self, GROUPS)
-        arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
-        scenario = Section(self.param_tree("scenario"), "scenario")
-        self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
-        segments = scenario.str_list("controlled_segments", list(arm.segment_names))
-        self.model = arm.subarm(segments)
+        arm, self.rate_hz, controlled = self.scenario_arm()
+        self.model = controlled
         self.names = list(self.model.coordinate_names)
         n = self.n = self.model.n
 

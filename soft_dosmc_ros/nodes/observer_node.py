@@ -48,9 +48,7 @@ import time
 import numpy as np
 from sensor_msgs.msg import JointState
 
-from ..core.config import Section
 from ..core.errors import ConfigError
-from ..core.model import arm_from_section
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
 from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
 from .conversions import from_joint_state, joint_state, stamp_to_ns
@@ -67,21 +65,14 @@ MAX_INPUTS = 64
 SIM_TIME_TIMEOUT_S = 0.1
 
 
-
-
-
-
 class ObserverNode(SoftArmNode):
     NODE_NAME = NODE_NAME
 
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
         reject_unknown_groups(self, GROUPS)
-        arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
-        scenario = Section(self.param_tree("scenario"), "scenario")
-        self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
-        segments = scenario.str_list("controlled_segments", list(arm.segment_names))
-        self.model = arm.subarm(segments)
+        arm, self.rate_hz, controlled = self.scenario_arm()
+        self.model = controlled
         self.names = list(self.model.coordinate_names)
         n = self.model.n
         values = self.declare_specs("observer", OBSERVER_PARAMS, size=n)

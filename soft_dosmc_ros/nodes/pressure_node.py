@@ -37,8 +37,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from ..core.actuation.mapper import PressureMapper
-from ..core.config import Section
-from ..core.model import arm_from_section
 from ..core.params import ParamSpec
 from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
 from .conversions import float_array, from_joint_state, stamp_to_ns
@@ -58,19 +56,13 @@ SPECS = (
 )
 
 
-
-
 class PressureNode(SoftArmNode):
     NODE_NAME = NODE_NAME
 
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
         reject_unknown_groups(self, GROUPS)
-        arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
-        scenario = Section(self.param_tree("scenario"), "scenario")
-        self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
-        segments = scenario.str_list("controlled_segments", list(arm.segment_names))
-        controlled = arm.subarm(segments)
+        arm, self.rate_hz, controlled = self.scenario_arm()
         self.names = list(controlled.coordinate_names)
         index = [arm.coordinate_names.index(c) for c in controlled.coordinate_names]
         cfg = self.declare_specs("pressure", SPECS)

@@ -37,7 +37,6 @@ from sensor_msgs.msg import JointState
 
 from ..core.config import Section
 from ..core.errors import ConfigError
-from ..core.model import arm_from_section
 from ..core.simulation.reference import load_reference
 from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
@@ -47,8 +46,6 @@ GROUPS = {"scenario", "arm", "reference", "publish_mode", "time_origin", "topics
           "use_sim_time", "qos_overrides", "start_type_description_service"}
 CLOCK_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
                        depth=10, durability=DurabilityPolicy.VOLATILE)
-
-
 
 
 def _choice(node: SoftArmNode, name: str, choices: tuple, description: str) -> str:
@@ -64,11 +61,8 @@ class ReferenceNode(SoftArmNode):
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
         reject_unknown_groups(self, GROUPS)
-        arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
-        scenario = Section(self.param_tree("scenario"), "scenario")
-        self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
-        segments = scenario.str_list("controlled_segments", list(arm.segment_names))
-        controlled = list(arm.subarm(segments).coordinate_names)
+        arm, self.rate_hz, controlled = self.scenario_arm()
+        controlled = list(controlled.coordinate_names)
         self.schedule = load_reference(Section(self.param_tree("reference"), "reference"))
         if list(self.schedule.coordinates) != controlled:
             raise ConfigError(f"reference.coordinates: expected {controlled} (the controlled "
