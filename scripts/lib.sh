@@ -225,3 +225,16 @@ sdr_stop_all() {
 }
 
 fi
+
+# EXIT trap of the graph scripts: stop everything started, say where the logs (and the bag,
+# if RECORD is set) are, and exit non-zero when a node failed. Uses LOG_DIR and RECORD.
+sdr_finish() {
+    local status=$? stop_rc=0
+    trap - EXIT INT TERM
+    sdr_stop_all || stop_rc=$?
+    if [[ "$status" == 0 && "$stop_rc" != 0 ]]; then status=1; fi
+    sdr_log "logs: $LOG_DIR ($(cd "$LOG_DIR" && ls -- *.log 2>/dev/null | tr '\n' ' '))"
+    if [[ -n "${RECORD:-}" ]]; then sdr_log "bag: $RECORD"; fi
+    sdr_log "exit status $status"
+    exit "$status"
+}

@@ -263,17 +263,7 @@ PY
 }
 
 INTERRUPTED=""
-finish() {
-    local status=$? stop_rc=0
-    trap - EXIT INT TERM
-    sdr_stop_all || stop_rc=$?
-    if [[ "$status" == 0 && "$stop_rc" != 0 ]]; then status=1; fi
-    sdr_log "logs: $LOG_DIR ($(cd "$LOG_DIR" && ls -- *.log 2>/dev/null | tr '\n' ' '))"
-    if [[ -n "$RECORD" ]]; then sdr_log "bag: $RECORD"; fi
-    sdr_log "exit status $status"
-    exit "$status"
-}
-trap finish EXIT
+trap sdr_finish EXIT
 trap 'INTERRUPTED=130' INT
 trap 'INTERRUPTED=143' TERM
 

@@ -123,11 +123,23 @@ node_args() {   # extra --ros-args of one node
                 args+=(-p lockstep:=true -p plant.exit_at_end:=true)
                 # Tick 0 only once every link inside the chain is in the graph (its messages
                 # would be lost otherwise). /clock: the five sim-time nodes (+ recorder).
-                local clock_subs=5
-                if [[ -n "$RECORD" ]]; then clock_subs=6; fi
-                args+=(-p "wait_for_graph:=['/soft_arm/joint_states:1:2','/soft_arm/disturbance_estimate:1:1','/soft_arm/control_input:1:1','/soft_arm/generalized_forces:1:1','/soft_arm/reference:1:2','/clock:1:${clock_subs}']")
+                # With --record the recorder is one more subscriber on every topic it records
+                # (tick 0 must not start before it has them either).
+                local r=0
+                if [[ -n "$RECORD" ]]; then r=1; fi
+                local graph="'/soft_arm/joint_states:1:$((2 + r))','/soft_arm/disturbance_estimate:1:$((1 + r))'"
+                graph+=",'/soft_arm/control_input:1:$((1 + r))','/soft_arm/generalized_forces:1:$((1 + r))'"
+                graph+=",'/soft_arm/reference:1:$((2 + r))','/clock:1:$((5 + r))'"
+                graph+=",'/soft_arm/pressure_command:1:$((1 + r))'"
+                if [[ -n "$RECORD" ]]; then
+                    graph+=",'/soft_arm/ground_truth/joint_states:1:1','/soft_arm/ground_truth/disturbance:1:1'"
+                    graph+=",'/soft_arm/pressure_measured:1:1'"
+                fi
+                args+=(-p "wait_for_graph:=[${graph}]")
             fi
-            if [[ -n "$RECORD" ]]; then args+=(-p plant.start_delay_s:=1.0); fi
+            # The graph being complete (wait_for_graph) precedes every writer having matched
+            # its readers by a moment; tick 0 is lost if a chain link is still matching.
+            if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p plant.start_delay_s:=2.0); fi
             if [[ -n "$DURATION" ]]; then args+=(-p "plant.duration_s:=$DURATION"); fi ;;
         controller_node)
             # A node-specific file, after the scenario: a command-line -p is global and loses
@@ -153,17 +165,7 @@ node_args() {   # extra --ros-args of one node
 
 INTERRUPTED=""
 RC=0
-finish() {
-    local status=$? stop_rc=0
-    trap - EXIT INT TERM
-    sdr_stop_all || stop_rc=$?
-    if [[ "$status" == 0 && "$stop_rc" != 0 ]]; then status=1; fi
-    sdr_log "logs: $LOG_DIR ($(cd "$LOG_DIR" && ls -- *.log 2>/dev/null | tr '\n' ' '))"
-    if [[ -n "$RECORD" ]]; then sdr_log "bag: $RECORD"; fi
-    sdr_log "exit status $status"
-    exit "$status"
-}
-trap finish EXIT
+trap sdr_finish EXIT
 trap 'INTERRUPTED=130' INT
 trap 'INTERRUPTED=143' TERM
 

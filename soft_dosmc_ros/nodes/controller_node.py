@@ -96,8 +96,11 @@ class ControllerNode(SoftArmNode):
         self.sync = bool(self.declare_value(
             "sync_reference", use_sim_time,
             "wait for the reference of each tick's stamp (lockstep); default use_sim_time"))
+        # On simulated time (lockstep) the plant waits up to 1 s for each answer, so a late
+        # reference on a loaded machine is worth waiting for; on wall time 0.1 s.
         self.reference_timeout_s = float(self.declare_value(
-            "reference_timeout_s", 0.1, "sync_reference: longest wait for a reference (steady s)"))
+            "reference_timeout_s", 0.8 if use_sim_time else 0.1,
+            "sync_reference: longest wait for a reference (steady s)"))
         if not self.reference_timeout_s > 0.0:
             raise ConfigError(f"reference_timeout_s: expected a positive value, got "
                               f"{self.reference_timeout_s!r}")
