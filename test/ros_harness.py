@@ -216,6 +216,39 @@ class NodeProcess:
 # in-test ROS node
 
 
+def drive_ik_frames(listener, publish: Callable[[int, Sequence[int]], None], base_ns: int,
+                    topic: str = "/soft_arm/joint_states", tries: int = 60):
+    """Feed ik_node mocap frames through ``publish(stamp_ns, segment_indices)``: an incomplete
+    frame at ``base_ns`` (segment 0 only), then complete frames 10 ms apart (segments in reverse
+    order) until one answer arrives on ``topic`` (best effort: the first ones may be lost while
+    the subscription matches), then five more paced like a 100 Hz mocap, waiting for the answer
+    to the last. Returns ``(first answer, stamps sent until it, the five stamps, last answer)``;
+    AssertionError when ik_node never answers."""
+    from sensor_msgs.msg import JointState
+
+    def stamp_of(msg) -> int:
+        return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+    publish(base_ns, [0])
+    sent, first = [], None
+    for k in range(1, tries):
+        stamp = base_ns + k * 10_000_000
+        sent.append(stamp)
+        publish(stamp, [1, 0])
+        try:
+            first = listener.wait_for(topic, JointState, timeout=0.2)
+            break
+        except TimeoutError:
+            continue
+    assert first is not None, f"no {topic} from ik_node after {tries - 1} frames"
+    more = [sent[-1] + k * 10_000_000 for k in range(1, 6)]
+    for stamp in more:
+        publish(stamp, [0, 1])
+        time.sleep(0.01)
+    last = listener.wait_for(topic, JointState, lambda m: stamp_of(m) == more[-1], timeout=5.0)
+    return first, sent, more, last
+
+
 def parameter_value(value: Any):
     """Python value -> ``rcl_interfaces/ParameterValue`` with the type rclpy would infer
     (so an ``int`` really is sent as INTEGER: handy to test strict typing)."""

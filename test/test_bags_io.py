@@ -28,13 +28,7 @@ from soft_dosmc_ros.bags import message_factories as mf
 T0 = 1_700_000_000_000_000_000  # ns, a realistic epoch stamp
 PERIOD = 10_000_000  # 100 Hz
 
-MOCAP4R2_DEFS = {
-    "mocap4r2_msgs/msg/Marker": "int64 index\ngeometry_msgs/Point translation\n",
-    "mocap4r2_msgs/msg/RigidBody": (
-        "string rigid_body_name\nmocap4r2_msgs/Marker[] markers\ngeometry_msgs/Pose pose\n"),
-    "mocap4r2_msgs/msg/RigidBodies": (
-        "std_msgs/Header header\nuint32 frame_number\nmocap4r2_msgs/RigidBody[] rigidbodies\n"),
-}
+MOCAP4R2_DEFS = mf.MOCAP4R2_DEFINITIONS
 
 
 def quiet_open(path, **kw):

@@ -138,30 +138,13 @@ def test_ik_node_mocap_to_joint_states(start_node, listener, scenario):
             matrix_to_pose(poses[i], out=msg.pose)
             listener.publish(topics[i], msg, qos=SENSOR_QOS)
 
-    incomplete = 100 * NS
-    publish(incomplete, [0])                 # seg2 never comes for this stamp
-    sent = []
-    got = None
-    for k in range(1, 60):                   # best effort: repeat frames until one gets through
-        stamp = incomplete + k * 10_000_000
-        sent.append(stamp)
-        publish(stamp, [1, 0])               # any order within a frame
-        try:
-            got = listener.wait_for(JS, JointState, timeout=0.2)
-            break
-        except TimeoutError:
-            continue
-    assert got is not None, "no joint_states from ik_node"
+    incomplete = 100 * NS                    # seg2 never comes for this stamp
+    got, sent, more, last = ros_harness.drive_ik_frames(listener, publish, incomplete, JS)
     assert stamp_ns(got) in sent
     assert list(got.name) == list(arm.coordinate_names)
     np.testing.assert_allclose(got.position, q, atol=1e-6)
     np.testing.assert_allclose(got.velocity, 0.0, atol=1e-6)
-    # a few more frames: each complete frame gives one message with its own stamp
-    more = [sent[-1] + k * 10_000_000 for k in range(1, 6)]
-    for stamp in more:
-        publish(stamp, [0, 1])
-        time.sleep(0.01)                     # pace as a 100 Hz mocap would
-    last = listener.wait_for(JS, JointState, lambda m: stamp_ns(m) == more[-1], timeout=5.0)
+    # each further complete frame gives one message with its own stamp
     np.testing.assert_allclose(last.position, q, atol=1e-6)
     stamps = [stamp_ns(m) for m in listener.messages(JS)]
     assert incomplete not in stamps and stamps == sorted(stamps) and len(set(stamps)) == len(stamps)

@@ -22,6 +22,7 @@ if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
 
 __all__ = [
+    "MOCAP4R2_DEFINITIONS",
     "clock",
     "diagnostic_array",
     "diagnostic_status",
@@ -33,6 +34,17 @@ __all__ = [
     "time_msg",
     "transform_stamped",
 ]
+
+#: Message definitions of ``mocap4r2_msgs/msg/RigidBodies`` and its parts (mocap4r2, Jazzy), in
+#: ``.msg`` syntax: what a bag must carry so that rosbags can decode the type without the package
+#: (``BagWriter.register_types`` / ``rosbags.typesys.get_types_from_msg``).
+MOCAP4R2_DEFINITIONS: dict[str, str] = {
+    "mocap4r2_msgs/msg/Marker": "int64 index\ngeometry_msgs/Point translation\n",
+    "mocap4r2_msgs/msg/RigidBody": (
+        "string rigid_body_name\nmocap4r2_msgs/Marker[] markers\ngeometry_msgs/Pose pose\n"),
+    "mocap4r2_msgs/msg/RigidBodies": (
+        "std_msgs/Header header\nuint32 frame_number\nmocap4r2_msgs/RigidBody[] rigidbodies\n"),
+}
 
 _NS = 1_000_000_000
 

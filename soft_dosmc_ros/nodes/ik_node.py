@@ -1,9 +1,26 @@
 """Motion-capture poses -> configuration ``q`` and velocity ``qd`` (``ConfigurationEstimator``).
 
-Inputs: one ``geometry_msgs/PoseStamped`` per segment on ``topics.mocap_pattern`` with
-``{rigid_body}`` replaced by ``arm.<segment>.mocap.rigid_body`` (default
-``/vrpn_mocap/{rigid_body}/pose``), subscribed best effort (``SENSOR_QOS``) as vrpn_mocap
-publishes.
+Inputs: one pose per segment, the segment's rigid body being ``arm.<segment>.mocap.rigid_body``.
+``mocap.input`` selects the message shape the lab's mocap driver publishes (the shapes
+``bags.read_mocap`` reads from bags), all subscribed best effort (``SENSOR_QOS``):
+
+* ``pose`` (default): one ``geometry_msgs/PoseStamped`` per segment on ``topics.mocap_pattern``
+  with ``{rigid_body}`` replaced by the rigid-body name (default
+  ``/vrpn_mocap/{rigid_body}/pose``), as vrpn_mocap publishes;
+* ``transform``: one ``geometry_msgs/TransformStamped`` per segment, topic from the same
+  ``topics.mocap_pattern`` (set it, e.g. ``/mocap/{rigid_body}/transform``); the
+  ``child_frame_id`` is not checked;
+* ``tf``: ``tf2_msgs/TFMessage`` on ``topics.mocap_tf`` (default ``/tf``); a segment's pose is
+  the transform whose ``child_frame_id`` (a leading ``/`` ignored) is its rigid-body name, with
+  that transform's own header stamp; one message may carry several segments;
+* ``rigid_bodies``: ``mocap4r2_msgs/RigidBodies`` on ``topics.mocap_rigid_bodies`` (default
+  ``/rigid_bodies``); a segment's pose is the ``pose`` of the body whose ``rigid_body_name``
+  is its rigid-body name, stamped with the message header's stamp.
+
+Transforms and bodies of anything that is not a segment are ignored (diagnostics
+``ignored_bodies``). ``tf2_msgs`` and ``mocap4r2_msgs`` are imported only when selected; when
+missing the node exits 2 at start-up naming the package to install (``ros-jazzy-tf2-msgs``,
+``ros-jazzy-mocap4r2-msgs``).
 
 Frames are assembled by header stamp: a frame is complete when every segment has a pose with
 the same stamp (integer nanoseconds, exact match). A complete frame runs
@@ -17,18 +34,23 @@ stamp order only. (vrpn_mocap must stamp with the tracker time, ``use_vrpn_times
 so that all bodies of one frame carry the same stamp.)
 
 Parameters: ``/**`` ``scenario.rate_hz`` and ``arm.*``; own section ``velocity.*`` (the velocity
-estimator, validated by the core) and ``ik.iterations`` (default 1); ``topics.mocap_pattern``,
-``topics.joint_states``. Nothing is live-changeable (restart to change).
+estimator, validated by the core), ``ik.iterations`` (default 1) and ``mocap.input`` (pose |
+transform | tf | rigid_bodies, default pose); ``topics.mocap_pattern`` (pose, transform),
+``topics.mocap_tf`` (tf), ``topics.mocap_rigid_bodies`` (rigid_bodies), ``topics.joint_states``.
+Nothing is live-changeable (restart to change).
 
-Run: ``python -m soft_dosmc_ros.nodes.ik_node --ros-args --params-file config/paper_experiment.yaml``.
+Run: ``python -m soft_dosmc_ros.nodes.ik_node --ros-args --params-file config/paper_experiment.yaml``
+(add ``-p mocap.input:=tf`` for a /tf-publishing mocap driver).
 """
 from __future__ import annotations
 
+import importlib
 import sys
 import time
+from typing import Callable, Iterable, Mapping, Optional
 
 import numpy as np
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, TransformStamped
 from sensor_msgs.msg import JointState
 
 from ..core.config import Section
@@ -36,17 +58,103 @@ from ..core.errors import ConfigError
 from ..core.estimation.configuration import ConfigurationEstimator
 from ..core.model import arm_from_section
 from .common import CONTROL_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
-from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns
+from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns, transform_to_matrix
 
 NODE_NAME = "ik_node"
 #: top-level parameter groups this node accepts (anything else in its parameters is a typo)
-GROUPS = {"scenario", "arm", "velocity", "ik", "topics", "use_sim_time", "qos_overrides",
-          "start_type_description_service"}
+GROUPS = {"scenario", "arm", "velocity", "ik", "mocap", "topics", "use_sim_time",
+          "qos_overrides", "start_type_description_service"}
 MAX_PENDING = 16
 
+#: values of ``mocap.input``
+MOCAP_INPUTS = ("pose", "transform", "tf", "rigid_bodies")
+#: single-topic inputs: (module, class, ROS type name, package to install, topic parameter, default)
+_SHARED_TOPIC_INPUTS = {
+    "tf": ("tf2_msgs.msg", "TFMessage", "tf2_msgs/msg/TFMessage", "ros-jazzy-tf2-msgs",
+           "mocap_tf", "/tf"),
+    "rigid_bodies": ("mocap4r2_msgs.msg", "RigidBodies", "mocap4r2_msgs/msg/RigidBodies",
+                     "ros-jazzy-mocap4r2-msgs", "mocap_rigid_bodies", "/rigid_bodies"),
+}
+
+#: one extracted pose: (segment index, header stamp in ns, (4, 4) matrix or None if unusable)
+Sample = tuple[int, int, Optional[np.ndarray]]
 
 
+# --------------------------------------------------------------------------------------------
+# extraction: message -> samples. Pure functions on anything with the ROS field names (rclpy
+# messages, rosbags-decoded messages).
 
+
+def _strip(name: str) -> str:
+    return name[1:] if name.startswith("/") else name
+
+
+def segment_index(rigid_bodies: Iterable[str]) -> dict[str, int]:
+    """Rigid-body name -> segment index, built once (a leading ``/`` is not part of a name).
+    Raises ``ConfigError`` when two segments share a rigid body."""
+    index: dict[str, int] = {}
+    for i, name in enumerate(rigid_bodies):
+        key = _strip(str(name))
+        if key in index:
+            raise ConfigError(f"arm: segments {index[key]} and {i} use the same mocap rigid body "
+                              f"{key!r}")
+        index[key] = i
+    return index
+
+
+def _matrix(convert: Callable, geometry) -> Optional[np.ndarray]:
+    try:
+        return convert(geometry)
+    except ValueError:                          # zero / non-finite quaternion
+        return None
+
+
+def pose_stamped_matrix(msg) -> Optional[np.ndarray]:
+    """``geometry_msgs/PoseStamped`` -> (4, 4) matrix, None for an unusable quaternion."""
+    return _matrix(pose_to_matrix, msg.pose)
+
+
+def transform_stamped_matrix(msg) -> Optional[np.ndarray]:
+    """``geometry_msgs/TransformStamped`` -> (4, 4) matrix, None for an unusable quaternion."""
+    return _matrix(transform_to_matrix, msg.transform)
+
+
+def tf_samples(msg, index: Mapping[str, int]) -> list[Sample]:
+    """``tf2_msgs/TFMessage`` -> one sample per transform whose ``child_frame_id`` (leading
+    ``/`` ignored) is in ``index``, each with its own header stamp; others are skipped."""
+    out = []
+    for tf in msg.transforms:
+        child = tf.child_frame_id
+        i = index.get(child)
+        if i is None and child.startswith("/"):
+            i = index.get(child[1:])
+        if i is not None:
+            out.append((i, stamp_to_ns(tf.header.stamp), _matrix(transform_to_matrix, tf.transform)))
+    return out
+
+
+def rigid_bodies_samples(msg, index: Mapping[str, int]) -> list[Sample]:
+    """``mocap4r2_msgs/RigidBodies`` -> one sample per body whose ``rigid_body_name`` is in
+    ``index``, all with the message header's stamp; other bodies are skipped."""
+    stamp = stamp_to_ns(msg.header.stamp)
+    out = []
+    for body in msg.rigidbodies:
+        i = index.get(body.rigid_body_name)
+        if i is not None:
+            out.append((i, stamp, _matrix(pose_to_matrix, body.pose)))
+    return out
+
+
+def _import_message(kind: str):
+    module, name, ros_type, package, _, _ = _SHARED_TOPIC_INPUTS[kind]
+    try:
+        msg_type = getattr(importlib.import_module(module), name)
+        from rclpy.type_support import check_for_type_support
+        check_for_type_support(msg_type)
+    except Exception:  # noqa: BLE001 - ImportError, missing type support: same advice
+        raise ConfigError(f"mocap.input {kind!r} needs the message type {ros_type}, which is not "
+                          f"available here: install {package} (and source /opt/ros/jazzy)") from None
+    return msg_type
 
 
 class _Frame:
@@ -71,51 +179,106 @@ class IkNode(SoftArmNode):
         ik = Section(self.param_tree("ik"), "ik")
         iterations = ik.int("iterations", 1, min=0, max=20)
         ik.finish()
+        self.mocap_input = self.declare_value(
+            "mocap.input", "pose", "mocap message shape: " + " | ".join(MOCAP_INPUTS))
+        if self.mocap_input not in MOCAP_INPUTS:
+            raise ConfigError(f"mocap.input: expected one of {list(MOCAP_INPUTS)}, got "
+                              f"{self.mocap_input!r}")
+        extra = sorted(k for k in self.get_parameters_by_prefix("mocap") if k != "input")
+        if extra:
+            raise ConfigError("unknown key(s): " + ", ".join(f"mocap.{k}" for k in extra))
         self.estimator = ConfigurationEstimator(self.arm, self.param_tree("velocity"), iterations)
         self.est_state = self.estimator.initial_state()
         self.names = list(self.arm.coordinate_names)
+        self.index = segment_index(seg.rigid_body for seg in self.arm.segments)
+        shared = _SHARED_TOPIC_INPUTS.get(self.mocap_input)
+        msg_type = _import_message(self.mocap_input) if shared is not None else None
 
-        pattern = self.declare_topic("mocap_pattern", "/vrpn_mocap/{rigid_body}/pose")
-        if "{rigid_body}" not in pattern:
-            raise ConfigError(f"topics.mocap_pattern: expected a pattern containing "
-                              f"'{{rigid_body}}', got {pattern!r}")
         self.pub = self.create_publisher(
             JointState, self.declare_topic("joint_states", "/soft_arm/joint_states"), CONTROL_QOS)
         self.diagnostics = Diagnostics(self)
-        self.pose_topics = []
-        for i, segment in enumerate(self.arm.segments):
-            topic = pattern.format(rigid_body=segment.rigid_body)
-            self.pose_topics.append(topic)
-            self.subscribe(PoseStamped, topic, lambda msg, i=i: self._on_pose(i, msg), SENSOR_QOS,
-                           watch_timeout_s=max(0.1, 5.0 / self.rate_hz), watch_name=segment.name)
-            self.diagnostics.add_watch(self.watches[segment.name])
         self.frames: dict[int, _Frame] = {}
         self.newest_ns = None
         self.last_ns = None
         self.counts = {"frames": 0, "dropped_incomplete": 0, "late": 0, "rejected": 0,
-                       "bad_pose": 0}
+                       "bad_pose": 0, "ignored_bodies": 0}
         self.residual = 0.0
         self.compute_s = 0.0
+        # one watch per segment, in index order (a list look-up on the hot path)
+        timeout_s = max(0.1, 5.0 / self.rate_hz)
+        self.segment_watches = [self.watch(segment.name, timeout_s)
+                                for segment in self.arm.segments]
+        self.pose_topics = []
+        if shared is None:
+            pattern = self.declare_topic("mocap_pattern", "/vrpn_mocap/{rigid_body}/pose")
+            if "{rigid_body}" not in pattern:
+                raise ConfigError(f"topics.mocap_pattern: expected a pattern containing "
+                                  f"'{{rigid_body}}', got {pattern!r}")
+            if self.mocap_input == "pose":
+                msg_type, to_matrix = PoseStamped, pose_stamped_matrix
+            else:
+                msg_type, to_matrix = TransformStamped, transform_stamped_matrix
+            for i, segment in enumerate(self.arm.segments):
+                topic = pattern.format(rigid_body=segment.rigid_body)
+                self.pose_topics.append(topic)
+                self.subscribe(msg_type, topic, self._single_body_callback(i, to_matrix),
+                               SENSOR_QOS, watch_timeout_s=timeout_s, watch_name=segment.name)
+        else:
+            topic = self.declare_topic(shared[4], shared[5])
+            self.pose_topics.append(topic)
+            extract = tf_samples if self.mocap_input == "tf" else rigid_bodies_samples
+            items = "transforms" if self.mocap_input == "tf" else "rigidbodies"
+            self.subscribe(msg_type, topic, self._shared_topic_callback(extract, items),
+                           SENSOR_QOS, watch_timeout_s=timeout_s, watch_name=topic)
+            self.diagnostics.add_watch(self.watches[topic])
+        for watch in self.segment_watches:
+            self.diagnostics.add_watch(watch)
         self.diagnostics.add_task(self._diag)
         self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
+        self.get_logger().info(f"mocap input {self.mocap_input} on " + ", ".join(self.pose_topics))
 
-    # ------------------------------------------------------------------ parameters
+    # ------------------------------------------------------------------ inputs
+    def _single_body_callback(self, index: int, to_matrix: Callable) -> Callable:
+        """pose / transform: one topic per segment (its watch is ticked by ``subscribe``)."""
+        on_pose = self._on_pose
+
+        def callback(msg) -> None:
+            on_pose(index, stamp_to_ns(msg.header.stamp), to_matrix(msg))
+
+        return callback
+
+    def _shared_topic_callback(self, extract: Callable, items: str) -> Callable:
+        """tf / rigid_bodies: one topic for every segment, dispatched by name."""
+        on_pose, index, watches, counts = self._on_pose, self.index, self.segment_watches, self.counts
+
+        def callback(msg) -> None:
+            samples = extract(msg, index)
+            ignored = len(getattr(msg, items)) - len(samples)
+            if ignored:
+                counts["ignored_bodies"] += ignored
+            for i, stamp, matrix in samples:
+                watches[i].tick()
+                on_pose(i, stamp, matrix)
+
+        return callback
+
     # ------------------------------------------------------------------ frames
-    def _on_pose(self, index: int, msg: PoseStamped) -> None:
-        stamp = stamp_to_ns(msg.header.stamp)
-        ewma_latency(self.watches[self.arm.segments[index].name],
-                      (self.get_clock().now().nanoseconds - stamp) * 1e-9)
+    def _on_pose(self, index: int, stamp: int, matrix: Optional[np.ndarray]) -> None:
+        """The one path of every input shape: ``matrix`` is the segment's (4, 4) pose in the
+        mocap world, None for an unusable one (the frame then completes and is rejected)."""
+        ewma_latency(self.segment_watches[index],
+                     (self.get_clock().now().nanoseconds - stamp) * 1e-9)
         if self.last_ns is not None and stamp <= self.last_ns:
             self.counts["late"] += 1
             return
         frame = self.frames.get(stamp)
         if frame is None:
             frame = self.frames[stamp] = _Frame(len(self.arm.segments))
-        try:
-            pose_to_matrix(msg, out=frame.poses[index])
-        except ValueError:                      # zero / non-finite quaternion
+        if matrix is None:
             frame.poses[index] = np.nan
             self.counts["bad_pose"] += 1
+        else:
+            frame.poses[index] = matrix
         frame.have[index] = True
         if self.newest_ns is None or stamp > self.newest_ns:
             self.newest_ns = stamp

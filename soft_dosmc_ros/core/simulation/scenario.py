@@ -29,7 +29,7 @@ from .reference import ReferenceSchedule, load_reference
 CONTROLLERS = ("dosmc", "dosmc_nosat", "gc_pid", "ismc")
 # Keys a node reads itself (timing, safety, topics): allowed in the file, not used offline.
 _NODE_ONLY = {
-    "ik_node": ("topics", "use_sim_time"),
+    "ik_node": ("topics", "use_sim_time", "mocap"),
     "observer_node": ("topics", "use_sim_time", "sync_input", "sync_input_timeout_s"),
     "controller_node": ("topics", "use_sim_time", "sync_reference", "reference_timeout_s"),
     "pressure_node": ("topics", "use_sim_time"),
