@@ -72,6 +72,16 @@ export RCUTILS_LOGGING_BUFFERED_STREAM="${RCUTILS_LOGGING_BUFFERED_STREAM:-0}"
 
 sdr_log() { printf '[sdr] %s\n' "$*" >&2; }
 
+# sdr_controller_override DIR NAME: write DIR/controller_override.yaml selecting controller NAME
+# and print its path. Pass it with --params-file AFTER the scenario: a command-line
+# `-p controller:=NAME` is global and loses to the scenario's own `controller_node: controller:`.
+sdr_controller_override() {
+    local file="${1:?usage: sdr_controller_override DIR NAME}/controller_override.yaml"
+    printf 'controller_node:\n  ros__parameters:\n    controller: "%s"\n' "${2:?controller name}" \
+        > "$file"
+    printf '%s\n' "$file"
+}
+
 # now + $1 seconds (decimals allowed) in nanoseconds since the epoch
 sdr_deadline_ns() { awk -v now="$(date +%s%N)" -v t="$1" 'BEGIN { printf "%.0f\n", now + t * 1e9 }'; }
 

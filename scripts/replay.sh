@@ -2,7 +2,7 @@
 # scripts/replay.sh - run the estimation/control chain on a bag's mocap over DDS, without launch.
 #
 # Usage
-#   scripts/replay.sh BAG SCENARIO [--controller NAME] [--rate R] [--record DIR]
+#   scripts/replay.sh BAG SCENARIO [--controller NAME] [--lockstep] [--rate R] [--record DIR]
 #                     [--log-dir DIR] [--ready-timeout S] [--wall-timeout S] [--drain S]
 #                     [--start-delay S]
 #
@@ -12,8 +12,8 @@
 #     mocap topic of the scenario (/vrpn_mocap/<arm.<seg>.mocap.rigid_body>/pose).
 #   * Starts, each in its own process group, with `--ros-args --params-file SCENARIO
 #     -p use_sim_time:=true`: [recorder_node], [reference_node], pressure_node,
-#     controller_node (-p controller:=NAME when given), observer_node, ik_node. There is no
-#     plant: the chain's input is the bag.
+#     controller_node (with --controller: a node-specific params file selecting NAME, after the
+#     scenario), observer_node, ik_node. There is no plant: the chain's input is the bag.
 #   * Reference: when the bag has /soft_arm/reference it is replayed from the bag (the run's
 #     own reference, stamped like the mocap) and reference_node is NOT started; otherwise
 #     reference_node runs on the bag's /clock with -p time_origin:=first_tick (the schedule
@@ -28,6 +28,14 @@
 #     --start-delay more (default 1.0 s): without it the replay node's own warm-up made the
 #     first messages ~0.3 s late, and the catch-up burst overflowed ik_node's 5-deep
 #     best-effort mocap queue (the first ~60 frames were lost in a measured run).
+#   * --lockstep: flow-controlled replay. bag_replay_node publishes one mocap frame (all the
+#     scenario's mocap topics with one stamp, and the messages recorded before it), then waits
+#     for the pressure_command it causes (replay.answer_topic) before the next; the observer
+#     runs with sync_input:=true (it steps tick k with the control_input of tick k-1). No
+#     catch-up bursts, no best-effort losses, no reordering: the result equals the offline
+#     replay (`soft-dosmc replay`) to rounding. --rate then caps the speed (default 1000 = as
+#     fast as the chain answers). Without --lockstep the bag's recorded timing is kept
+#     (default rate 1.0), as a live mocap stream would arrive.
 #   * Clock: every node but the replay node uses the bag's time (use_sim_time), so stamps,
 #     latencies and the recorder's receive times are bag times; the controller then runs
 #     with sync_reference (its default under use_sim_time).
@@ -42,6 +50,7 @@
 #     publishes it, so its first messages may be missing). DIR must not exist.
 #   * Waits until every node logged READY (--ready-timeout, default 30 s each), then until the
 #     replay node logs REPLAY DONE and exits (--wall-timeout, default bag length / R + 60 s,
+#     with --lockstep 4 x bag length + 60 s,
 #     which is a failure), then lets the chain drain (--drain, default 1.0 s: the last frame's
 #     commands reach the recorder), then stops everything (SIGINT to each process group, then
 #     SIGTERM, then SIGKILL), one log per node in the log directory (--log-dir, default a new
@@ -69,7 +78,8 @@ die() { sdr_log "$*"; exit 2; }
 BAG=""
 SCENARIO=""
 CONTROLLER=""
-RATE="1.0"
+RATE=""
+LOCKSTEP=0
 RECORD=""
 LOG_DIR=""
 READY_TIMEOUT=30
@@ -83,6 +93,7 @@ while [[ $# -gt 0 ]]; do
     case "$1" in
         --controller) [[ $# -ge 2 ]] || die_usage "--controller needs a NAME"; CONTROLLER="$2"; shift 2 ;;
         --rate) [[ $# -ge 2 ]] || die_usage "--rate needs a number"; RATE="$2"; shift 2 ;;
+        --lockstep) LOCKSTEP=1; shift ;;
         --record) [[ $# -ge 2 ]] || die_usage "--record needs a DIR"; RECORD="$2"; shift 2 ;;
         --log-dir) [[ $# -ge 2 ]] || die_usage "--log-dir needs a DIR"; LOG_DIR="$2"; shift 2 ;;
         --ready-timeout) [[ $# -ge 2 ]] || die_usage "--ready-timeout needs seconds"; READY_TIMEOUT="$2"; shift 2 ;;
@@ -105,6 +116,7 @@ done
 [[ -f "$SCENARIO" ]] || die "SCENARIO: no such file: $SCENARIO"
 BAG="$(cd "$(dirname "$BAG")" && pwd)/$(basename "$BAG")"
 SCENARIO="$(cd "$(dirname "$SCENARIO")" && pwd)/$(basename "$SCENARIO")"
+if [[ -z "$RATE" ]]; then RATE=$([[ "$LOCKSTEP" == 1 ]] && echo 1000.0 || echo 1.0); fi
 if ! { is_number "$RATE" && awk -v r="$RATE" 'BEGIN { exit !(r > 0 && r <= 1000) }'; }; then
     die_usage "--rate: expected a number in (0, 1000], got '$RATE'"
 fi
@@ -157,7 +169,8 @@ PY
 fi
 read -r MOCAP_TOPICS BAG_HAS_REFERENCE BAG_LENGTH <<< "$FACTS"
 if [[ -z "$WALL_TIMEOUT" ]]; then
-    WALL_TIMEOUT="$(awk -v l="$BAG_LENGTH" -v r="$RATE" 'BEGIN { printf "%.0f\n", l / r + 60 }')"
+    WALL_TIMEOUT="$(awk -v l="$BAG_LENGTH" -v r="$RATE" -v s="$LOCKSTEP" \
+        'BEGIN { printf "%.0f\n", (s ? 4 * l : l / r) + 60 }')"
 fi
 
 if [[ -z "$LOG_DIR" ]]; then LOG_DIR="$(mktemp -d /tmp/replay.XXXXXX)"; fi
@@ -192,14 +205,22 @@ node_args() {   # extra --ros-args of one node
         args+=(-p "replay.bag:=$BAG" -p "replay.rate:=$RATE" -p replay.publish_clock:=true
                -p "replay.topics:=[${REPLAY_TOPICS}]" -p replay.min_subscribers:=1
                -p "replay.wait_for_subscribers_s:=${READY_TIMEOUT}.0" -p "replay.start_delay_s:=${START_DELAY}")
+        if [[ "$LOCKSTEP" == 1 ]]; then
+            args+=(-p replay.answer_topic:=/soft_arm/pressure_command
+                   -p "replay.frame_topics:=[${MOCAP_TOPICS}]")
+        fi
         printf '%s\n' "${args[@]}"
         return
     fi
     args+=(--params-file "$SCENARIO" -p use_sim_time:=true)
     case "$node" in
         controller_node)
-            if [[ -n "$CONTROLLER" ]]; then args+=(-p "controller:=$CONTROLLER"); fi ;;
+            if [[ -n "$CONTROLLER" ]]; then
+                args+=(--params-file "$(sdr_controller_override "$LOG_DIR" "$CONTROLLER")")
+            fi ;;
         pressure_node) args+=(-p pressure.watchdog_timeout_s:=60.0) ;;
+        observer_node)
+            if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p sync_input:=true); fi ;;
         reference_node) args+=(-p time_origin:=first_tick) ;;
         recorder_node) args+=(-p "recorder.output:=$RECORD" -p "recorder.topics:=[${RECORD_TOPICS}]") ;;
     esac
@@ -267,7 +288,7 @@ trap sdr_finish EXIT
 trap 'INTERRUPTED=130' INT
 trap 'INTERRUPTED=143' TERM
 
-sdr_log "replay $BAG (${BAG_LENGTH} s) with $SCENARIO at rate $RATE, reference from $([[ "$BAG_HAS_REFERENCE" == 1 ]] && echo "the bag" || echo reference_node), ROS_DOMAIN_ID=$ROS_DOMAIN_ID, logs in $LOG_DIR"
+sdr_log "replay $BAG (${BAG_LENGTH} s) with $SCENARIO $([[ "$LOCKSTEP" == 1 ]] && echo "in lockstep (rate cap $RATE)" || echo "at rate $RATE"), reference from $([[ "$BAG_HAS_REFERENCE" == 1 ]] && echo "the bag" || echo reference_node), ROS_DOMAIN_ID=$ROS_DOMAIN_ID, logs in $LOG_DIR"
 for node in "${NODES[@]}"; do
     read -r -a cmd <<< "${COMMANDS[$node]}"
     mapfile -t extra < <(node_args "$node")

@@ -132,10 +132,8 @@ for node in reference_node pressure_node observer_node ik_node; do
     start "$node" --ros-args --params-file "$SCENARIO"
 done
 ctl=(--ros-args --params-file "$SCENARIO")
-if [[ -n "$CONTROLLER" ]]; then   # node-specific, after the scenario (a global -p would lose)
-    printf 'controller_node:\n  ros__parameters:\n    controller: "%s"\n' "$CONTROLLER" \
-        > "$LOG_DIR/controller_override.yaml"
-    ctl+=(--params-file "$LOG_DIR/controller_override.yaml")
+if [[ -n "$CONTROLLER" ]]; then
+    ctl+=(--params-file "$(sdr_controller_override "$LOG_DIR" "$CONTROLLER")")
 fi
 start controller_node "${ctl[@]}"
 sdr_log "running on VTEM $HOST:$PORT; Ctrl-C stops and vents"

@@ -7,8 +7,8 @@
 #
 # Contract
 #   * Starts, each in its own process group, with `--ros-args --params-file SCENARIO`:
-#     reference_node, pressure_node, controller_node (-p controller:=NAME when given),
-#     observer_node, ik_node, then sim_plant_node; with --record DIR first recorder_node
+#     reference_node, pressure_node, controller_node (with --controller: a node-specific params
+#     file selecting NAME, after the scenario), observer_node, ik_node, then sim_plant_node; with --record DIR first recorder_node
 #     (-p recorder.output:=DIR and the list of graph topics). Executables come from
 #     scripts/lib.sh::sdr_resolve (`ros2 run` when the ros2 CLI exists, else the installed
 #     executables, else the source tree); all are resolved before anything starts, so a
@@ -142,12 +142,8 @@ node_args() {   # extra --ros-args of one node
             if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p plant.start_delay_s:=2.0); fi
             if [[ -n "$DURATION" ]]; then args+=(-p "plant.duration_s:=$DURATION"); fi ;;
         controller_node)
-            # A node-specific file, after the scenario: a command-line -p is global and loses
-            # to the scenario's own `controller_node: controller:` entry.
             if [[ -n "$CONTROLLER" ]]; then
-                printf 'controller_node:\n  ros__parameters:\n    controller: "%s"\n' \
-                    "$CONTROLLER" > "$LOG_DIR/controller_override.yaml"
-                args+=(--params-file "$LOG_DIR/controller_override.yaml")
+                args+=(--params-file "$(sdr_controller_override "$LOG_DIR" "$CONTROLLER")")
             fi ;;
         pressure_node)
             if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p pressure.watchdog_timeout_s:=60.0); fi ;;

@@ -4,7 +4,9 @@ A bag written with BagWriter is replayed by bag_replay_node and recorded by reco
 same bytes per topic, same order, recorded timing within a tolerance, QoS kept (mocap best
 effort, JointState reliable); a 500 Hz reliable replay loses nothing; /clock follows the
 recorded times; a SIGKILLed recorder leaves a bag that open_bag recovers up to the last flush;
-configuration errors exit 2 with one line naming the bag/topic/path.
+configuration errors exit 2 with one line naming the bag/topic/path. Flow control: a frame is
+published only after the previous complete one was answered, an incomplete frame expects no
+answer, an unanswered one costs ``answer_timeout_s``.
 """
 from __future__ import annotations
 
@@ -269,6 +271,13 @@ def test_configuration_errors_exit_2(tmp_path, start_node):
                    [re.escape(str(existing)), "exists already", "recorder.overwrite"]),
         "no_output": (REC, rec_params("", [MOCAP]), ["recorder.output: a bag directory path"]),
     }
+    assert_exit_2(start_node, cases)
+    assert (existing / "keep.txt").read_text() == "precious"
+
+
+def assert_exit_2(start_node, cases):
+    """Start every case ``key: (executable, params, [patterns])`` at once; each must exit 2 with
+    one ERROR line matching all patterns, no traceback, never READY."""
     nodes = {key: start_node(exe, name=exe, params=params, wait_ready=False, log_name=key)
              for key, (exe, params, _) in cases.items()}
     for key, node in nodes.items():
@@ -279,7 +288,6 @@ def test_configuration_errors_exit_2(tmp_path, start_node):
         assert "Traceback" not in log and "READY" not in log, f"{key}: {log}"
         errors = [line for line in log.splitlines() if "[ERROR]" in line]
         assert len(errors) == 1, f"{key}: {log}"
-    assert (existing / "keep.txt").read_text() == "precious"
 
 
 def test_loop_and_sigint_stops_promptly(tmp_path, start_node, listener):
@@ -305,3 +313,125 @@ def test_loop_and_sigint_stops_promptly(tmp_path, start_node, listener):
     assert replay.stop(signal.SIGINT, timeout=10) == 0, replay.tail()
     assert time.monotonic() - began < 2.0
     assert "REPLAY DONE" not in replay.log() and "shutdown requested by SIGINT" in replay.log()
+
+
+# ------------------------------------------------------------------------------ flow control
+
+BODIES = ("/vrpn_mocap/a/pose", "/vrpn_mocap/b/pose")
+ANSWER = "/chain/answer"
+ANSWER_DELAY_S = 0.02
+
+
+def flow_bag(path, n_frames=30, incomplete=10):
+    """n_frames mocap frames of two bodies at 100 Hz (frame ``incomplete`` lacks body b), each
+    preceded by a reliable JointState 'reference' with the frame's stamp."""
+    with BagWriter(path) as bag:
+        poses = [bag.add_topic(t, "geometry_msgs/msg/PoseStamped", qos="best_effort")
+                 for t in BODIES]
+        ref = bag.add_topic(JOINTS, "sensor_msgs/msg/JointState", qos="reliable")
+        for i in range(n_frames):
+            t = T0 + i * 10 * MS
+            bag.write_message(ref, mf.joint_state(t, ["j"], [float(i)]), recv_ns=t)
+            for k, handle in enumerate(poses):
+                if k == 1 and i == incomplete:
+                    continue
+                bag.write_message(handle, mf.pose_stamped(t, "world", (0.01 * i, k, 0.0),
+                                                          (0.0, 0.0, 0.0, 1.0)),
+                                  recv_ns=t + (k + 1) * MS)
+    return path
+
+
+class _Chain:
+    """Stands in for the estimation/control chain: answers a complete frame on ANSWER after
+    ANSWER_DELAY_S (from a timer thread, so the listener keeps receiving meanwhile), except
+    the frames in ``silent``. Logs (monotonic time, event, stamp) in arrival order."""
+
+    def __init__(self, listener, silent=()):
+        import threading
+
+        from geometry_msgs.msg import PoseStamped
+        from std_msgs.msg import Float64MultiArray
+
+        self.events, self.silent = [], set(silent)
+        self._lock = threading.Lock()
+        self._have: dict[int, set] = {}
+        self._pub = listener.publisher(ANSWER, Float64MultiArray)
+        self._msg_type = Float64MultiArray
+        for topic in BODIES:
+            listener.node.create_subscription(
+                PoseStamped, topic, lambda m, topic=topic: self._on_pose(topic, m), best_effort())
+
+    def _on_pose(self, topic, msg):
+        import threading
+
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        with self._lock:
+            self.events.append((time.monotonic(), "pose", stamp))
+            seen = self._have.setdefault(stamp, set())
+            seen.add(topic)
+            complete = len(seen) == len(BODIES)
+        index = (stamp - T0) // (10 * MS)
+        if complete and index not in self.silent:
+            threading.Timer(ANSWER_DELAY_S, self._answer, (stamp,)).start()
+
+    def _answer(self, stamp):
+        with self._lock:
+            self.events.append((time.monotonic(), "answer", stamp))
+        self._pub.publish(self._msg_type(data=[float(stamp)]))
+
+
+def flow_params(bag, **extra):
+    return play_params(bag, rate=1000.0, answer_topic=ANSWER, frame_topics=list(BODIES),
+                       answer_timeout_s=0.3, **extra)
+
+
+def test_flow_control_sends_a_frame_only_after_the_previous_one_was_answered(
+        tmp_path, start_node, listener):
+    from sensor_msgs.msg import JointState
+
+    n = 30
+    chain = _Chain(listener, silent={20})
+    listener.subscribe(JOINTS, JointState, reliable())
+    replay = start_node(PLAY, name=PLAY, params=flow_params(flow_bag(tmp_path / "flow", n)))
+    log = replay.wait_for_log(r"REPLAY DONE .*flow control: (\d+) frames, (\d+) answered, "
+                              r"(\d+) unanswered", 60.0)
+    assert replay.wait(timeout=10) == 0, replay.tail()
+    # 29 complete frames (frame 10 lacks body b and expects no answer); frame 20 is not answered
+    assert (int(log[1]), int(log[2]), int(log[3])) == (n - 1, n - 2, 1), log[0]
+    assert "not answered" in replay.log()
+    ros_harness.wait_until(lambda: listener.count(JOINTS) == n, 10.0, message="all references")
+
+    events = sorted(chain.events)
+    poses = [e for e in events if e[1] == "pose"]
+    assert len(poses) == 2 * n - 1, "a best-effort pose was lost although nothing was hurried"
+    answered_at = {stamp: t for t, kind, stamp in events if kind == "answer"}
+    first_seen: dict[int, float] = {}
+    for t, _kind, stamp in poses:
+        first_seen.setdefault(stamp, t)
+    stamps = sorted(first_seen)
+    for prev, nxt in zip(stamps, stamps[1:]):
+        i = (prev - T0) // (10 * MS)
+        if i == 10:
+            continue                     # incomplete: the next frame follows at once
+        if i == 20:                      # unanswered: the replay waited answer_timeout_s
+            assert first_seen[nxt] - first_seen[prev] >= 0.3 - 0.01
+            continue
+        assert first_seen[nxt] >= answered_at[prev], f"frame {i + 1} sent before {i} answered"
+    wall = first_seen[stamps[-1]] - first_seen[stamps[0]]
+    print(f"\nflow control: {n} frames in {wall:.3f} s with a {ANSWER_DELAY_S * 1e3:.0f} ms chain")
+    assert wall >= (n - 3) * ANSWER_DELAY_S + 0.3 - 0.05   # gated, not the 0.3 s bag pace
+
+
+def test_flow_control_configuration_errors_exit_2(tmp_path, start_node):
+    good = flow_bag(tmp_path / "good", n_frames=3)
+    cases = {
+        "frames_without_flow": (PLAY, play_params(good, frame_topics=list(BODIES)),
+                                ["replay.frame_topics", "flow control is off"]),
+        "frame_not_replayed": (PLAY, play_params(good, answer_topic=ANSWER, topics=list(BODIES),
+                                                 frame_topics=[BODIES[0], JOINTS]),
+                               [re.escape(str(good)), re.escape(f"'{JOINTS}'"), "not replayed"]),
+        "answer_type": (PLAY, play_params(good, answer_topic=ANSWER,
+                                          answer_type="no_pkg/msg/Nope"),
+                        ["replay.answer_type", "no_pkg/msg/Nope"]),
+    }
+    assert_exit_2(start_node, cases)

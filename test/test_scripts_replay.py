@@ -16,10 +16,14 @@ comparisons. What a DDS replay can and cannot reproduce:
   first frame lost in the replay (all of it when none was lost), and the rest is reported.
 * The pressure side maps each ``tau`` without state: exact. The controller is deterministic
   given its inputs: exact when fed the replay's own inputs.
-* Offline vs DDS pressures differ when the observer held an older ``u`` than the previous
-  tick's (the DDS chain has no flow control: a joint_states message can overtake the previous
-  tick's control_input; observer diagnostics ``u_not_previous``). That test is an xfail
-  (not strict) with the numbers printed; see the report.
+* With the recorded timing, offline and DDS pressures can differ: a frame lost in a burst, or a
+  joint_states message overtaking the previous tick's control_input at the observer
+  (``u_not_previous``), changes the estimator or observer state from there on.
+* ``--lockstep`` (second fixture) removes both causes: the replay sends a frame only after the
+  chain answered the previous one, and the observer pairs tick k with u(k-1) by stamp. Then
+  every frame is used, every frame is answered, and the DDS pressures equal the offline replay
+  (``bag_tools.replay_offline``, the same core code without DDS) to rounding, for DOSMC and
+  GC-PID.
 """
 from __future__ import annotations
 
@@ -136,6 +140,17 @@ def _align_pressures(out, sc):
         matched.append((order[j], command))
         j += 1
     return matched, skipped + len(order) - j, worst
+
+
+@pytest.fixture(scope="module", params=["dosmc", "gc_pid"])
+def lockstep_run(request, ros_env, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp(f"lockstep_{request.param}")
+    logs, out = tmp / "logs", tmp / "bag"
+    start = time.monotonic()
+    result = run_script([BAG, SCENARIO, "--controller", request.param, "--lockstep", "--record",
+                         out, "--log-dir", logs], _env(ros_env), timeout=200)
+    print(f"replay.sh --lockstep ({request.param}): {time.monotonic() - start:.1f} s wall")
+    return request.param, result, logs, out
 
 
 @pytest.fixture(scope="module")
@@ -280,23 +295,33 @@ def test_pressure_and_controller_stages_are_exact(replay_run):
     assert dtau < 1e-9
 
 
-@pytest.mark.xfail(strict=False, reason="DDS chain without flow control: the observer can "
-                   "hold an older u than the previous tick's (u_not_previous), see report")
-def test_offline_replay_equals_dds_replay(replay_run):
+def test_lockstep_replay_equals_offline_replay(lockstep_run):
     from soft_dosmc_ros.cli.bag_tools import replay_offline
 
-    result, _logs, out = replay_run
+    controller, result, logs, out = lockstep_run
     assert result.returncode == 0, result.stderr[-4000:]
-    _sc, _ctl, series, _recorded = replay_offline(str(BAG), str(SCENARIO), "dosmc")
+    replay_log = (logs / "bag_replay_node.log").read_text()
+    done = re.search(r"flow control: (\d+) frames, (\d+) answered, (\d+) unanswered", replay_log)
+    assert done, replay_log[-2000:]
+    frames, answered, unanswered = map(int, done.groups())
+    assert unanswered == 0 and answered == frames
+
+    recorded, _ = _read(BAG, "/soft_arm/joint_states", "position")
+    replayed, order = _read(out, "/soft_arm/joint_states", "position")
+    assert order == sorted(recorded), "lockstep lost or added a frame"
+    assert frames == len(order)
+
+    sc, _ctl, series, _recorded = replay_offline(str(BAG), str(SCENARIO), controller)
     offline = {int(ns): p for ns, p in zip(series["stamp_ns"], series["pressure_cmd"])}
-    matched, _skipped, _dp = _align_pressures(out, _sc)
+    matched, skipped, _dp = _align_pressures(out, sc)
+    assert skipped == 0 and len(matched) == len(offline) == frames
+    assert [k for k, _ in matched] == sorted(offline)
     diff = np.array([np.abs(command - offline[k]).max() for k, command in matched])
-    diag = _last_diagnostics(out)
-    races = diag.get("observer_node", {}).get("u_not_previous")
-    first = int(np.argmax(diff > PRESSURE_TOL)) if (diff > PRESSURE_TOL).any() else None
-    print(f"offline vs DDS pressure: max |dp| = {diff.max():.3g} Pa over {len(diff)} commands "
-          f"({len(offline)} offline); first difference at command {first}; observer "
-          f"u_not_previous = {races}")
+    diag = _last_diagnostics(out).get("observer_node", {})
+    print(f"lockstep {controller}: offline vs DDS pressure max |dp| = {diff.max():.3g} Pa over "
+          f"{len(diff)} commands; observer u_not_previous = {diag.get('u_not_previous')}, "
+          f"u_timeout = {diag.get('u_timeout')}")
+    assert diag.get("u_not_previous") == "0"
     assert diff.max() < PRESSURE_TOL
 
 

@@ -20,6 +20,22 @@ timing.
 each message's receive time right before that message. A last Clock with the final message's
 time is published when a pass ends.
 
+Flow control (``replay.answer_topic`` set, e.g. ``/soft_arm/pressure_command``): the replay
+becomes a lockstep driver, like the lockstep plant. Messages of ``replay.frame_topics`` (default:
+every replayed topic) are grouped into frames by their header stamp, read from the CDR bytes
+(those types must start with a ``std_msgs/Header``). Once every frame topic has been published
+with the same stamp, the frame is complete and the replay publishes nothing more until a message
+arrives on the answer topic (the first one after the frame answers it, as in the lockstep plant:
+the pressure command has no header) or ``replay.answer_timeout_s`` (steady clock) has passed,
+which is logged and counted (``unanswered``). An incomplete frame (a body dropped by the mocap)
+expects no answer: the chain skips it. The time spent waiting for answers pauses the schedule,
+so ``replay.rate`` still caps the speed (1000 = as fast as the chain answers) and the lag counts
+only real lateness; ``/clock`` (when published) carries each message's receive time right
+before it (``clock_rate_hz`` is not used) and so does not advance while the replay waits. Each
+frame then reaches the chain alone: no catch-up bursts, no best-effort losses, no reordering of
+one tick's messages with the next tick's, so a replay is deterministic and equals the offline
+replay (``soft-dosmc replay``) to rounding.
+
 Start: the publishers are created at construction; with ``replay.min_subscribers > 0`` the
 replay waits until every replayed topic (and ``/clock`` when published) has that many matched
 subscriptions, at most ``replay.wait_for_subscribers_s`` (then it warns and starts), and then
@@ -50,15 +66,21 @@ Parameters (``bag_replay_node`` section or ``/**``):
     replay.wait_for_subscribers_s  5.0    ... but at most this long
     replay.start_delay_s           0.0    then wait this long
     replay.qos_depth               100    KEEP_LAST depth of the publishers
+    replay.answer_topic            ""     flow control: wait for a message here after each frame
+    replay.answer_type             std_msgs/msg/Float64MultiArray   type of the answer topic
+    replay.frame_topics            []     topics that make up a frame; empty = all replayed
+    replay.answer_timeout_s        1.0    longest wait for one answer (steady clock) [s]
 
 Diagnostics (``/diagnostics``): ``state`` (waiting/playing/done), ``bag_time_s`` (from the
 selection start), ``progress`` (fraction of the selection's bag time), ``sent`` and
-``<topic>.sent``, ``lag_ms``/``max_lag_ms``/``mean_lag_ms`` (behind schedule), ``loops``.
+``<topic>.sent``, ``lag_ms``/``max_lag_ms``/``mean_lag_ms`` (behind schedule), ``loops``; with flow control
+``frames`` (complete frames sent), ``answers``, ``unanswered`` and ``mean_answer_ms``.
 
 Run: ``python -m soft_dosmc_ros.nodes.bag_replay_node --ros-args -p replay.bag:=/tmp/run1``.
 """
 from __future__ import annotations
 
+import struct
 import sys
 import threading
 import time
@@ -74,7 +96,7 @@ from ..bags import BagError, open_bag
 from ..bags.errors import bag_error
 from ..core.errors import ConfigError
 from ..core.params import ParamSpec
-from .common import Diagnostics, SoftArmNode, run_node
+from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node
 from .conversions import ns_to_stamp
 from .recorder_node import check_unknown_keys, declare_string_list, message_class
 
@@ -95,8 +117,13 @@ SPECS = (
               low=0.0),
     ParamSpec("qos_depth", "int", 100, "KEEP_LAST depth of the publishers", low=1,
               high=100000),
+    ParamSpec("answer_topic", "str", "", "flow control: topic whose message answers a frame"),
+    ParamSpec("answer_type", "str", "std_msgs/msg/Float64MultiArray",
+              "message type of replay.answer_topic"),
+    ParamSpec("answer_timeout_s", "float", 1.0, "flow control: longest wait for an answer [s]",
+              positive=True, high=3600.0),
 )
-LISTS = ("topics", "remap")
+LISTS = ("topics", "remap", "frame_topics")
 ACK_TIMEOUT_S = 2.0
 
 #: exit code of the last replay of this process (corrupt data found mid-replay -> 2)
@@ -120,6 +147,88 @@ def parse_remap(entries, topics, bag_path) -> dict[str, str]:
     if twice:
         raise ConfigError(f"replay.remap: several topics would be published on {twice}")
     return out
+
+
+def header_stamp_ns(data: bytes) -> int:
+    """Header stamp (ns) of a serialized message whose first field is a ``std_msgs/Header``.
+
+    CDR starts with a 4-byte encapsulation (representation id, big endian, odd for little
+    endian data, then options); the header's ``builtin_interfaces/Time`` follows at offset 4 as
+    int32 sec, uint32 nanosec. Reading 8 bytes here costs far less than deserializing."""
+    if len(data) < 12:
+        raise ValueError(f"{len(data)} bytes: too short for a header stamp")
+    sec, nanosec = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+class _FlowControl:
+    """Frame bookkeeping and the answer handshake of a flow-controlled replay.
+
+    The replay thread calls :meth:`published` after each message and :meth:`wait_for_answer`
+    before the next one; the executor thread calls :meth:`on_answer`."""
+
+    #: incomplete stamps remembered at most (older ones can no longer complete)
+    MAX_OPEN_FRAMES = 64
+
+    def __init__(self, frame_topics: list[str], timeout_s: float) -> None:
+        self.frame_topics = frozenset(frame_topics)
+        self.timeout_ns = int(timeout_s * 1e9)
+        self._cond = threading.Condition()
+        self.answers = 0                         # answer messages received
+        self._open: dict[int, set] = {}          # stamp -> frame topics published with it
+        self._baseline: Optional[int] = None     # answers seen before the awaited frame
+        self.frames = self.answered = self.unanswered = 0
+        self.wait_ns = 0
+        self.last_stamp_ns: Optional[int] = None
+
+    def on_answer(self, _msg) -> None:
+        with self._cond:
+            self.answers += 1
+            self._cond.notify_all()
+
+    def published(self, topic: str, data: bytes, answers_before: int) -> None:
+        """Account a published message; ``answers_before``: :attr:`answers` read before it was
+        published (an answer can only follow the frame's last message)."""
+        if topic not in self.frame_topics:
+            return
+        stamp = header_stamp_ns(data)
+        seen = self._open.setdefault(stamp, set())
+        seen.add(topic)
+        if len(seen) < len(self.frame_topics):
+            if len(self._open) > self.MAX_OPEN_FRAMES:
+                del self._open[min(self._open)]
+            return
+        for older in [s for s in self._open if s <= stamp]:
+            del self._open[older]
+        self.frames += 1
+        self.last_stamp_ns = stamp
+        self._baseline = answers_before
+
+    @property
+    def awaiting(self) -> bool:
+        return self._baseline is not None
+
+    def wait_for_answer(self, stop: threading.Event) -> Optional[bool]:
+        """Block until the awaited frame is answered: True; timed out: False; nothing awaited:
+        None. Returns early (False) when ``stop`` is set."""
+        if self._baseline is None:
+            return None
+        start = time.monotonic_ns()
+        deadline = start + self.timeout_ns
+        with self._cond:
+            while self.answers <= self._baseline and not stop.is_set():
+                remaining = deadline - time.monotonic_ns()
+                if remaining <= 0:
+                    break
+                self._cond.wait(min(remaining * 1e-9, 0.05))
+            answered = self.answers > self._baseline
+        self._baseline = None
+        self.wait_ns += time.monotonic_ns() - start
+        if answered:
+            self.answered += 1
+        elif not stop.is_set():
+            self.unanswered += 1
+        return answered
 
 
 class _Lag:
@@ -150,6 +259,11 @@ class BagReplayNode(SoftArmNode):
         self._p = p
         wanted = declare_string_list(self, "replay.topics", "topics to replay; empty = all")
         remap = declare_string_list(self, "replay.remap", "from:=to topic renames")
+        self._frame_topics = declare_string_list(self, "replay.frame_topics",
+                                                 "flow control: topics of one frame; empty = all")
+        if self._frame_topics and not p["answer_topic"]:
+            raise ConfigError("replay.frame_topics: set, but flow control is off "
+                              "(replay.answer_topic is empty)")
         if not p["bag"]:
             raise ConfigError("replay.bag: a bag path is required")
         self._bag_path = Path(p["bag"]).expanduser()
@@ -228,12 +342,45 @@ class BagReplayNode(SoftArmNode):
                 self._clock_period_ns = int(round(1e9 / p["clock_rate_hz"]))
         self._clock_msg = Clock()
 
+        self._flow: Optional[_FlowControl] = None
+        self._answer_sub = None
+        if p["answer_topic"]:
+            self._setup_flow_control(p)
+
         self._state = "waiting"
         self._bag_ns = self._start_ns
         self._loops = 0
         self._lag = _Lag()
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add_task(self._diagnose)
+
+    def _setup_flow_control(self, p: dict) -> None:
+        frame_topics = self._frame_topics
+        for topic in frame_topics:
+            if topic not in self._pubs:
+                raise bag_error(self._bag_path, "replay.frame_topics names a topic that is not "
+                                                f"replayed (replayed: {', '.join(self._topics)})",
+                                topic=topic)
+        frame_topics = frame_topics or list(self._topics)
+        for topic in frame_topics:
+            fields = list(message_class(self._bag.topics[topic].msgtype)
+                          .get_fields_and_field_types())
+            if not fields or fields[0] != "header":
+                raise bag_error(self._bag_path, f"replay.frame_topics: type "
+                                                f"{self._bag.topics[topic].msgtype} has no leading "
+                                                "std_msgs/Header to group frames by stamp",
+                                topic=topic)
+        try:
+            answer_class = message_class(p["answer_type"])
+        except (ImportError, AttributeError, ValueError) as error:
+            raise ConfigError(f"replay.answer_type: {p['answer_type']!r} cannot be imported "
+                              f"here ({error})") from None
+        self._flow = _FlowControl(frame_topics, p["answer_timeout_s"])
+        self._answer_sub = self.create_subscription(
+            answer_class, p["answer_topic"], self._flow.on_answer, CONTROL_QOS, raw=True)
+        self.get_logger().info(
+            f"flow control: after each frame of {', '.join(frame_topics)} wait for "
+            f"{p['answer_topic']} (at most {p['answer_timeout_s']} s)")
 
     # ---------------------------------------------------------------- the replay thread
 
@@ -276,6 +423,8 @@ class BagReplayNode(SoftArmNode):
             while True:
                 short = {t: c for t, c in ((t, pub.get_subscription_count())
                                            for t, pub in pubs.items()) if c < wanted}
+                if self._answer_sub is not None and not self._answer_sub.get_publisher_count():
+                    short[f"{self._p['answer_topic']} (publishers)"] = 0
                 if not short:
                     break
                 if time.monotonic() >= deadline:
@@ -306,12 +455,25 @@ class BagReplayNode(SoftArmNode):
         """One pass over the selection; False when stopped."""
         start_ns, rate = self._start_ns, self._rate
         pubs, sent, lag = self._pubs, self._sent, self._lag
-        clock_period = self._clock_period_ns if self._clock_pub is not None else 0
+        flow = self._flow
+        # under flow control wall time says nothing about bag time: one Clock per message
+        clock_period = (self._clock_period_ns
+                        if self._clock_pub is not None and flow is None else 0)
         per_message_clock = self._clock_pub is not None and not clock_period
         t0 = time.monotonic_ns()
         next_clock = t0
         last_recv: Optional[int] = None
         for msg in self._bag.messages(self._topics, start_ns=start_ns, end_ns=self._end_ns):
+            if flow is not None and flow.awaiting:
+                # the schedule pauses while the chain works on the last frame
+                before = time.monotonic_ns()
+                if flow.wait_for_answer(self._stop) is False:
+                    if self._stop.is_set():
+                        return False
+                    self._warn_unanswered()
+                paused = time.monotonic_ns() - before
+                t0 += paused
+                next_clock += paused
             due = t0 + int((msg.recv_ns - start_ns) / rate)
             while clock_period and next_clock <= due:
                 if not self._sleep_until(next_clock):
@@ -326,13 +488,34 @@ class BagReplayNode(SoftArmNode):
             if per_message_clock:
                 self._publish_clock(msg.recv_ns)
             lateness = time.monotonic_ns() - due
-            pubs[msg.topic].publish(msg.data)
+            if flow is None:
+                pubs[msg.topic].publish(msg.data)
+            else:
+                answers_before = flow.answers
+                pubs[msg.topic].publish(msg.data)
+                try:
+                    flow.published(msg.topic, msg.data, answers_before)
+                except ValueError as error:
+                    raise bag_error(self._bag_path, f"cannot read the header stamp of a "
+                                                    f"message ({error})", topic=msg.topic) from None
             lag.add(lateness if lateness > 0 else 0)
             sent[msg.topic] += 1
             self._bag_ns = last_recv = msg.recv_ns
+        if flow is not None and flow.wait_for_answer(self._stop) is False:
+            if self._stop.is_set():
+                return False
+            self._warn_unanswered()
         if self._clock_pub is not None and last_recv is not None:
             self._publish_clock(last_recv)
         return True
+
+    def _warn_unanswered(self) -> None:
+        flow = self._flow
+        if flow.unanswered == 1 or flow.unanswered % 100 == 0:
+            self.get_logger().warn(
+                f"flow control: frame stamped {flow.last_stamp_ns * 1e-9:.6f} s not answered on "
+                f"{self._p['answer_topic']} within {self._p['answer_timeout_s']} s; going on "
+                f"(x{flow.unanswered})")
 
     def _finish(self, elapsed_ns: int) -> None:
         timeout = Duration(nanoseconds=int(ACK_TIMEOUT_S * 1e9))
@@ -346,7 +529,9 @@ class BagReplayNode(SoftArmNode):
         self.get_logger().info(
             f"REPLAY DONE {self._bag_path}: {total} messages in {elapsed_ns * 1e-9:.3f} s "
             f"({', '.join(f'{t}={n}' for t, n in self._sent.items())}); lag mean "
-            f"{lag.mean_ns * 1e-6:.3f} ms, max {lag.max_ns * 1e-6:.3f} ms")
+            f"{lag.mean_ns * 1e-6:.3f} ms, max {lag.max_ns * 1e-6:.3f} ms"
+            + (f"; flow control: {self._flow.frames} frames, {self._flow.answered} answered, "
+               f"{self._flow.unanswered} unanswered" if self._flow is not None else ""))
         self.request_shutdown()
 
     # ---------------------------------------------------------------- diagnostics, shutdown
@@ -364,9 +549,15 @@ class BagReplayNode(SoftArmNode):
             "mean_lag_ms": f"{lag.mean_ns * 1e-6:.3f}"}
         for topic, count in self._sent.items():
             values[f"{topic}.sent"] = count
+        flow = self._flow
+        if flow is not None:
+            values.update(frames=flow.frames, answers=flow.answers, unanswered=flow.unanswered,
+                          mean_answer_ms=f"{flow.wait_ns / max(flow.frames, 1) * 1e-6:.3f}")
         level, message = Diagnostics.OK, ""
         if self._state == "failed":
             level, message = Diagnostics.ERROR, "replay failed"
+        elif flow is not None and flow.unanswered:
+            level, message = Diagnostics.WARN, f"{flow.unanswered} frames unanswered"
         elif self._state == "playing" and lag.last_ns > 50_000_000:
             level, message = Diagnostics.WARN, f"{lag.last_ns * 1e-6:.0f} ms behind schedule"
         return level, message, values

@@ -16,7 +16,7 @@ first step). The result goes out on ``topics.disturbance_estimate``
 (``/soft_arm/disturbance_estimate``): effort = ``d_hat``, velocity = ``qd_hat``, names = the
 controlled coordinates, stamp = the ``joint_states`` stamp (the controller joins on it).
 
-Input pairing (``sync_input``, default true): the DDS chain has no flow control, so in a burst
+Input pairing (``sync_input``, default false): the DDS chain has no flow control, so in a burst
 ``joint_states(t_k)`` can arrive before ``control_input(t_{k-1})``. A tick whose ``u(t_{k-1})``
 has not arrived is held (pending ticks are kept and stepped in stamp order; the observer state
 is never reordered) until that ``u`` arrives, or until ``sync_input_timeout_s`` (steady clock,
