@@ -639,3 +639,82 @@ def test_writer_process_killed_with_sigkill(tmp_path):
     with bag:
         xs = [msg.pose.position.x for _, msg in bag.decoded()]
     assert xs == [float(i) for i in range(40)]
+
+
+# --------------------------------------------------------------------------- fast paths
+# The reader splits MCAP chunks itself and decodes PoseStamped with struct (speed); both
+# must give exactly what the mcap library and the rosbags deserializer give.
+
+SHIPPED = Path(__file__).resolve().parents[1] / "bags"
+
+
+def _library_messages(bag_dir: Path, topics=None, start_ns=None, end_ns=None):
+    out = []
+    with the_mcap(bag_dir).open("rb") as fh:
+        for _schema, channel, message in make_reader(fh, validate_crcs=True).iter_messages(
+                topics=topics, starting_at=start_ns, ending_before=end_ns,
+                log_time_order=True):
+            out.append((channel.topic, message.log_time, message.publish_time, message.data))
+    return out
+
+
+def _write_interleaved(path: Path) -> None:
+    """Small chunks whose receive-time ranges overlap, with equal receive times across
+    topics and messages written out of receive-time order."""
+    rng = np.random.default_rng(3)
+    with BagWriter(path, chunk_size=600) as bag:
+        a = bag.add_topic("/a", "geometry_msgs/msg/PoseStamped")
+        b = bag.add_topic("/b", "sensor_msgs/msg/JointState")
+        for i in range(300):
+            t = T0 + int(rng.integers(0, 40)) * PERIOD           # many equal receive times
+            bag.write_message(a, mf.pose_stamped(t, "world", (i, 0.0, 0.0)), recv_ns=t)
+            bag.write_message(b, mf.joint_state(t, ["q"], [float(i)]), recv_ns=t)
+
+
+@pytest.mark.parametrize("name", ["paper_experiment_dosmc", "pressure_sweep", "interleaved"])
+def test_chunk_reader_matches_the_mcap_library(tmp_path, name):
+    if name == "interleaved":
+        bag_dir = tmp_path / name
+        _write_interleaved(bag_dir)
+    else:
+        bag_dir = SHIPPED / name
+    with quiet_open(bag_dir) as bag:
+        topics = sorted(bag.topics)
+        mid = (bag.start_ns + bag.end_ns) // 2
+        cases = [(None, None, None), (topics[:2], None, None), (topics[-1:], mid, None),
+                 (None, bag.start_ns + 1, mid)]
+        for wanted, lo, hi in cases:
+            ours = [(m.topic, m.recv_ns, m.pub_ns, m.data)
+                    for m in bag.messages(wanted, start_ns=lo, end_ns=hi)]
+            assert ours == _library_messages(bag_dir, wanted, lo, hi), (wanted, lo, hi)
+
+
+def test_pose_stamped_struct_decoder_matches_rosbags(tmp_path):
+    from rosbags.typesys import Stores, get_typestore
+
+    from soft_dosmc_ros.bags.reader import _pose_stamped_values, _stamp_ns
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    kind = "geometry_msgs/msg/PoseStamped"
+    checked = 0
+    with quiet_open(SHIPPED / "paper_experiment_dosmc") as bag:
+        for raw, msg in bag.decoded([t for t, s in bag.topics.items() if s.msgtype == kind]):
+            stamp, values = _pose_stamped_values(raw.data)
+            assert stamp == _stamp_ns(msg.header)
+            p, q = msg.pose.position, msg.pose.orientation
+            assert values == (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+            checked += 1
+    assert checked > 1000
+    for frame in ("", "w", "world", "frame_of_length_17"):     # every padding length
+        msg = mf.pose_stamped(T0 + 7, frame, (0.1, -0.2, 1e300), (0.0, 0.5, -0.5, 0.7))
+        for little in (True, False):
+            data = bytes(store.serialize_cdr(msg, kind, little_endian=little))
+            stamp, values = _pose_stamped_values(data)
+            back = store.deserialize_cdr(data, kind)
+            assert stamp == T0 + 7
+            assert values == (back.pose.position.x, back.pose.position.y,
+                              back.pose.position.z, back.pose.orientation.x,
+                              back.pose.orientation.y, back.pose.orientation.z,
+                              back.pose.orientation.w)
+            assert _pose_stamped_values(data[:-1]) is None              # truncated
+            assert _pose_stamped_values(data + b"\0" * 8) is None       # not this layout

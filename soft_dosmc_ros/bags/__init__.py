@@ -8,13 +8,14 @@ tools can write bags that ``ros2 bag play`` on Jazzy accepts.
   objects, receive and publish time, offered QoS per topic).
 - :mod:`.message_factories`: build rosbags message objects of the project's message types.
 - :mod:`.reader`: :func:`open_bag` (topics, raw and decoded iteration, recovery of bags from
-  killed writers) and :func:`read_mocap` (segment pose series).
+  killed writers) and :func:`read_mocap` / :func:`mocap_from_bag` (segment pose series).
 - :mod:`.info`: :func:`bag_info`, :func:`format_bag_info`, :func:`bag_info_command`.
 """
 
 from .errors import BagError
 from .info import bag_info, bag_info_command, format_bag_info
-from .reader import Bag, MocapSeries, MocapSource, RawMessage, TopicSummary, open_bag, read_mocap
+from .reader import (Bag, MocapSeries, MocapSource, RawMessage, TopicSummary, mocap_from_bag,
+                     open_bag, read_mocap)
 from .writer import BagWriter, TopicHandle, offered_qos
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "bag_info",
     "bag_info_command",
     "format_bag_info",
+    "mocap_from_bag",
     "offered_qos",
     "open_bag",
     "read_mocap",

@@ -15,9 +15,14 @@ How a bag is read:
   Standard Jazzy types are added for connections whose definition is missing. (The
   typestore is rebuilt from the same stored definitions AnyReader uses, skipping *empty*
   definitions: rosbags registers a field-less type for those, which "decodes" any bytes.)
-  AnyReader only yields the receive time; for MCAP storage the messages are therefore iterated
-  with the ``mcap`` library, which also gives the publish time (``pub_ns``). sqlite3 storage has
-  no publish time on Jazzy: ``pub_ns`` is ``None``.
+  AnyReader only yields the receive time; for MCAP storage the messages are therefore read
+  from the MCAP chunks directly, which also gives the publish time (``pub_ns``): the ``mcap``
+  library reads the summary, the chunk records and decompresses/CRC-checks them, and the
+  message records inside a chunk are split here with ``struct`` (the library's per-record
+  objects and its log-time priority queue cost ~15 us per message, most of an offline
+  replay's reading time). The order is the library's ``log_time_order``: by receive time,
+  ties in file order. A file without chunk indexes is iterated by the library itself.
+  sqlite3 storage has no publish time on Jazzy: ``pub_ns`` is ``None``.
 - A bag left behind by a killed writer (``metadata.yaml`` missing and/or an MCAP file without
   footer/summary) is recovered: each MCAP file is read sequentially with
   ``mcap.stream_reader.StreamReader`` (CRCs checked) up to the first incomplete record; the
@@ -28,12 +33,16 @@ How a bag is read:
 
 Every failure is a :class:`~soft_dosmc_ros.bags.errors.BagError` naming the bag (and topic).
 
-:func:`read_mocap` turns pose topics into a :class:`MocapSeries` of homogeneous transforms.
+:func:`read_mocap` turns pose topics into a :class:`MocapSeries` of homogeneous transforms
+(:func:`mocap_from_bag` does the same on a bag that is already open). ``PoseStamped`` in the
+standard Jazzy layout is decoded with ``struct`` (about 10x faster than the generic
+deserializer, identical numbers); anything else goes through the bag's typestore.
 """
 
 from __future__ import annotations
 
 import heapq
+import struct
 import warnings as _warnings
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -42,9 +51,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
+import yaml
+from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import MessageDefinitionFormat, QosReliability
 from rosbags.rosbag2.metadata import parse_qos
@@ -62,6 +73,7 @@ __all__ = [
     "MocapSource",
     "RawMessage",
     "TopicSummary",
+    "mocap_from_bag",
     "open_bag",
     "read_mocap",
 ]
@@ -195,6 +207,87 @@ def _ros_distro_from_mcap(path: Path) -> str | None:
     except Exception:  # noqa: BLE001 - informational
         return None
     return None
+
+
+_RECORD_HEAD = struct.Struct("<BQ")          # opcode, content length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")       # channel id, sequence, log time, publish time
+_OPCODE_MESSAGE = 0x05
+
+
+def _chunk_data(fh: Any, index: Any) -> bytes:
+    """Uncompressed records of the chunk that ``index`` (a ChunkIndex) points to; the mcap
+    library reads the chunk record, decompresses it and checks its CRC."""
+    fh.seek(index.chunk_start_offset + 1 + 8)          # skip the chunk's opcode and length
+    chunk = Chunk.read(ReadDataStream(fh))
+    stream, length = get_chunk_data_stream(chunk, validate_crc=True)
+    return stream.read(length)
+
+
+def _chunk_messages(data: bytes, topic_of: dict[int, str], types: dict[str, str], lo: int,
+                    hi: int | None, chunk_offset: int) -> list[tuple]:
+    """The wanted message records of one chunk as heap items ``(log_time, chunk_offset,
+    position, RawMessage)``: ``lo <= log_time < hi``, channel in ``topic_of``. The record
+    framing is checked (a length running past the chunk is corrupt data)."""
+    out = []
+    unpack_record, unpack_message = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+    pos, end = 0, len(data)
+    while pos < end:
+        opcode, length = unpack_record(data, pos)
+        body = pos + 9
+        pos = body + length
+        if opcode != _OPCODE_MESSAGE:
+            continue
+        if length < _MESSAGE_HEAD.size or pos > end:
+            raise ValueError(f"message record of {length} bytes at chunk position {body - 9} "
+                             f"does not fit the chunk ({end} bytes)")
+        channel_id, _sequence, log_time, publish_time = unpack_message(data, body)
+        topic = topic_of.get(channel_id)
+        if topic is None or log_time < lo or (hi is not None and log_time >= hi):
+            continue
+        out.append((log_time, chunk_offset, body, RawMessage(
+            topic, types[topic], log_time, publish_time, data[body + _MESSAGE_HEAD.size:pos])))
+    if pos != end:
+        raise ValueError(f"chunk records overrun the chunk ({pos} of {end} bytes)")
+    return out
+
+
+def _indexed_messages(fh: Any, summary: Any, wanted: set[str], types: dict[str, str],
+                      start_ns: int | None, end_ns: int | None) -> Iterator[RawMessage]:
+    """Messages of ``wanted`` topics of a chunk-indexed MCAP file, in the order of the mcap
+    library's ``iter_messages(log_time_order=True)``: by ``(log_time, chunk offset, position
+    in the chunk)``.
+
+    Chunks are loaded in the order of their first log time; before a chunk is loaded, every
+    pending message that sorts before the chunk's ``(message_start_time, offset)`` is final
+    (no message of that or a later chunk can precede it), so at most the chunks overlapping
+    in time are held in memory. Chunks are selected as the library does: by time range and,
+    when they have message indexes, by the channels they contain."""
+    topic_of = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in wanted}
+    if not topic_of:
+        return
+    lo = -1 if start_ns is None else int(start_ns)
+    hi = None if end_ns is None else int(end_ns)
+    chunks = []
+    for index in summary.chunk_indexes:
+        if start_ns is not None and index.message_end_time < lo:
+            continue
+        if hi is not None and index.message_start_time >= hi:
+            continue
+        if index.message_index_offsets and not any(
+                cid in topic_of for cid in index.message_index_offsets):
+            continue
+        chunks.append(index)
+    chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    pending: list[tuple] = []
+    for index in chunks:
+        key = (index.message_start_time, index.chunk_start_offset)
+        while pending and pending[0][:2] < key:
+            yield heapq.heappop(pending)[3]
+        for item in _chunk_messages(_chunk_data(fh, index), topic_of, types, lo, hi,
+                                    index.chunk_start_offset):
+            heapq.heappush(pending, item)
+    while pending:
+        yield heapq.heappop(pending)[3]
 
 
 @dataclass
@@ -339,6 +432,10 @@ class Bag:
         def one_file(path: Path) -> Iterator[RawMessage]:
             with path.open("rb") as fh:
                 reader = make_reader(fh, validate_crcs=True)
+                summary = reader.get_summary()
+                if summary is not None and summary.chunk_indexes:
+                    yield from _indexed_messages(fh, summary, wanted, types, start_ns, end_ns)
+                    return
                 for _schema, channel, message in reader.iter_messages(
                         topics=sorted(wanted), starting_at=start_ns, ending_before=end_ns,
                         log_time_order=True):
@@ -400,12 +497,18 @@ class Bag:
 # opening
 
 
+#: metadata.yaml is parsed with PyYAML's libyaml loader when available: ~10x faster than the
+#: pure-Python ruamel parser (~30 ms for a bag of a dozen topics, twice per open with
+#: rosbags' own parse); only plain strings and lists are read from it.
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def _storage_files(bag: Path, directory: Path) -> tuple[str | None, list[Path], dict[str, Any]]:
     """Storage id, files and parsed metadata (``{}`` if metadata.yaml is missing)."""
     meta_path = directory / "metadata.yaml"
     if meta_path.is_file():
         try:
-            meta = YAML(typ="safe").load(meta_path.read_text("utf8"))
+            meta = yaml.load(meta_path.read_text("utf8"), Loader=_YAML_LOADER)  # noqa: S506
             info = meta["rosbag2_bagfile_information"]
             storage = str(info.get("storage_identifier", "")) or None
             files = [directory / str(p) for p in info.get("relative_file_paths") or []]
@@ -697,6 +800,49 @@ def _stamp_ns(header: Any) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
+def _pose_values(p: Any, q: Any) -> tuple[float, ...]:
+    """``(x, y, z, qx, qy, qz, qw)`` of a decoded position and orientation."""
+    return (float(p.x), float(p.y), float(p.z), float(q.x), float(q.y), float(q.z), float(q.w))
+
+
+#: The message types a PoseStamped is made of; the struct decoder below assumes their
+#: standard Jazzy definitions.
+_POSE_STAMPED_PARTS = (_POSE_STAMPED, "std_msgs/msg/Header", "builtin_interfaces/msg/Time",
+                       "geometry_msgs/msg/Pose", "geometry_msgs/msg/Point",
+                       "geometry_msgs/msg/Quaternion")
+
+
+def _is_standard_pose_stamped(store: Typestore) -> bool:
+    """True when the bag's definitions of PoseStamped and its parts are Jazzy's (a bag could
+    carry its own definition under the same name: then only the generic decoder is right)."""
+    jazzy = get_typestore(Stores.ROS2_JAZZY).fielddefs
+    return all(store.fielddefs.get(name) == jazzy[name] for name in _POSE_STAMPED_PARTS)
+
+
+def _pose_stamped_values(data: bytes) -> tuple[int, tuple[float, ...]] | None:
+    """``(stamp_ns, (x, y, z, qx, qy, qz, qw))`` of a CDR-encoded PoseStamped, or None when the
+    bytes are not plain CDR of that layout (the generic decoder then decides, and reports).
+
+    Layout after the 4-byte encapsulation header (offsets relative to its end): ``int32 sec``,
+    ``uint32 nanosec``, ``uint32`` length of ``frame_id`` including its NUL, the characters,
+    padding to 8, then seven ``float64`` (position, orientation). Up to 3 trailing padding bytes
+    are accepted, as the generic decoder does. Numbers are the same IEEE doubles it returns.
+    """
+    size = len(data)
+    if size < 16 or data[0] != 0 or data[1] > 1:        # CDR_BE = 00 00, CDR_LE = 00 01
+        return None
+    order = "<" if data[1] == 1 else ">"
+    sec, nanosec, length = struct.unpack_from(order + "iII", data, 4)
+    start = 4 + ((12 + length + 7) & ~7)
+    if length == 0 or not start + 56 <= size <= start + 59 or data[15 + length] != 0:
+        return None
+    try:
+        data[16:15 + length].decode()                   # frame_id must be valid UTF-8
+    except UnicodeDecodeError:
+        return None
+    return sec * 1_000_000_000 + nanosec, struct.unpack_from(order + "7d", data, start)
+
+
 def _quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
     """``(N, 4)`` unit quaternions ``(x, y, z, w)`` -> ``(N, 3, 3)`` rotation matrices."""
     x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
@@ -726,72 +872,89 @@ def read_mocap(path: str | PathLike[str], mapping: Mapping[str, object], *,
         raise bag_error(path, "read_mocap: the segment mapping is empty")
     sources = {str(seg): _as_source(str(seg), spec) for seg, spec in mapping.items()}
     with open_bag(path, recover=recover) as bag:
-        bag_warnings = bag.warnings
-        by_topic: dict[str, list[str]] = {}
-        for seg, src in sources.items():
-            if src.topic not in bag.topics:
-                available = ", ".join(sorted(bag.topics)) or "none"
-                raise bag_error(bag.path, f"segment {seg!r}: topic not in bag (topics: "
-                                          f"{available})", topic=src.topic)
-            msgtype = bag.topics[src.topic].msgtype
-            if msgtype not in (_POSE_STAMPED, _TRANSFORM_STAMPED, _TF_MESSAGE, _RIGID_BODIES):
-                raise bag_error(bag.path, f"segment {seg!r}: unsupported pose type {msgtype!r} "
-                                          f"(expected PoseStamped, TransformStamped, TFMessage "
-                                          f"or mocap4r2 RigidBodies)", topic=src.topic)
-            if msgtype in (_TF_MESSAGE, _RIGID_BODIES) and not src.frame:
-                what = "child frame" if msgtype == _TF_MESSAGE else "rigid body name"
-                raise bag_error(bag.path, f"segment {seg!r}: a {what} ('frame') is needed for "
-                                          f"{msgtype}", topic=src.topic)
-            by_topic.setdefault(src.topic, []).append(seg)
+        return mocap_from_bag(bag, sources)
 
-        samples: dict[str, dict[int, tuple[int, tuple[float, ...]]]] = {s: {} for s in sources}
-        duplicates = dict.fromkeys(sources, 0)
-        seen_names: dict[str, set[str]] = {t: set() for t in by_topic}
 
-        def put(seg: str, stamp: int, recv: int, p: Any, q: Any) -> None:
-            if stamp == 0:
-                stamp = recv
-            store = samples[seg]
-            if stamp in store:
-                duplicates[seg] += 1
-                return
-            store[stamp] = (recv, (float(p.x), float(p.y), float(p.z),
-                                   float(q.x), float(q.y), float(q.z), float(q.w)))
+def mocap_from_bag(bag: Bag, mapping: Mapping[str, object]) -> MocapSeries:
+    """:func:`read_mocap` on an open :class:`Bag` (e.g. to read other topics of the same bag
+    without opening it twice)."""
+    if not mapping:
+        raise bag_error(bag.path, "read_mocap: the segment mapping is empty")
+    sources = {str(seg): _as_source(str(seg), spec) for seg, spec in mapping.items()}
+    bag_warnings = bag.warnings
+    by_topic: dict[str, list[str]] = {}
+    for seg, src in sources.items():
+        if src.topic not in bag.topics:
+            available = ", ".join(sorted(bag.topics)) or "none"
+            raise bag_error(bag.path, f"segment {seg!r}: topic not in bag (topics: "
+                                      f"{available})", topic=src.topic)
+        msgtype = bag.topics[src.topic].msgtype
+        if msgtype not in (_POSE_STAMPED, _TRANSFORM_STAMPED, _TF_MESSAGE, _RIGID_BODIES):
+            raise bag_error(bag.path, f"segment {seg!r}: unsupported pose type {msgtype!r} "
+                                      f"(expected PoseStamped, TransformStamped, TFMessage "
+                                      f"or mocap4r2 RigidBodies)", topic=src.topic)
+        if msgtype in (_TF_MESSAGE, _RIGID_BODIES) and not src.frame:
+            what = "child frame" if msgtype == _TF_MESSAGE else "rigid body name"
+            raise bag_error(bag.path, f"segment {seg!r}: a {what} ('frame') is needed for "
+                                      f"{msgtype}", topic=src.topic)
+        by_topic.setdefault(src.topic, []).append(seg)
 
-        for raw, msg in bag.decoded(by_topic):
-            segs = by_topic[raw.topic]
-            msgtype = raw.msgtype
-            if msgtype == _POSE_STAMPED:
-                stamp = _stamp_ns(msg.header)
-                for seg in segs:
-                    put(seg, stamp, raw.recv_ns, msg.pose.position, msg.pose.orientation)
-            elif msgtype == _TRANSFORM_STAMPED:
-                child = _strip(msg.child_frame_id)
+    samples: dict[str, dict[int, tuple[int, tuple[float, ...]]]] = {s: {} for s in sources}
+    duplicates = dict.fromkeys(sources, 0)
+    seen_names: dict[str, set[str]] = {t: set() for t in by_topic}
+
+    def put(seg: str, stamp: int, recv: int, pose: tuple[float, ...]) -> None:
+        if stamp == 0:
+            stamp = recv
+        store = samples[seg]
+        if stamp in store:
+            duplicates[seg] += 1
+            return
+        store[stamp] = (recv, pose)
+
+    for name in sorted(by_topic):
+        bag._require_decodable(name)  # noqa: SLF001
+    fast_pose = _is_standard_pose_stamped(bag.typestore)
+    for raw in bag.messages(by_topic):
+        segs = by_topic[raw.topic]
+        msgtype = raw.msgtype
+        if msgtype == _POSE_STAMPED:
+            values = _pose_stamped_values(raw.data) if fast_pose else None
+            if values is None:
+                msg = bag.decode(raw)
+                values = (_stamp_ns(msg.header),
+                          _pose_values(msg.pose.position, msg.pose.orientation))
+            for seg in segs:
+                put(seg, values[0], raw.recv_ns, values[1])
+            continue
+        msg = bag.decode(raw)
+        if msgtype == _TRANSFORM_STAMPED:
+            child = _strip(msg.child_frame_id)
+            seen_names[raw.topic].add(child)
+            for seg in segs:
+                frame = sources[seg].frame
+                if frame is None or _strip(frame) == child:
+                    put(seg, _stamp_ns(msg.header), raw.recv_ns,
+                        _pose_values(msg.transform.translation, msg.transform.rotation))
+        elif msgtype == _TF_MESSAGE:
+            for tf in msg.transforms:
+                child = _strip(tf.child_frame_id)
                 seen_names[raw.topic].add(child)
                 for seg in segs:
-                    frame = sources[seg].frame
-                    if frame is None or _strip(frame) == child:
-                        put(seg, _stamp_ns(msg.header), raw.recv_ns, msg.transform.translation,
-                            msg.transform.rotation)
-            elif msgtype == _TF_MESSAGE:
-                for tf in msg.transforms:
-                    child = _strip(tf.child_frame_id)
-                    seen_names[raw.topic].add(child)
-                    for seg in segs:
-                        if _strip(sources[seg].frame or "") == child:
-                            put(seg, _stamp_ns(tf.header), raw.recv_ns, tf.transform.translation,
-                                tf.transform.rotation)
-            else:  # RigidBodies
-                stamp = _stamp_ns(msg.header)
-                for body in msg.rigidbodies:
-                    name = str(body.rigid_body_name)
-                    seen_names[raw.topic].add(name)
-                    for seg in segs:
-                        if sources[seg].frame == name:
-                            put(seg, stamp, raw.recv_ns, body.pose.position,
-                                body.pose.orientation)
+                    if _strip(sources[seg].frame or "") == child:
+                        put(seg, _stamp_ns(tf.header), raw.recv_ns,
+                            _pose_values(tf.transform.translation, tf.transform.rotation))
+        else:  # RigidBodies
+            stamp = _stamp_ns(msg.header)
+            for body in msg.rigidbodies:
+                name = str(body.rigid_body_name)
+                seen_names[raw.topic].add(name)
+                for seg in segs:
+                    if sources[seg].frame == name:
+                        put(seg, stamp, raw.recv_ns,
+                            _pose_values(body.pose.position, body.pose.orientation))
 
-        return _assemble(bag.path, sources, samples, duplicates, seen_names, bag_warnings)
+    return _assemble(bag.path, sources, samples, duplicates, seen_names, bag_warnings)
 
 
 def _assemble(bag_path: Path, sources: dict[str, MocapSource],

@@ -242,7 +242,7 @@ def replay_offline(bag: str, scenario_path: str, controller: str | None = None, 
     newest stamped at or before each frame, as the controller node picks it), else the
     scenario's schedule on the time since the first frame.
     """
-    from ..bags import BagError, open_bag, read_mocap
+    from ..bags import BagError, mocap_from_bag, open_bag
     from ..core.control.common import Reference
     from ..core.estimation.configuration import ConfigurationEstimator
     from ..core.simulation.closed_loop import ControlStack
@@ -252,10 +252,10 @@ def replay_offline(bag: str, scenario_path: str, controller: str | None = None, 
     controller = controller or scenario.controller
     arm = scenario.arm
     mapping = {seg.name: mocap_topic.format(rigid_body=seg.rigid_body) for seg in arm.segments}
-    mocap = read_mocap(bag, mapping)
     wanted = list(scenario.controlled.coordinate_names)
     ref_ns, ref_vals, rec_t, rec_p = [], [], [], []
-    with open_bag(bag) as handle:
+    with open_bag(bag) as handle:                      # opened once: ~70 ms per open
+        mocap = mocap_from_bag(handle, mapping)
         topics = [TOPICS[k] for k in ("reference", "pressure") if TOPICS[k] in handle.topics]
         order_of: dict = {}
         for raw, msg in (handle.decoded(topics) if topics else ()):   # one pass for both
@@ -296,11 +296,12 @@ def replay_offline(bag: str, scenario_path: str, controller: str | None = None, 
                             "d_hat", "u", "tau", "zeta", "pressure_cmd", "saturated")}
     last_t = None
     n_seg = len(arm.segments)
+    validity = {flag: np.full(n_seg, flag) for flag in (False, True)}   # not rebuilt per frame
+    no_zeta = np.zeros(len(idx))
     for k in range(len(stamp_ns)):
         ns = int(stamp_ns[k])
         t = (ns - origin) / 1e9          # exact from integers, like the nodes' stamp arithmetic
-        est, est_state = estimator.update(est_state, t, poses[k],
-                                          np.full(n_seg, bool(complete[k])))
+        est, est_state = estimator.update(est_state, t, poses[k], validity[bool(complete[k])])
         if est is None:
             continue
         if ref is not None:
@@ -324,7 +325,7 @@ def replay_offline(bag: str, scenario_path: str, controller: str | None = None, 
         rows["d_hat"].append(obs.d_hat)
         rows["u"].append(out.u)
         rows["tau"].append(out.tau)
-        rows["zeta"].append(np.asarray(out.extras.get("zeta", np.zeros(len(idx)))))
+        rows["zeta"].append(np.asarray(out.extras.get("zeta", no_zeta)))
         rows["pressure_cmd"].append(p)
         rows["saturated"].append(out.saturated)
     series = {k: np.asarray(v) for k, v in rows.items()}

@@ -175,7 +175,7 @@ _COEFF_FLOOR = 1e-200
 _TINY = 1e-300
 
 
-def _quartic_root(a1, a2, a3, a4, R, a3_floor, a4_floor):
+def _quartic_root(a1, a2, a3, a4, R, a3_floor, a4_floor, derived=None):
     """The root ``r >= 0`` of ``a4 r^4 + a3 r^3 + a2 r^2 + a1 r = R`` (``R >= 0``, ``a2 > 0``,
     ``a1 >= 0``,
     ``a3, a4 >= 0``) by Newton's method.
@@ -183,12 +183,17 @@ def _quartic_root(a1, a2, a3, a4, R, a3_floor, a4_floor):
     Start: the smallest of three upper bounds, the root of the quadratic part
     ``a2 r^2 + a1 r = R`` and ``(R / a3)^(1/3)``, ``(R / a4)^(1/4)``. The polynomial is increasing
     and convex on ``r >= 0``, so from an upper bound the iterates decrease monotonically to the
-    root (no overshoot, no divergence)."""
-    r = 2.0 * R / (a1 + np.sqrt(a1 * a1 + 4.0 * a2 * R) + _TINY)
+    root (no overshoot, no divergence).
+
+    ``derived``: ``(a1 * a1, 4 a2, 2 a2, 3 a3, 4 a4)`` when the caller has them cached (they
+    depend on the gains and the step only; the same products, so the same numbers)."""
+    if derived is None:
+        derived = (a1 * a1, 4.0 * a2, 2.0 * a2, 3.0 * a3, 4.0 * a4)
+    a1_sq, a2_x4, b2, b3, b4 = derived
+    r = 2.0 * R / (a1 + np.sqrt(a1_sq + a2_x4 * R) + _TINY)
     r_max = float(R.max())
     if r_max > 1.0:         # large errors: the cubic/quartic terms may dominate, tighter start
         r = np.minimum(r, np.minimum(np.cbrt(R / a3_floor), np.sqrt(np.sqrt(R / a4_floor))))
-    b4, b3, b2 = 4.0 * a4, 3.0 * a3, 2.0 * a2
     tol = NEWTON_RTOL * r_max
     for k in range(NEWTON_MAX_ITERATIONS):
         p = r * (a1 + r * (a2 + r * (a3 + r * a4))) - R
@@ -249,12 +254,14 @@ class SlidingModeObserver:
             a2_inner = None
         a3_floor = np.maximum(a3, _COEFF_FLOOR)
         a4_floor = np.maximum(a4, _COEFF_FLOOR)
-        self._cache = (hk1, a1, a2, a3, a4, a3_floor, a4_floor, jump, threshold, a2_inner)
+        derived = (a1 * a1, 4.0 * a2, 2.0 * a2, 3.0 * a3, 4.0 * a4)   # see _quartic_root
+        self._cache = (hk1, a1, a2, a3, a4, a3_floor, a4_floor, jump, threshold, a2_inner,
+                       derived)
         self._cache_h = h
         return self._cache
 
     def _implicit_step(self, h, x2_target, x2_hat, d_hat, accel):
-        hk1, a1, a2, a3, a4, a3_floor, a4_floor, jump, threshold, a2_inner = \
+        hk1, a1, a2, a3, a4, a3_floor, a4_floor, jump, threshold, a2_inner, derived = \
             self._coefficients(h)
         mu = self.gains.mu
         c = x2_target - x2_hat - h * (accel + d_hat)
@@ -266,7 +273,7 @@ class SlidingModeObserver:
                 # every coordinate in the dead band: e+ = 0, d_hat absorbs the whole residual
                 return x2_target, d_hat + c / h
             R = np.where(outer, ac - jump, 0.0)
-            r = _quartic_root(a1, a2, a3, a4, R, a3_floor, a4_floor)
+            r = _quartic_root(a1, a2, a3, a4, R, a3_floor, a4_floor, derived)
             phi1_y = sc * (r * (1.0 + mu * (r * r)))               # Phi1(e+)
         else:
             R = np.where(outer, ac - jump, ac)

@@ -10,6 +10,7 @@ Cholesky solve, never an inverse). The paper's saturation error is ``Delta_u = s
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -73,7 +74,7 @@ def check_dt(dt) -> float:
         value = float(dt)
     except (TypeError, ValueError) as err:
         raise ValueError(f"dt: expected a positive float, got {dt!r}") from err
-    if not (np.isfinite(value) and value > 0.0):
+    if not (math.isfinite(value) and value > 0.0):     # math: ~20x cheaper than np on a float
         raise ValueError(f"dt: expected a positive finite float, got {dt!r}")
     return value
 

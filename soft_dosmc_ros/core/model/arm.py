@@ -147,6 +147,7 @@ class Arm:
         self.D = np.concatenate([s.damping for s in segments])
         self._setup_quadrature(quadrature_points)
         self._actuation = None
+        self._mocap_const = None
 
     # ------------------------------------------------------------------ setup
     def _setup_quadrature(self, n_points: int) -> None:
@@ -175,6 +176,7 @@ class Arm:
         self._groups = []
         self._group_index = {}
         self._scale13 = {}
+        self._tip_scale13 = {}
         for ext in (False, True):
             idx = [i for i, s in enumerate(self.segments) if s.extensible == ext]
             if idx:
@@ -186,6 +188,8 @@ class Arm:
                 self._groups.append((ext, idx,
                                      np.array([self.segments[i].length_m for i in idx]),
                                      np.array([self.segments[i].reference_radius_m for i in idx])))
+                # the same factors for the tips only (sigma = 1), for the inverse kinematics
+                self._tip_scale13[ext] = _scale13(d_nodes)
 
     @property
     def actuation(self):
@@ -276,23 +280,31 @@ class Arm:
         prev_q = None if q_prev is None else self._check("q_prev", q_prev)
         for ext, idx, L0, d in self._groups:
             hint = None if prev_q is None else prev_q[self._group_index[ext]].reshape(len(idx), -1)
-            qi, ri = _local_ik(rel[idx], L0, d, ext, iterations, hint)
+            qi, ri = _local_ik(rel[idx], L0, d, ext, iterations, hint, self._tip_scale13[ext])
             for j, i in enumerate(idx):
                 q[self.slices[i]] = qi[j]
                 residual[i] = ri[j]
         return IKResult(q, residual)
 
     # --------------------------------------------------------------- mocap frames
+    def _mocap_constants(self) -> tuple:
+        """``(world_to_base, markers, markers^-1)``, computed on first use: the base pose and
+        the marker offsets are fixed, and these conversions run on every mocap frame."""
+        if self._mocap_const is None:
+            marker = np.stack([s.marker_in_tip for s in self.segments])
+            self._mocap_const = (rigid_inverse(self.base_in_world), marker,
+                                 rigid_inverse(marker))
+        return self._mocap_const
+
     def tip_frames_from_mocap(self, poses_world) -> np.ndarray:
         """Rigid-body poses in the mocap world ``(n_segments, 4, 4)`` -> tip frames in the base."""
         P = np.asarray(poses_world, dtype=float)
-        world_to_base = rigid_inverse(self.base_in_world)
-        marker = np.stack([s.marker_in_tip for s in self.segments])
-        return world_to_base @ P @ rigid_inverse(marker)
+        world_to_base, _, marker_inv = self._mocap_constants()
+        return world_to_base @ P @ marker_inv
 
     def mocap_from_tip_frames(self, tip_frames) -> np.ndarray:
         """Inverse of :meth:`tip_frames_from_mocap` (used by the emulated motion capture)."""
-        marker = np.stack([s.marker_in_tip for s in self.segments])
+        _, marker, _ = self._mocap_constants()
         return self.base_in_world @ np.asarray(tip_frames, dtype=float) @ marker
 
     # ------------------------------------------------------------------ dynamics
@@ -471,6 +483,10 @@ class Arm:
 
 
 # ----------------------------------------------------------------------- local IK
+#: Weight of the rotation entries in the IK misfit (each off-manifold rotation error counts
+#: twice in the 9 entries of R).
+_ROTATION_WEIGHT = 1.0 / np.sqrt(2.0)
+
 def _solve_small_spd(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Solve a batch of 2x2 (closed form) or larger (LAPACK) SPD systems ``A x = b``."""
     if A.shape[-1] == 2:
@@ -484,8 +500,9 @@ def _solve_small_spd(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, iterations: int,
-              hint: np.ndarray | None = None):
+              hint: np.ndarray | None = None, scale13: np.ndarray | None = None):
     """Segment-local IK for a group ``rel (g, 4, 4)``; returns ``q (g, k)``, residual (g,).
+    ``scale13``: :func:`.pcc._scale13` of ``d``, precomputed by the arm (else computed here).
 
     The residual after Gauss-Newton steps is that of the last linearisation, which equals the
     true misfit to second order in the step (exactly at convergence)."""
@@ -522,10 +539,10 @@ def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, 
                                1.0 + half * half / 6.0)
         q[:, 2] = np.sqrt(np.einsum("gi,gi->g", t, t)) * chord_ratio - L0
     wp = (1.0 / L0)[:, None]
-    wr = 1.0 / np.sqrt(2.0)
+    wr = _ROTATION_WEIGHT
     r = None
     for step in range(max(iterations, 0) + 1):
-        L, dL = local_jets_first(q, L0, d, extensible)
+        L, dL = local_jets_first(q, L0, d, extensible, scale13)
         r = np.concatenate([(L[:, :3, 3] - t) * wp, (L[:, :3, :3] - R).reshape(-1, 9) * wr],
                            axis=1)
         if step == iterations:

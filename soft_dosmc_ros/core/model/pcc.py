@@ -308,10 +308,16 @@ def local_jets_rates(q_local, qd_local, sigma, length, d, extensible, scale13=No
     return L, dL, dLd, Ld, Ldd
 
 
-def local_jets_first(q_local: np.ndarray, length: np.ndarray, d: np.ndarray, extensible: bool):
-    """Tip transform ``(..., 4, 4)`` and its partials ``(..., k, 4, 4)`` (sigma = 1)."""
+def local_jets_first(q_local: np.ndarray, length: np.ndarray, d: np.ndarray, extensible: bool,
+                     scale13=None):
+    """Tip transform ``(..., 4, 4)`` and its partials ``(..., k, 4, 4)`` (sigma = 1).
+
+    ``scale13`` may be precomputed (:func:`_scale13` of ``d`` broadcast to the segments'
+    shape): the inverse kinematics calls this twice per frame with the same ``d``."""
     k = 3 if extensible else 2
     length = np.asarray(length, dtype=float)
     ell = length + (q_local[..., 2] if extensible else 0.0)
-    E = _jets(q_local[..., 0], q_local[..., 1], ell, np.broadcast_to(d, ell.shape), True)
+    if np.shape(d) != ell.shape:
+        d = np.broadcast_to(d, ell.shape)
+    E = _jets(q_local[..., 0], q_local[..., 1], ell, d, True, scale13)
     return E[..., 0, :, :], E[..., 1:1 + k, :, :]
