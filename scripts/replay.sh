@@ -8,8 +8,9 @@
 #
 # Contract
 #   * Checks before anything starts (exit 2, one line naming the bag or topic): BAG exists and
-#     opens (rosbag2 directory, .mcap or .db3), SCENARIO exists, and the bag holds every
-#     mocap topic of the scenario (/vrpn_mocap/<arm.<seg>.mocap.rigid_body>/pose).
+#     opens (rosbag2 directory, .mcap or .db3), SCENARIO exists and loads, and the bag holds
+#     every mocap topic of the scenario, of the type its ik_node takes (ik_node `mocap.input`
+#     and `topics.mocap_*`; default PoseStamped on /vrpn_mocap/<arm.<seg>.mocap.rigid_body>/pose).
 #   * Starts, each in its own process group, with `--ros-args --params-file SCENARIO
 #     -p use_sim_time:=true`: [recorder_node], [reference_node], pressure_node,
 #     controller_node (with --controller: a node-specific params file selecting NAME, after the
@@ -131,21 +132,18 @@ fi
 
 # Bag and scenario facts, checked before anything starts: the scenario's mocap topics must be
 # in the bag; is the reference recorded; how long is the bag.
-if ! FACTS="$("$SDR_PYTHON" - "$BAG" "$SCENARIO" <<'PY'
+if ! FACTS="$("$SDR_PYTHON" - "$BAG" "$SCENARIO" "$LOCKSTEP" <<'PY'
 import sys
 import warnings
 
-import yaml
-
-bag_path, scenario_path = sys.argv[1], sys.argv[2]
-doc = yaml.safe_load(open(scenario_path, encoding="utf-8")) or {}
-shared = (doc.get("/**") or {}).get("ros__parameters") or {}
-arm = shared.get("arm") or {}
-segments = arm.get("segments") or []
-if not segments:
-    sys.exit(f"scenario '{scenario_path}': arm.segments is empty or missing")
-mocap = [f"/vrpn_mocap/{((arm.get(s) or {}).get('mocap') or {}).get('rigid_body', s)}/pose"
-         for s in segments]
+bag_path, scenario_path, lockstep = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
+try:
+    from soft_dosmc_ros.core.simulation.scenario import load_scenario
+    scenario = load_scenario(scenario_path)
+    mocap_input = scenario.mocap_input
+    mocap = list(dict.fromkeys(t for t, _ in mocap_input.sources(scenario.arm).values()))
+except Exception as error:  # noqa: BLE001 - one line for the user
+    sys.exit(f"scenario '{scenario_path}': {error}")
 try:
     from soft_dosmc_ros.bags import open_bag
     with warnings.catch_warnings():
@@ -161,6 +159,13 @@ for topic in mocap:
                  f"bag (topics: {', '.join(sorted(topics)) or 'none'})")
     if not topics[topic].count:
         sys.exit(f"bag '{bag_path}', topic '{topic}': no messages")
+    if topics[topic].msgtype != mocap_input.msgtype:
+        sys.exit(f"bag '{bag_path}', topic '{topic}': type {topics[topic].msgtype}, but the "
+                 f"scenario's ik_node takes mocap.input {mocap_input.kind!r} "
+                 f"({mocap_input.msgtype})")
+if lockstep and mocap_input.kind == "tf":
+    sys.exit(f"scenario '{scenario_path}': --lockstep groups mocap frames by header stamp; "
+             "tf2_msgs/TFMessage has none (record PoseStamped, TransformStamped or RigidBodies)")
 print(",".join(mocap), int("/soft_arm/reference" in topics), f"{length_s:.3f}")
 PY
 )"; then

@@ -144,3 +144,35 @@ def test_scenario_errors_name_the_key(tmp_path):
     bad.write_text(text)
     with pytest.raises(ConfigError, match=r"unknown key\(s\): plant\.integratr"):
         load_scenario(bad)
+
+
+def test_scenario_mocap_input_maps_segments_to_topics_as_ik_node_subscribes():
+    import copy
+
+    import yaml
+
+    document = yaml.safe_load(EXPERIMENT.read_text())
+    sc = load_scenario(document)
+    assert sc.mocap_input.msgtype == "geometry_msgs/msg/PoseStamped"
+    assert sc.mocap_input.sources(sc.arm) == {"seg1": ("/vrpn_mocap/seg1_tip/pose", None),
+                                              "seg2": ("/vrpn_mocap/seg2_tip/pose", None)}
+    cases = {
+        "transform": ({"mocap_pattern": "/mocap/{rigid_body}/tf"},
+                      {"seg1": ("/mocap/seg1_tip/tf", None), "seg2": ("/mocap/seg2_tip/tf", None)}),
+        "tf": ({"mocap_tf": "/tf_mocap"},
+               {"seg1": ("/tf_mocap", "seg1_tip"), "seg2": ("/tf_mocap", "seg2_tip")}),
+        "rigid_bodies": ({}, {"seg1": ("/rigid_bodies", "seg1_tip"),
+                              "seg2": ("/rigid_bodies", "seg2_tip")}),
+    }
+    for kind, (topics, expected) in cases.items():
+        doc = copy.deepcopy(document)
+        doc["ik_node"]["ros__parameters"].update(mocap={"input": kind}, topics=topics)
+        assert load_scenario(doc).mocap_input.sources(sc.arm) == expected, kind
+    doc = copy.deepcopy(document)
+    doc["ik_node"]["ros__parameters"]["mocap"] = {"input": "optitrack"}
+    with pytest.raises(ConfigError, match=r"mocap\.input: expected one of .*'optitrack'"):
+        load_scenario(doc)
+    doc["ik_node"]["ros__parameters"].update(mocap={"input": "pose"},
+                                             topics={"mocap_pattern": "/vrpn/pose"})
+    with pytest.raises(ConfigError, match=r"topics\.mocap_pattern: .*'/vrpn/pose'"):
+        load_scenario(doc)

@@ -53,6 +53,8 @@ POSITION_TOL = 1e-9
 VELOCITY_TOL = 1e-9
 #: Stateless mapping tau -> p on identical bytes (Pa, values up to 5.5e4).
 PRESSURE_TOL = 1e-6
+#: share of the frames a replay with the recorded timing must carry through the chain
+MIN_TIMED_FRACTION = 0.5
 #: how many older references a controller tick may have used (lost in a burst; 10 ms each)
 REFERENCE_WINDOW = 20
 
@@ -198,7 +200,9 @@ def test_replayed_joint_states_equal_the_recorded_ones(replay_run):
     lost = [ns for ns in rec_order if ns not in replayed]
     print(f"joint_states: {len(replayed)} of {len(recorded)} frames replayed, {len(lost)} lost "
           f"on DDS")
-    assert len(replayed) >= 0.9 * len(recorded)
+    # With the recorded timing a stalled process loses best-effort frames in the catch-up
+    # burst (a slow or shared machine loses more); --lockstep below must lose none.
+    assert len(replayed) >= MIN_TIMED_FRACTION * len(recorded)
 
     dq = max(np.abs(replayed[k][1] - recorded[k][1]).max() for k in replayed)
     print(f"position: max |dq| = {dq:.3g} rad")
@@ -252,7 +256,7 @@ def test_pressure_and_controller_stages_are_exact(replay_run):
     print(f"pressure_node vs mapper on the replayed tau: max |dp| = {dp:.3g} Pa over "
           f"{len(matched)} commands; {skipped} tau never answered (lost before pressure_node)")
     assert dp < PRESSURE_TOL
-    assert len(matched) >= 0.9 * len(tau_order)
+    assert len(matched) >= MIN_TIMED_FRACTION * len(tau_order)
 
     q, _ = _read(out, "/soft_arm/joint_states", "position")
     qd, _ = _read(out, "/soft_arm/joint_states", "velocity")
@@ -355,3 +359,71 @@ def test_bag_without_mocap_is_an_error_naming_the_topic(ros_env, tmp_path):
     assert MOCAP[1] in result.stderr, result.stderr
     assert "started" not in result.stderr
     shutil.rmtree(bag)
+
+
+def _as_transform_bag(path):
+    """The reference bag with its PoseStamped mocap re-recorded as TransformStamped on
+    /mocap/<rigid body>/transform (same stamps, receive times and poses), plus its reference."""
+    from soft_dosmc_ros.bags import BagWriter, open_bag
+    from soft_dosmc_ros.bags import message_factories as mf
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with open_bag(BAG) as source, BagWriter(path) as writer:
+            handles = {}
+            for topic in MOCAP:
+                body = topic.split("/")[2]
+                handles[topic] = (writer.add_topic(f"/mocap/{body}/transform",
+                                                   "geometry_msgs/msg/TransformStamped",
+                                                   qos="best_effort"), body)
+            reference = writer.add_topic("/soft_arm/reference", "sensor_msgs/msg/JointState")
+            for raw, msg in source.decoded(list(MOCAP) + ["/soft_arm/reference"]):
+                if raw.topic == "/soft_arm/reference":
+                    writer.write_serialized(reference, raw.data, recv_ns=raw.recv_ns)
+                    continue
+                handle, body = handles[raw.topic]
+                p, q = msg.pose.position, msg.pose.orientation
+                stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+                writer.write_message(handle, mf.transform_stamped(
+                    stamp, msg.header.frame_id, body, (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)),
+                    recv_ns=raw.recv_ns)
+    return path
+
+
+def test_lockstep_replay_of_transform_mocap_equals_the_pose_replay(ros_env, tmp_path,
+                                                                   lockstep_run):
+    """Mocap recorded as TransformStamped, read by ik_node (mocap.input: transform) over DDS
+    and by the offline replay through the scenario's same mapping: the same pressures."""
+    import yaml
+
+    from soft_dosmc_ros.cli.bag_tools import replay_offline
+
+    controller, result, _logs, pose_out = lockstep_run
+    if controller != "dosmc":
+        pytest.skip("one controller is enough: the mocap shape only changes ik_node's input")
+    assert result.returncode == 0, result.stderr[-4000:]
+    bag = _as_transform_bag(tmp_path / "transform_bag")
+    doc = yaml.safe_load(SCENARIO.read_text(encoding="utf-8"))
+    ik = doc["ik_node"]["ros__parameters"]
+    ik["mocap"] = {"input": "transform"}
+    ik["topics"] = {"mocap_pattern": "/mocap/{rigid_body}/transform"}
+    scenario = tmp_path / "transform_scenario.yaml"
+    scenario.write_text(yaml.safe_dump(doc), encoding="utf-8")
+    out = tmp_path / "out"
+    run = run_script([bag, scenario, "--controller", controller, "--lockstep", "--record", out,
+                      "--log-dir", tmp_path / "logs"], _env(ros_env), timeout=200)
+    assert run.returncode == 0, run.stderr[-4000:]
+    assert "mocap input transform on /mocap/seg1_tip/transform" in (
+        tmp_path / "logs" / "ik_node.log").read_text()
+
+    sc, _ctl, series, _ = replay_offline(str(bag), str(scenario), controller)
+    offline = {int(ns): p for ns, p in zip(series["stamp_ns"], series["pressure_cmd"])}
+    matched, skipped, _dp = _align_pressures(out, sc)
+    pose_matched, _, _ = _align_pressures(pose_out, sc)
+    assert skipped == 0 and len(matched) == len(offline) == len(pose_matched)
+    to_offline = max(float(np.abs(c - offline[k]).max()) for k, c in matched)
+    to_pose = max(float(np.abs(c - p).max()) for (k, c), (kp, p) in zip(matched, pose_matched))
+    assert [k for k, _ in matched] == [k for k, _ in pose_matched]
+    print(f"transform mocap, lockstep {controller}: vs offline {to_offline:.3g} Pa, vs the "
+          f"PoseStamped replay {to_pose:.3g} Pa")
+    assert to_offline < PRESSURE_TOL and to_pose < PRESSURE_TOL

@@ -786,7 +786,8 @@ def _as_source(segment: str, spec: object) -> MocapSource:
         return MocapSource(str(spec["topic"]), None if spec.get("frame") is None
                            else str(spec["frame"]))
     if isinstance(spec, tuple | list) and len(spec) in (1, 2):
-        return MocapSource(str(spec[0]), None if len(spec) == 1 else str(spec[1]))
+        return MocapSource(str(spec[0]), None if len(spec) == 1 or spec[1] is None
+                           else str(spec[1]))
     msg = (f"mapping[{segment!r}]: expected a topic string, (topic, frame), a mapping or "
            f"MocapSource, got {spec!r}")
     raise BagError(msg)

@@ -224,9 +224,12 @@ def _validate_controller(controller: str | None, bag: str) -> None:
 
 
 def replay_offline(bag: str, scenario_path: str, controller: str | None = None, *,
-                   mocap_topic: str = "/vrpn_mocap/{rigid_body}/pose"):
+                   mocap_topic: str | None = None):
     """Run the nodes' core (IK + velocity, observer, law, pressure mapping) over a bag's
     mocap, as fast as it computes. Returns ``(scenario, controller, series, recorded)``.
+    The mocap is read where the scenario's ik_node subscribes it (``mocap.input`` and
+    ``topics.mocap_*``: PoseStamped per body by default, TransformStamped, /tf or
+    RigidBodies); ``mocap_topic`` (a pattern with ``{rigid_body}``) overrides that.
 
     ``series`` has one row per replayed (complete) mocap frame: ``time`` (header stamp, s
     since the Unix epoch), ``elapsed`` (s since the bag's first mocap frame), ``stamp_ns``,
@@ -251,7 +254,9 @@ def replay_offline(bag: str, scenario_path: str, controller: str | None = None, 
     scenario = load_scenario(scenario_path)
     controller = controller or scenario.controller
     arm = scenario.arm
-    mapping = {seg.name: mocap_topic.format(rigid_body=seg.rigid_body) for seg in arm.segments}
+    # the topics (and child frames / body names) the scenario's ik_node subscribes
+    mapping = (scenario.mocap_input.sources(arm) if mocap_topic is None else
+               {seg.name: mocap_topic.format(rigid_body=seg.rigid_body) for seg in arm.segments})
     wanted = list(scenario.controlled.coordinate_names)
     ref_ns, ref_vals, rec_t, rec_p = [], [], [], []
     with open_bag(bag) as handle:                      # opened once: ~70 ms per open

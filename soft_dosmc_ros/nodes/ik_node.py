@@ -57,6 +57,7 @@ from ..core.config import Section
 from ..core.errors import ConfigError
 from ..core.estimation.configuration import ConfigurationEstimator
 from ..core.model import arm_from_section
+from ..core.simulation.scenario import MOCAP_INPUT_TYPES, MocapInput
 from .common import CONTROL_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
 from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns, transform_to_matrix
 
@@ -66,14 +67,15 @@ GROUPS = {"scenario", "arm", "velocity", "ik", "mocap", "topics", "use_sim_time"
           "qos_overrides", "start_type_description_service"}
 MAX_PENDING = 16
 
-#: values of ``mocap.input``
-MOCAP_INPUTS = ("pose", "transform", "tf", "rigid_bodies")
+#: values of ``mocap.input`` (the scenario loader reads the same parameters: ``MocapInput``)
+MOCAP_INPUTS = tuple(MOCAP_INPUT_TYPES)
+_DEFAULT = MocapInput()
 #: single-topic inputs: (module, class, ROS type name, package to install, topic parameter, default)
 _SHARED_TOPIC_INPUTS = {
-    "tf": ("tf2_msgs.msg", "TFMessage", "tf2_msgs/msg/TFMessage", "ros-jazzy-tf2-msgs",
-           "mocap_tf", "/tf"),
-    "rigid_bodies": ("mocap4r2_msgs.msg", "RigidBodies", "mocap4r2_msgs/msg/RigidBodies",
-                     "ros-jazzy-mocap4r2-msgs", "mocap_rigid_bodies", "/rigid_bodies"),
+    "tf": ("tf2_msgs.msg", "TFMessage", MOCAP_INPUT_TYPES["tf"], "ros-jazzy-tf2-msgs",
+           "mocap_tf", _DEFAULT.tf_topic),
+    "rigid_bodies": ("mocap4r2_msgs.msg", "RigidBodies", MOCAP_INPUT_TYPES["rigid_bodies"],
+                     "ros-jazzy-mocap4r2-msgs", "mocap_rigid_bodies", _DEFAULT.rigid_bodies_topic),
 }
 
 #: one extracted pose: (segment index, header stamp in ns, (4, 4) matrix or None if unusable)
@@ -180,7 +182,7 @@ class IkNode(SoftArmNode):
         iterations = ik.int("iterations", 1, min=0, max=20)
         ik.finish()
         self.mocap_input = self.declare_value(
-            "mocap.input", "pose", "mocap message shape: " + " | ".join(MOCAP_INPUTS))
+            "mocap.input", _DEFAULT.kind, "mocap message shape: " + " | ".join(MOCAP_INPUTS))
         if self.mocap_input not in MOCAP_INPUTS:
             raise ConfigError(f"mocap.input: expected one of {list(MOCAP_INPUTS)}, got "
                               f"{self.mocap_input!r}")
@@ -210,7 +212,7 @@ class IkNode(SoftArmNode):
                                 for segment in self.arm.segments]
         self.pose_topics = []
         if shared is None:
-            pattern = self.declare_topic("mocap_pattern", "/vrpn_mocap/{rigid_body}/pose")
+            pattern = self.declare_topic("mocap_pattern", _DEFAULT.pattern)
             if "{rigid_body}" not in pattern:
                 raise ConfigError(f"topics.mocap_pattern: expected a pattern containing "
                                   f"'{{rigid_body}}', got {pattern!r}")

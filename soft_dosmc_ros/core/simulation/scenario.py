@@ -2,7 +2,7 @@
 
 The file has a shared ``/**`` section (``scenario``, ``arm``) and one section per node::
 
-    ik_node:          velocity (estimator), ik (iterations)
+    ik_node:          velocity (estimator), ik (iterations), mocap (input shape), topics
     observer_node:    observer gains
     controller_node:  controller (which law), dosmc / gc_pid / ismc gains
     pressure_node:    pressure (base pressure)
@@ -29,7 +29,7 @@ from .reference import ReferenceSchedule, load_reference
 CONTROLLERS = ("dosmc", "dosmc_nosat", "gc_pid", "ismc")
 # Keys a node reads itself (timing, safety, topics): allowed in the file, not used offline.
 _NODE_ONLY = {
-    "ik_node": ("topics", "use_sim_time", "mocap"),
+    "ik_node": ("topics", "use_sim_time"),
     "observer_node": ("topics", "use_sim_time", "sync_input", "sync_input_timeout_s"),
     "controller_node": ("topics", "use_sim_time", "sync_reference", "reference_timeout_s"),
     "pressure_node": ("topics", "use_sim_time"),
@@ -50,6 +50,64 @@ def _node_section(document: dict, node: str) -> Section:
 NODE_SECTIONS = ("ik_node", "observer_node", "controller_node", "pressure_node",
                  "reference_node", "sim_plant_node")
 BAR = 1.0e5
+
+
+#: the mocap message shapes ik_node subscribes (``mocap.input``) and their ROS types
+MOCAP_INPUT_TYPES = {
+    "pose": "geometry_msgs/msg/PoseStamped",
+    "transform": "geometry_msgs/msg/TransformStamped",
+    "tf": "tf2_msgs/msg/TFMessage",
+    "rigid_bodies": "mocap4r2_msgs/msg/RigidBodies",
+}
+
+
+@dataclass(frozen=True)
+class MocapInput:
+    """Where the mocap reaches ``ik_node``: its ``mocap.input`` and ``topics.mocap_*`` (the
+    defaults here are the node's). ``pose``/``transform``: one topic per rigid body from
+    ``pattern``; ``tf``/``rigid_bodies``: one shared topic, bodies told apart by child frame /
+    rigid-body name. The offline replay and the scripts read a bag through the same mapping."""
+
+    kind: str = "pose"
+    pattern: str = "/vrpn_mocap/{rigid_body}/pose"
+    tf_topic: str = "/tf"
+    rigid_bodies_topic: str = "/rigid_bodies"
+
+    @property
+    def msgtype(self) -> str:
+        return MOCAP_INPUT_TYPES[self.kind]
+
+    @property
+    def per_body(self) -> bool:
+        return self.kind in ("pose", "transform")
+
+    def topic_for(self, rigid_body: str) -> str:
+        if self.per_body:
+            return self.pattern.format(rigid_body=rigid_body)
+        return self.tf_topic if self.kind == "tf" else self.rigid_bodies_topic
+
+    def sources(self, arm: Arm) -> dict[str, tuple[str, str | None]]:
+        """Segment name -> ``(topic, frame)`` as :func:`soft_dosmc_ros.bags.read_mocap` takes
+        it: frame = the rigid-body name on a shared topic, None on a per-body topic."""
+        return {seg.name: (self.topic_for(seg.rigid_body),
+                           None if self.per_body else seg.rigid_body) for seg in arm.segments}
+
+
+def _mocap_input(section: Section) -> MocapInput:
+    """``mocap.input`` and ``topics.mocap_*`` of the ik_node section (other topics: the
+    node's business)."""
+    default = MocapInput()
+    mocap = section.section("mocap", optional=True)
+    kind = mocap.str("input", default.kind, choices=tuple(MOCAP_INPUT_TYPES))
+    mocap.finish()
+    topics = dict(section.raw("topics", {}) or {})
+    found = MocapInput(kind, str(topics.get("mocap_pattern", default.pattern)),
+                       str(topics.get("mocap_tf", default.tf_topic)),
+                       str(topics.get("mocap_rigid_bodies", default.rigid_bodies_topic)))
+    if "{rigid_body}" not in found.pattern:
+        raise ConfigError(f"topics.mocap_pattern: expected a pattern containing '{{rigid_body}}', "
+                          f"got {found.pattern!r}")
+    return found
 
 
 @dataclass
@@ -82,6 +140,7 @@ class Scenario:
     controlled_index: np.ndarray
     velocity: dict
     ik_iterations: int
+    mocap_input: MocapInput
     observer: dict
     controller: str
     gains: dict                        # law name -> gains mapping (dosmc_nosat uses dosmc)
@@ -148,6 +207,7 @@ def load_scenario(source: Any) -> Scenario:
     ik_section = ik.section("ik", optional=True)
     ik_iterations = ik_section.int("iterations", 1, min=0, max=20)
     ik_section.finish()
+    mocap_input = _mocap_input(ik)
     ik.finish()
 
     obs = _node_section(document, "observer_node")
@@ -185,6 +245,7 @@ def load_scenario(source: Any) -> Scenario:
     return Scenario(name=name, path=path, duration_s=duration, rate_hz=rate, seed=seed, arm=arm,
                     controlled_segments=controlled_segments, controlled=controlled,
                     controlled_index=index, velocity=velocity, ik_iterations=ik_iterations,
+                    mocap_input=mocap_input,
                     observer=observer, controller=controller, gains=gains,
                     base_pressure_pa=base, reference=reference, plant=plant,
                     disturbance_window_s=window, document=document)
