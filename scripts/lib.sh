@@ -72,14 +72,39 @@ export RCUTILS_LOGGING_BUFFERED_STREAM="${RCUTILS_LOGGING_BUFFERED_STREAM:-0}"
 
 sdr_log() { printf '[sdr] %s\n' "$*" >&2; }
 
-# sdr_controller_override DIR NAME: write DIR/controller_override.yaml selecting controller NAME
-# and print its path. Pass it with --params-file AFTER the scenario: a command-line
-# `-p controller:=NAME` is global and loses to the scenario's own `controller_node: controller:`.
-sdr_controller_override() {
-    local file="${1:?usage: sdr_controller_override DIR NAME}/controller_override.yaml"
-    printf 'controller_node:\n  ros__parameters:\n    controller: "%s"\n' "${2:?controller name}" \
-        > "$file"
+# sdr_node_params FILE NODE NAME:=VALUE...: write a params file for NODE alone (dotted names
+# become nested keys, values are YAML scalars: 0.0 float, true bool, text string) and print
+# FILE. Pass it with --params-file AFTER the scenario: a command-line `-p NAME:=VALUE` is global
+# and loses to the same key in the scenario's own section of NODE.
+sdr_node_params() {
+    local file="${1:?usage: sdr_node_params FILE NODE NAME:=VALUE...}" node="${2:?node}"
+    shift 2
+    "$SDR_PYTHON" - "$file" "$node" "$@" <<'PY' || return 1
+import sys
+
+import yaml
+
+path, node, *pairs = sys.argv[1:]
+params = {}
+for pair in pairs:
+    name, sep, value = pair.partition(":=")
+    if not sep or not name:
+        sys.exit(f"sdr_node_params: expected NAME:=VALUE, got {pair!r}")
+    *groups, leaf = name.split(".")
+    target = params
+    for group in groups:
+        target = target.setdefault(group, {})
+    target[leaf] = yaml.safe_load(value)
+with open(path, "w", encoding="utf-8") as handle:
+    yaml.safe_dump({node: {"ros__parameters": params}}, handle, sort_keys=False)
+PY
     printf '%s\n' "$file"
+}
+
+# sdr_controller_override DIR NAME: DIR/controller_override.yaml selecting controller NAME.
+sdr_controller_override() {
+    sdr_node_params "${1:?usage: sdr_controller_override DIR NAME}/controller_override.yaml" \
+        controller_node "controller:=\"${2:?controller name}\""
 }
 
 # now + $1 seconds (decimals allowed) in nanoseconds since the epoch

@@ -9,12 +9,13 @@
 #
 # Contract
 #   * Starts (own process groups, `--ros-args --params-file SCENARIO`, one log each):
-#     [recorder_node], reference_node, pressure_node, controller_node, observer_node,
-#     ik_node, then vtem_driver_node (-p vtem.host/port from --vtem); the driver vents,
-#     acknowledges errors and enables regulation before it reports READY.
-#   * Refuses to start the controller (exit 3) unless every mocap topic of the scenario
-#     (/vrpn_mocap/<rigid_body>/pose, best effort) delivers frames within --mocap-timeout
-#     (default 5 s).
+#     [recorder_node], vtem_driver_node (vtem.host/port from --vtem in a node-specific params
+#     file after the scenario; the driver vents, acknowledges errors and enables regulation
+#     before it reports READY), pressure_node, observer_node, ik_node, controller_node, and
+#     last reference_node, so the reference schedule begins once the loop is running.
+#   * Refuses to start the controller (exit 3) unless every mocap topic of the scenario (as
+#     its ik_node subscribes them, `mocap.input`; default /vrpn_mocap/<rigid_body>/pose, best
+#     effort) delivers frames within --mocap-timeout (default 5 s).
 #   * --emulate: runs vtem_emulator on a free loopback port and a mocap stand-in: the
 #     simulated arm (sim_plant_node, real time) driven by the *emulator's actual pressures*
 #     (/soft_arm/pressure_measured from the driver), so the whole hardware path runs here.
@@ -51,13 +52,22 @@ SCENARIO="$(cd "$(dirname "$SCENARIO")" && pwd)/$(basename "$SCENARIO")"
 LOG_DIR="${LOG_DIR:-$(mktemp -d /tmp/run_hardware.XXXXXX)}"
 mkdir -p "$LOG_DIR"
 
-MOCAP_TOPICS="$("$SDR_PYTHON" - "$SCENARIO" <<'PY'
-import sys, yaml
-arm = ((yaml.safe_load(open(sys.argv[1])) .get("/**") or {}).get("ros__parameters") or {}).get("arm") or {}
-print(",".join(f"/vrpn_mocap/{((arm.get(s) or {}).get('mocap') or {}).get('rigid_body', s)}/pose"
-               for s in arm.get("segments", [])))
+# The scenario's mocap topics and type, as its ik_node subscribes them (mocap.input).
+if ! MOCAP_FACTS="$("$SDR_PYTHON" - "$SCENARIO" <<'PY'
+import sys
+from soft_dosmc_ros.core.simulation.scenario import load_scenario
+try:
+    scenario = load_scenario(sys.argv[1])
+except Exception as error:  # noqa: BLE001 - one line for the user
+    sys.exit(f"scenario '{sys.argv[1]}': {error}")
+sources = scenario.mocap_input.sources(scenario.arm)
+print(",".join(dict.fromkeys(topic for topic, _ in sources.values())), scenario.mocap_input.msgtype)
 PY
-)"
+)"; then
+    sdr_log "cannot read the scenario (see above)"
+    exit 2
+fi
+read -r MOCAP_TOPICS MOCAP_TYPE <<< "$MOCAP_FACTS"
 
 finish() {
     local status=$? stop_rc=0 pid
@@ -99,22 +109,26 @@ if [[ "$EMULATE" == 1 ]]; then
     [[ -n "${port:-}" ]] || { sdr_log "vtem_emulator did not start"; exit 1; }
     VTEM="127.0.0.1:$port"
     # Mocap stand-in: the simulated arm driven by the pressures the emulator delivers.
-    start sim_plant_node --ros-args --params-file "$SCENARIO" \
-        -p topics.pressure_command:=/soft_arm/pressure_measured \
-        -p topics.pressure_measured:=/soft_arm/emulated_arm/pressure_measured \
-        -p plant.regulator.time_constant_s:=0.0 -p plant.command_timeout_s:=1.0
+    # The emulator already lags like the regulator: the arm takes its pressures as they are.
+    # It runs as long as the graph does (a hardware run has no scenario duration).
+    plant_params="$(sdr_node_params "$LOG_DIR/emulated_arm.yaml" sim_plant_node \
+        topics.pressure_command:=/soft_arm/pressure_measured \
+        topics.pressure_measured:=/soft_arm/emulated_arm/pressure_measured \
+        plant.regulator.time_constant_s:=0.0 plant.command_timeout_s:=1.0 \
+        plant.duration_s:=86400.0)"
+    start sim_plant_node --ros-args --params-file "$SCENARIO" --params-file "$plant_params"
 fi
 HOST="${VTEM%%:*}"; PORT=502; [[ "$VTEM" != *:* ]] || PORT="${VTEM##*:}"
-DRIVER_ARGS=()
+DRIVER_PARAMS=("vtem.host:=\"$HOST\"" "vtem.port:=$PORT")
 # The emulator is a Python server sharing two cores with the whole graph: give its link the
 # slack a loaded laptop needs (a real VTEM answers in about a millisecond).
 # The same holds for the command watchdog: the graph itself can stall for more than 100 ms on
 # a loaded 2-core machine, and a latched driver stays vented until re-armed.
-[[ "$EMULATE" == 0 ]] || DRIVER_ARGS=(-p vtem.timeout_s:=1.0 -p vtem.watchdog_timeout_s:=0.5)
+[[ "$EMULATE" == 0 ]] || DRIVER_PARAMS+=(vtem.timeout_s:=1.0 vtem.watchdog_timeout_s:=0.5)
 
 sdr_log "waiting for mocap on $MOCAP_TOPICS (${MOCAP_TIMEOUT} s)"
 if ! "$SDR_PYTHON" -m soft_dosmc_ros.nodes.mocap_probe --topics "$MOCAP_TOPICS" \
-        --timeout "$MOCAP_TIMEOUT" >"$LOG_DIR/mocap_probe.log" 2>&1; then
+        --type "$MOCAP_TYPE" --timeout "$MOCAP_TIMEOUT" >"$LOG_DIR/mocap_probe.log" 2>&1; then
     sdr_log "no mocap: $(tail -n 1 "$LOG_DIR/mocap_probe.log"); refusing to start the controller"
     exit 3
 fi
@@ -124,11 +138,9 @@ if [[ -n "$RECORD" ]]; then
     topics+=",/soft_arm/pressure_command,/soft_arm/pressure_measured,$MOCAP_TOPICS"
     start recorder_node --ros-args -p "recorder.output:=$RECORD" -p "recorder.topics:=[$topics]"
 fi
-printf 'vtem_driver_node:\n  ros__parameters:\n    vtem:\n      host: "%s"\n      port: %d\n' \
-    "$HOST" "$PORT" > "$LOG_DIR/vtem_override.yaml"
-start vtem_driver_node --ros-args --params-file "$SCENARIO" \
-    --params-file "$LOG_DIR/vtem_override.yaml" "${DRIVER_ARGS[@]}"
-for node in reference_node pressure_node observer_node ik_node; do
+start vtem_driver_node --ros-args --params-file "$SCENARIO" --params-file \
+    "$(sdr_node_params "$LOG_DIR/vtem_override.yaml" vtem_driver_node "${DRIVER_PARAMS[@]}")"
+for node in pressure_node observer_node ik_node; do
     start "$node" --ros-args --params-file "$SCENARIO"
 done
 ctl=(--ros-args --params-file "$SCENARIO")
@@ -136,6 +148,9 @@ if [[ -n "$CONTROLLER" ]]; then
     ctl+=(--params-file "$(sdr_controller_override "$LOG_DIR" "$CONTROLLER")")
 fi
 start controller_node "${ctl[@]}"
+# Last: the schedule starts at the reference's first tick, i.e. once the loop is running
+# (node start-up takes seconds; started first, an 8 s step could pass before the controller).
+start reference_node --ros-args --params-file "$SCENARIO"
 sdr_log "running on VTEM $HOST:$PORT; Ctrl-C stops and vents"
 deadline=""
 [[ -z "$DURATION" ]] || deadline=$(sdr_deadline_ns "$DURATION")

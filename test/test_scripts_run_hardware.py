@@ -43,7 +43,10 @@ def test_emulated_hardware_loop_converges_and_vents_on_stop(ros_env, tmp_path):
     t_step = run["steps"][-1]
     window = (t > t_step + 6.0) & (t < t_step + 9.0)
     err = np.abs(s["q"][window] - s["q_d"][window])
-    assert window.sum() > 100
+    # 300 ticks at 100 Hz; a loaded 2-core machine running the 9 processes of this graph in
+    # real time (emulator and simulated arm included) has been seen to drop to ~33 Hz
+    print(f"{window.sum()} control ticks in the 3 s window")
+    assert window.sum() > 45
     assert err.mean() < 0.05, (f"mean |e| {err.mean():.3f} 6-9 s after the step; driver log:\n"
                                + driver_log[-2000:])
     # Every command that went to the valves stayed within the scenario's pressure limits.
