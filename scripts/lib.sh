@@ -101,12 +101,6 @@ PY
     printf '%s\n' "$file"
 }
 
-# sdr_controller_override DIR NAME: DIR/controller_override.yaml selecting controller NAME.
-sdr_controller_override() {
-    sdr_node_params "${1:?usage: sdr_controller_override DIR NAME}/controller_override.yaml" \
-        controller_node "controller:=\"${2:?controller name}\""
-}
-
 # now + $1 seconds (decimals allowed) in nanoseconds since the epoch
 sdr_deadline_ns() { awk -v now="$(date +%s%N)" -v t="$1" 'BEGIN { printf "%.0f\n", now + t * 1e9 }'; }
 

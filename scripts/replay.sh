@@ -217,18 +217,20 @@ node_args() {   # extra --ros-args of one node
         printf '%s\n' "${args[@]}"
         return
     fi
-    args+=(--params-file "$SCENARIO" -p use_sim_time:=true)
+    # Overrides go into a params file for this node alone, after the scenario: a global
+    # `-p NAME:=VALUE` would lose to the same key in the scenario's section of the node.
+    local -a set=(use_sim_time:=true)
     case "$node" in
         controller_node)
-            if [[ -n "$CONTROLLER" ]]; then
-                args+=(--params-file "$(sdr_controller_override "$LOG_DIR" "$CONTROLLER")")
-            fi ;;
-        pressure_node) args+=(-p pressure.watchdog_timeout_s:=60.0) ;;
+            if [[ -n "$CONTROLLER" ]]; then set+=("controller:=\"$CONTROLLER\""); fi ;;
+        pressure_node) set+=(pressure.watchdog_timeout_s:=60.0) ;;
         observer_node)
-            if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p sync_input:=true); fi ;;
-        reference_node) args+=(-p time_origin:=first_tick) ;;
-        recorder_node) args+=(-p "recorder.output:=$RECORD" -p "recorder.topics:=[${RECORD_TOPICS}]") ;;
+            if [[ "$LOCKSTEP" == 1 ]]; then set+=(sync_input:=true); fi ;;
+        reference_node) set+=(time_origin:=first_tick) ;;
+        recorder_node) set+=("recorder.output:=\"$RECORD\"" "recorder.topics:=[${RECORD_TOPICS}]") ;;
     esac
+    args+=(--params-file "$SCENARIO"
+           --params-file "$(sdr_node_params "$LOG_DIR/$node.params.yaml" "$node" "${set[@]}")")
     printf '%s\n' "${args[@]}"
 }
 

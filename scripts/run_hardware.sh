@@ -145,7 +145,8 @@ for node in pressure_node observer_node ik_node; do
 done
 ctl=(--ros-args --params-file "$SCENARIO")
 if [[ -n "$CONTROLLER" ]]; then
-    ctl+=(--params-file "$(sdr_controller_override "$LOG_DIR" "$CONTROLLER")")
+    ctl+=(--params-file "$(sdr_node_params "$LOG_DIR/controller_node.params.yaml" \
+        controller_node "controller:=\"$CONTROLLER\"")")
 fi
 start controller_node "${ctl[@]}"
 # Last: the schedule starts at the reference's first tick, i.e. once the loop is running

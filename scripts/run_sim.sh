@@ -115,12 +115,14 @@ done
 
 node_args() {   # extra --ros-args of one node
     local node="$1"
-    local -a args=(--params-file "$SCENARIO")
-    if [[ "$LOCKSTEP" == 1 && "$node" != sim_plant_node ]]; then args+=(-p use_sim_time:=true); fi
+    # Overrides go into a params file for this node alone, after the scenario: a global
+    # `-p NAME:=VALUE` would lose to the same key in the scenario's section of the node.
+    local -a set=()
+    if [[ "$LOCKSTEP" == 1 && "$node" != sim_plant_node ]]; then set+=(use_sim_time:=true); fi
     case "$node" in
         sim_plant_node)
             if [[ "$LOCKSTEP" == 1 ]]; then
-                args+=(-p lockstep:=true -p plant.exit_at_end:=true)
+                set+=(lockstep:=true plant.exit_at_end:=true)
                 # Tick 0 only once every link inside the chain is in the graph (its messages
                 # would be lost otherwise). /clock: the five sim-time nodes (+ recorder).
                 # With --record the recorder is one more subscriber on every topic it records
@@ -135,18 +137,16 @@ node_args() {   # extra --ros-args of one node
                     graph+=",'/soft_arm/ground_truth/joint_states:1:1','/soft_arm/ground_truth/disturbance:1:1'"
                     graph+=",'/soft_arm/pressure_measured:1:1'"
                 fi
-                args+=(-p "wait_for_graph:=[${graph}]")
+                set+=("wait_for_graph:=[${graph}]")
+                # The graph being complete (wait_for_graph) precedes every writer having
+                # matched its readers by a moment; tick 0 is lost if a link is still matching.
+                set+=(plant.start_delay_s:=2.0)
             fi
-            # The graph being complete (wait_for_graph) precedes every writer having matched
-            # its readers by a moment; tick 0 is lost if a chain link is still matching.
-            if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p plant.start_delay_s:=2.0); fi
-            if [[ -n "$DURATION" ]]; then args+=(-p "plant.duration_s:=$DURATION"); fi ;;
+            if [[ -n "$DURATION" ]]; then set+=("plant.duration_s:=$DURATION"); fi ;;
         controller_node)
-            if [[ -n "$CONTROLLER" ]]; then
-                args+=(--params-file "$(sdr_controller_override "$LOG_DIR" "$CONTROLLER")")
-            fi ;;
+            if [[ -n "$CONTROLLER" ]]; then set+=("controller:=\"$CONTROLLER\""); fi ;;
         pressure_node)
-            if [[ "$LOCKSTEP" == 1 ]]; then args+=(-p pressure.watchdog_timeout_s:=60.0); fi ;;
+            if [[ "$LOCKSTEP" == 1 ]]; then set+=(pressure.watchdog_timeout_s:=60.0); fi ;;
         recorder_node)
             local topics="/clock,/diagnostics,/soft_arm/joint_states,/soft_arm/reference"
             topics+=",/soft_arm/disturbance_estimate,/soft_arm/control_input"
@@ -154,8 +154,12 @@ node_args() {   # extra --ros-args of one node
             topics+=",/soft_arm/pressure_command,/soft_arm/pressure_measured"
             topics+=",/soft_arm/ground_truth/joint_states,/soft_arm/ground_truth/disturbance"
             if [[ "$MOCAP_TOPICS" != "-" ]]; then topics+=",$MOCAP_TOPICS"; fi
-            args+=(-p "recorder.output:=$RECORD" -p "recorder.topics:=[${topics}]") ;;
+            set+=("recorder.output:=\"$RECORD\"" "recorder.topics:=[${topics}]") ;;
     esac
+    local -a args=(--params-file "$SCENARIO")
+    if (( ${#set[@]} )); then
+        args+=(--params-file "$(sdr_node_params "$LOG_DIR/$node.params.yaml" "$node" "${set[@]}")")
+    fi
     printf '%s\n' "${args[@]}"
 }
 

@@ -178,7 +178,9 @@ def test_replay_runs_the_chain_on_the_bag_mocap(replay_run):
     replayed = set(re.findall(r"replaying (\S+) \(", replay_log))
     assert replayed == set(MOCAP) | {"/soft_arm/reference"}, replayed
     assert "REPLAY DONE" in replay_log
-    assert "use_sim_time:=true" in result.stderr and "replay.publish_clock:=true" in result.stderr
+    assert "replay.publish_clock:=true" in result.stderr
+    for node in CHAIN:    # every chain node on the bag's clock, by its own params file
+        assert "use_sim_time: true" in (logs / f"{node}.params.yaml").read_text(), node
     assert f"logs: {logs}" in result.stderr and f"bag: {out}" in result.stderr
     diag = _last_diagnostics(out)
     assert diag["pressure_node"]["stale_events"] == "0"     # the watchdog never vented

@@ -37,7 +37,11 @@ def test_emulated_hardware_loop_converges_and_vents_on_stop(ros_env, tmp_path):
     run = load_run_from_bag(str(bag), str(SCENARIO))
     s = run["series"]
     # The estimate (no ground truth on hardware) follows the reference 6 to 9 s after the
-    # step to 0.2 (well before the stop, which vents).
+    # step from -0.3 to 0.2 (well before the stop, which vents). This loop runs in real time
+    # with nine processes on two cores, so its rate and stalls depend on the machine's load:
+    # the bound is 40 % of the step (a sign or mapping error leaves the arm at -0.3, an
+    # error of 0.5); a quiet machine ends within 0.05 (tracking precision is checked in
+    # lockstep, test_scripts_run_sim.py).
     t = s["time"]
     assert run["steps"], "the reference step was not recorded"
     t_step = run["steps"][-1]
@@ -47,7 +51,8 @@ def test_emulated_hardware_loop_converges_and_vents_on_stop(ros_env, tmp_path):
     # real time (emulator and simulated arm included) has been seen to drop to ~33 Hz
     print(f"{window.sum()} control ticks in the 3 s window")
     assert window.sum() > 45
-    assert err.mean() < 0.05, (f"mean |e| {err.mean():.3f} 6-9 s after the step; driver log:\n"
+    print(f"mean |e| {err.mean():.3f} 6-9 s after the step")
+    assert err.mean() < 0.2, (f"mean |e| {err.mean():.3f} 6-9 s after the step; driver log:\n"
                                + driver_log[-2000:])
     # Every command that went to the valves stayed within the scenario's pressure limits.
     p = s["pressure_cmd"]
