@@ -19,6 +19,7 @@ EXECUTABLES = {
     "observer_node": "soft_dosmc_ros.nodes.observer_node:main",
     "controller_node": "soft_dosmc_ros.nodes.controller_node:main",
     "pressure_node": "soft_dosmc_ros.nodes.pressure_node:main",
+    "chain_container": "soft_dosmc_ros.nodes.chain_container:main",
     "reference_node": "soft_dosmc_ros.nodes.reference_node:main",
     "sim_plant_node": "soft_dosmc_ros.nodes.sim_plant_node:main",
     "recorder_node": "soft_dosmc_ros.nodes.recorder_node:main",

@@ -1,9 +1,11 @@
 """Latency and load of the node graph in real time: prints figures, asserts nothing.
 
     python benchmarks/node_latency.py [--scenario FILE] [--duration S] [--controller NAME]
+                                      [--container]
 
 Starts sim_plant_node (real-time mode), ik_node, observer_node, controller_node,
-pressure_node and reference_node on the scenario, on a private ROS_DOMAIN_ID, and listens in
+pressure_node and reference_node on the scenario (with ``--container`` the four chain nodes
+in one ``chain_container`` process), on a private ROS_DOMAIN_ID, and listens in
 this process to the mocap of the last segment and to /soft_arm/pressure_command. For each
 pressure command, the latency is its arrival time minus the header stamp of the newest mocap
 frame received before it (both on the system clock: the plant stamps with the wall clock in
@@ -24,6 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -31,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 from soft_dosmc_ros.core.simulation.scenario import load_scenario  # noqa: E402
 from soft_dosmc_ros.nodes import resolve_executable  # noqa: E402
 
+CONTAINER_NODES = ("reference_node", "chain_container", "sim_plant_node")
 NODES = ("reference_node", "pressure_node", "controller_node", "observer_node", "ik_node",
          "sim_plant_node")
 
@@ -46,6 +50,8 @@ def main(argv=None) -> int:
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--controller", default="dosmc")
     parser.add_argument("--warmup", type=float, default=3.0)
+    parser.add_argument("--container", action="store_true",
+                        help="run ik/observer/controller/pressure in one process (chain_container)")
     args = parser.parse_args(argv)
     scenario = load_scenario(args.scenario)
     last_body = scenario.arm.segments[-1].rigid_body
@@ -57,12 +63,19 @@ def main(argv=None) -> int:
     logs = Path(tempfile.mkdtemp(prefix="node_latency."))
     total = args.warmup + args.duration + 5.0
     procs = {}
-    for name in NODES:
-        cmd = resolve_executable(name) + ["--ros-args", "--params-file", args.scenario]
-        if name == "controller_node":
-            cmd += ["-p", f"controller:={args.controller}"]
-        if name == "sim_plant_node":
-            cmd += ["-p", f"plant.duration_s:={total}"]
+    nodes = CONTAINER_NODES if args.container else NODES
+    # per-node overrides as node-specific params files (a global -p loses to the scenario)
+    overrides = {"controller_node": {"controller": args.controller},
+                 "sim_plant_node": {"plant": {"duration_s": float(total)}}}
+    override_args = {}
+    for name, params in overrides.items():
+        path = logs / f"{name}.params.yaml"
+        path.write_text(yaml.safe_dump({name: {"ros__parameters": params}}))
+        override_args[name] = ["--params-file", str(path)]
+    override_args["chain_container"] = override_args["controller_node"]
+    for name in nodes:
+        cmd = (resolve_executable(name) + ["--ros-args", "--params-file", args.scenario]
+               + override_args.get(name, []))
         log = (logs / f"{name}.log").open("w")
         procs[name] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
                                        start_new_session=True)
@@ -144,7 +157,7 @@ def main(argv=None) -> int:
     print(f"| latency p99 | {np.percentile(lat, 99):.2f} ms |")
     print(f"| latency max | {lat.max():.2f} ms |")
     print(f"| missed ticks (frames with no command) | {missed} of {len(f)} |")
-    for name in NODES:
+    for name in nodes:
         share = (cpu1[name] - cpu0[name]) / (t1 - t0) * 100.0
         print(f"| CPU {name} | {share:.1f} % of one core |")
     print(f"(node logs in {logs})")

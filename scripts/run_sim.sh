@@ -2,20 +2,24 @@
 # scripts/run_sim.sh - run the whole node graph against the simulated plant, without launch.
 #
 # Usage
-#   scripts/run_sim.sh SCENARIO [--controller NAME] [--duration S] [--lockstep]
+#   scripts/run_sim.sh SCENARIO [--controller NAME] [--duration S] [--lockstep] [--container]
 #                      [--record DIR] [--log-dir DIR] [--ready-timeout S] [--wall-timeout S]
 #
 # Contract
 #   * Starts, each in its own process group, with `--ros-args --params-file SCENARIO`:
-#     reference_node, pressure_node, controller_node (with --controller: a node-specific params
-#     file selecting NAME, after the scenario), observer_node, ik_node, then sim_plant_node; with --record DIR first recorder_node
-#     (-p recorder.output:=DIR and the list of graph topics). Executables come from
+#     reference_node, pressure_node, controller_node, observer_node, ik_node, then
+#     sim_plant_node; with --record DIR first recorder_node (recorder.output and the list of
+#     graph topics). Per-run values (--controller, lockstep settings, --duration) go into a
+#     node-specific params file after the scenario (a global -p would lose to the scenario).
+#   * --container: pressure, controller, observer and ik nodes run in one process
+#     (chain_container: the same nodes, names, parameters and topics on one executor), so a
+#     frame crosses one process instead of four. Executables come from
 #     scripts/lib.sh::sdr_resolve (`ros2 run` when the ros2 CLI exists, else the installed
 #     executables, else the source tree); all are resolved before anything starts, so a
 #     missing one (e.g. recorder_node for --record) fails at once with status 2.
-#   * --lockstep: sim_plant_node owns /clock (-p lockstep:=true -p plant.exit_at_end:=true)
-#     and every other node gets -p use_sim_time:=true; pressure_node's wall-clock watchdog is
-#     widened (pressure.watchdog_timeout_s:=60.0): in lockstep wall time between ticks means
+#   * --lockstep: sim_plant_node owns /clock (lockstep: true, plant.exit_at_end: true)
+#     and every other node gets use_sim_time: true; pressure_node's wall-clock watchdog is
+#     widened (pressure.watchdog_timeout_s: 60.0): in lockstep wall time between ticks means
 #     nothing and the plant has its own per-tick timeout. The run ends when the plant logs
 #     SIM DONE and exits (or after --wall-timeout, default 600 s, which is a failure).
 #     Realtime (default): the run lasts --duration wall seconds (default scenario.duration_s).
@@ -46,6 +50,7 @@ SCENARIO=""
 CONTROLLER=""
 DURATION=""
 LOCKSTEP=0
+CONTAINER=0
 RECORD=""
 LOG_DIR=""
 READY_TIMEOUT=30
@@ -58,6 +63,7 @@ while [[ $# -gt 0 ]]; do
         --controller) [[ $# -ge 2 ]] || die_usage "--controller needs a NAME"; CONTROLLER="$2"; shift 2 ;;
         --duration) [[ $# -ge 2 ]] || die_usage "--duration needs seconds"; DURATION="$2"; shift 2 ;;
         --lockstep) LOCKSTEP=1; shift ;;
+        --container) CONTAINER=1; shift ;;
         --record) [[ $# -ge 2 ]] || die_usage "--record needs a DIR"; RECORD="$2"; shift 2 ;;
         --log-dir) [[ $# -ge 2 ]] || die_usage "--log-dir needs a DIR"; LOG_DIR="$2"; shift 2 ;;
         --ready-timeout) [[ $# -ge 2 ]] || die_usage "--ready-timeout needs seconds"; READY_TIMEOUT="$2"; shift 2 ;;
@@ -99,7 +105,11 @@ if [[ -z "$LOG_DIR" ]]; then LOG_DIR="$(mktemp -d /tmp/run_sim.XXXXXX)"; fi
 mkdir -p "$LOG_DIR"
 LOG_DIR="$(cd "$LOG_DIR" && pwd)"
 
-NODES=(reference_node pressure_node controller_node observer_node ik_node sim_plant_node)
+if [[ "$CONTAINER" == 1 ]]; then
+    NODES=(reference_node chain_container sim_plant_node)
+else
+    NODES=(reference_node pressure_node controller_node observer_node ik_node sim_plant_node)
+fi
 if [[ -n "$RECORD" ]]; then NODES=(recorder_node "${NODES[@]}"); fi
 
 declare -A COMMANDS=()
@@ -113,9 +123,30 @@ for node in "${NODES[@]}"; do
     fi
 done
 
-node_args() {   # extra --ros-args of one node
+CHAIN_NODES=(pressure_node controller_node observer_node ik_node)
+
+node_args() {   # extra --ros-args of one node (or of the container's nodes)
+    local node="$1" inner
+    local -a args=(--params-file "$SCENARIO") set=()
+    if [[ "$node" == chain_container ]]; then
+        for inner in "${CHAIN_NODES[@]}"; do
+            mapfile -t set < <(node_overrides "$inner")
+            if (( ${#set[@]} )); then
+                args+=(--params-file "$(sdr_node_params "$LOG_DIR/$inner.params.yaml" "$inner" "${set[@]}")")
+            fi
+        done
+    else
+        mapfile -t set < <(node_overrides "$node")
+        if (( ${#set[@]} )); then
+            args+=(--params-file "$(sdr_node_params "$LOG_DIR/$node.params.yaml" "$node" "${set[@]}")")
+        fi
+    fi
+    printf '%s\n' "${args[@]}"
+}
+
+node_overrides() {   # NAME:=VALUE parameter overrides of one node, one per line
     local node="$1"
-    # Overrides go into a params file for this node alone, after the scenario: a global
+    # They go into a params file for this node alone, after the scenario: a global
     # `-p NAME:=VALUE` would lose to the same key in the scenario's section of the node.
     local -a set=()
     if [[ "$LOCKSTEP" == 1 && "$node" != sim_plant_node ]]; then set+=(use_sim_time:=true); fi
@@ -156,11 +187,7 @@ node_args() {   # extra --ros-args of one node
             if [[ "$MOCAP_TOPICS" != "-" ]]; then topics+=",$MOCAP_TOPICS"; fi
             set+=("recorder.output:=\"$RECORD\"" "recorder.topics:=[${topics}]") ;;
     esac
-    local -a args=(--params-file "$SCENARIO")
-    if (( ${#set[@]} )); then
-        args+=(--params-file "$(sdr_node_params "$LOG_DIR/$node.params.yaml" "$node" "${set[@]}")")
-    fi
-    printf '%s\n' "${args[@]}"
+    if (( ${#set[@]} )); then printf '%s\n' "${set[@]}"; fi
 }
 
 INTERRUPTED=""

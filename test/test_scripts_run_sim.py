@@ -126,19 +126,27 @@ def test_usage_errors(script_env, tmp_path):
     assert unknown.returncode == 2 and "unknown option" in unknown.stderr
 
 
-@pytest.mark.parametrize("controller", ["dosmc_nosat", "gc_pid", "ismc"])
-def test_lockstep_graph_equals_offline_for_every_controller(script_env, tmp_path, controller):
+@pytest.mark.parametrize("controller, container", [("dosmc_nosat", False), ("gc_pid", False),
+                                                   ("ismc", False), ("dosmc", True)])
+def test_lockstep_graph_equals_offline_for_every_controller(script_env, tmp_path, controller,
+                                                            container):
     """The DDS graph runs exactly the core for each law: a lockstep run through every node
-    gives the offline trajectory of the same controller (DOSMC is covered above)."""
+    gives the offline trajectory of the same controller (DOSMC is covered above). The same
+    with the four chain nodes in one process (--container)."""
     from soft_dosmc_ros.core.simulation.closed_loop import run_closed_loop
     from soft_dosmc_ros.core.simulation.scenario import load_scenario
 
     logs, bag = tmp_path / "logs", tmp_path / "bag"
     result = run_script([SCENARIO, "--lockstep", "--duration", "1.5", "--controller",
-                         controller, "--log-dir", logs, "--record", bag], script_env,
-                        timeout=100)
+                         controller, "--log-dir", logs, "--record", bag]
+                        + (["--container"] if container else []), script_env, timeout=100)
     assert result.returncode == 0, result.stderr[-4000:]
-    assert f"running {controller} on" in (logs / "controller_node.log").read_text()
+    log = logs / ("chain_container.log" if container else "controller_node.log")
+    assert f"running {controller} on" in log.read_text()
+    if container:
+        assert not (logs / "ik_node.log").exists()
+        assert all(f"READY {n}" in log.read_text() for n in
+                   ("pressure_node", "controller_node", "observer_node", "ik_node"))
     assert "unanswered" not in (logs / "sim_plant_node.log").read_text()
     offline = run_closed_loop(load_scenario(SCENARIO), controller, duration_s=1.5)
     rows = ground_truth(bag)

@@ -35,6 +35,7 @@ NODE_MODULES: dict[str, str] = {
     "observer_node": "soft_dosmc_ros.nodes.observer_node",
     "controller_node": "soft_dosmc_ros.nodes.controller_node",
     "pressure_node": "soft_dosmc_ros.nodes.pressure_node",
+    "chain_container": "soft_dosmc_ros.nodes.chain_container",
     "reference_node": "soft_dosmc_ros.nodes.reference_node",
     "sim_plant_node": "soft_dosmc_ros.nodes.sim_plant_node",
 }

@@ -702,37 +702,54 @@ def _node_label(node_class, kwargs) -> str:
 def run_node(node_class: Callable[..., Node], args: Optional[Sequence[str]] = None,
              spin_timeout_s: float = 0.1, **kwargs) -> int:
     """The ``main()`` body of every node; returns the process exit code (see module docstring)."""
+    return run_nodes([node_class], args=args, spin_timeout_s=spin_timeout_s, **kwargs)
+
+
+def run_nodes(node_classes: Sequence[Callable[..., Node]], args: Optional[Sequence[str]] = None,
+              spin_timeout_s: float = 0.1, **kwargs) -> int:
+    """Several nodes in one process and one executor (a launch-free node container).
+
+    Each node keeps its name, its parameters (from the same ``--ros-args``: every node reads
+    its own section of a params file) and its topics; messages between them stay on DDS, so
+    other processes see the same graph, but one hop costs no process switch. A configuration
+    error in any node is exit 2 before anything spins; a shutdown requested by any node (or a
+    signal) stops all of them, and each one's ``on_shutdown`` runs while the context is valid."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     latch = _SignalLatch()
     latch.install()
-    node = None
+    nodes: list = []
     code = 0
     try:
-        try:
-            node = node_class(**kwargs)
-        except (ValueError, ParameterException) as error:
-            logger = rclpy.logging.get_logger(_node_label(node_class, kwargs))
-            logger.error(f"invalid configuration: {error}")
-            return 2
+        for node_class in node_classes:
+            try:
+                nodes.append(node_class(**kwargs))
+            except (ValueError, ParameterException) as error:
+                logger = rclpy.logging.get_logger(_node_label(node_class, kwargs))
+                logger.error(f"invalid configuration: {error}")
+                return 2
         executor = make_executor()
-        executor.add_node(node)
-        node.get_logger().info(f"READY {node.get_name()}")
-        requested = getattr(node, "_shutdown_requested", None)
+        for node in nodes:
+            executor.add_node(node)
+            node.get_logger().info(f"READY {node.get_name()}")
+        requested = [flag for flag in (getattr(n, "_shutdown_requested", None) for n in nodes)
+                     if flag is not None]
         while latch.signum is None and rclpy.ok():
-            if requested is not None and requested.is_set():
+            if any(flag.is_set() for flag in requested):
                 break
             executor.spin_once(timeout_sec=spin_timeout_s)
         if latch.signum is not None:
-            node.get_logger().info(f"shutdown requested by {signal.Signals(latch.signum).name}")
+            for node in nodes:
+                node.get_logger().info(
+                    f"shutdown requested by {signal.Signals(latch.signum).name}")
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
     except Exception as error:  # noqa: BLE001
-        label = node.get_name() if node is not None else _node_label(node_class, kwargs)
+        label = nodes[-1].get_name() if nodes else _node_label(node_classes[0], kwargs)
         rclpy.logging.get_logger(label).fatal(
             f"unhandled exception: {type(error).__name__}: {error}\n{traceback.format_exc()}")
         code = 1
     finally:
-        if node is not None:
+        for node in nodes:
             hook = getattr(node, "on_shutdown", None)
             if hook is not None and rclpy.ok():
                 try:
@@ -740,6 +757,7 @@ def run_node(node_class: Callable[..., Node], args: Optional[Sequence[str]] = No
                 except Exception as error:  # noqa: BLE001
                     node.get_logger().error(f"on_shutdown failed: {type(error).__name__}: {error}")
                     code = code or 1
+        for node in nodes:
             try:
                 node.destroy_node()
             except Exception:  # noqa: BLE001
