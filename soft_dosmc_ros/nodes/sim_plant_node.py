@@ -61,7 +61,8 @@ Lockstep protocol (``plant.mode: lockstep``), with ``t_k = k / rate`` and stamps
    previous command stays applied: the offline rule. Commands arriving while no answer is
    expected are counted as stray and ignored;
 5. the answer is applied at ``t_k + mocap.latency_s`` (the plant integrates the interval
-   piecewise, through the same pending queue as the offline loop), the plant advances to
+   piecewise, through the same pending queue as the offline loop; ``[t_k, t_k + latency)``
+   is integrated right after the frame is sent, while the chain computes), the plant advances to
    ``t_{k+1}``; repeat until ``duration_s``, then log ``SIM DONE`` (and exit 0 with
    ``exit_at_end``).
 
@@ -437,9 +438,23 @@ class SimPlantNode(SoftArmNode):
         if complete or not self.cfg["skip_incomplete"]:
             self.phase = "awaiting"
             self._deadline = time.monotonic() + self.cfg["lockstep_timeout_s"]
+            if complete:                # an incomplete frame gets no answer offline
+                self._pre_advance(t)
         else:
             self.skipped_frames += 1
             self._finish_tick(None)
+
+    def _pre_advance(self, t: float) -> None:
+        """While the chain works on frame k, integrate ``[t_k, t_k + latency)``: the answer
+        applies only at ``t_k + latency``, so that interval runs with the previous command
+        whatever the answer is. This is the very ``plant.advance`` call (same end time, same rng
+        draws, same order) that :meth:`_finish_tick` and the offline loop make first, done
+        while the other process computes; ``_finish_tick`` then finds the state already there.
+        Only when nothing else is pending and the answer is due within the tick."""
+        t_apply = t + self.latency
+        if self.pending or not 0.0 < self.latency < self.dt:
+            return
+        _p, self.state = self.plant.advance(self.state, self.command, t_apply, self.rng)
 
     def _lockstep_command(self, msg: Float64MultiArray) -> None:
         command = self._parse_command(msg)
