@@ -718,3 +718,124 @@ def test_pose_stamped_struct_decoder_matches_rosbags(tmp_path):
                               back.pose.orientation.w)
             assert _pose_stamped_values(data[:-1]) is None              # truncated
             assert _pose_stamped_values(data + b"\0" * 8) is None       # not this layout
+
+
+def _stored(store, msg, kind, little):
+    return bytes(store.serialize_cdr(msg, kind, little_endian=little))
+
+
+def test_joint_state_struct_decoder_matches_rosbags():
+    from rosbags.typesys import Stores, get_typestore
+
+    from soft_dosmc_ros.bags.reader import _joint_state_values, _stamp_ns
+
+    def same(fast, generic):                 # same float64 bits, same shape
+        generic = np.asarray(generic, dtype=np.float64)
+        return (fast.dtype == np.float64 and fast.shape == generic.shape
+                and np.array_equal(fast.view(np.uint64), generic.view(np.uint64)))
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    kind = "sensor_msgs/msg/JointState"
+    checked = 0
+    with quiet_open(SHIPPED / "paper_experiment_dosmc") as bag:
+        for raw, msg in bag.decoded([t for t, s in bag.topics.items() if s.msgtype == kind]):
+            stamp, names, position, velocity, effort = _joint_state_values(raw.data)
+            assert stamp == _stamp_ns(msg.header) and names == tuple(msg.name)
+            assert same(position, msg.position) and same(velocity, msg.velocity)
+            assert same(effort, msg.effort)
+            checked += 1
+    assert checked > 5000
+    rng = np.random.default_rng(5)
+    for frame in ("", "w", "wo", "wor", "world"):                  # every padding length
+        for names in ([], ["a"], ["seg2_dx", "seg2_dy"], ["abc", "", "defgh"]):
+            n = len(names)
+            for fields in ((1, 1, 1), (1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0)):
+                pos, vel, eff = (rng.normal(size=n) * 1e3 if f else None for f in fields)
+                msg = mf.joint_state(T0 + 7, names, pos, vel, eff)
+                msg.header.frame_id = frame
+                for little in (True, False):
+                    data = _stored(store, msg, kind, little)
+                    back = store.deserialize_cdr(data, kind)
+                    stamp, got_names, *arrays = _joint_state_values(data)
+                    assert stamp == T0 + 7 and got_names == tuple(back.name)
+                    for got, want in zip(arrays, (back.position, back.velocity, back.effort)):
+                        assert same(got, want)
+                    assert _joint_state_values(data[:-4]) is None          # truncated
+                    assert _joint_state_values(data + b"\0" * 8) is None   # not this layout
+    bad = bytearray(_stored(store, mf.joint_state(T0, ["q"], [1.0]), kind, True))
+    bad[bad.index(b"q\0") + 1] = ord("x")                          # string without its NUL
+    assert _joint_state_values(bytes(bad)) is None
+    assert _joint_state_values(b"\0\2\0\0" + bytes(40)) is None    # not plain CDR
+
+
+def test_float64_multi_array_struct_decoder_matches_rosbags():
+    from rosbags.typesys import Stores, get_typestore
+
+    from soft_dosmc_ros.bags.reader import _float64_multi_array_data
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    kind = "std_msgs/msg/Float64MultiArray"
+    types = store.types
+    dim, layout = types["std_msgs/msg/MultiArrayDimension"], types["std_msgs/msg/MultiArrayLayout"]
+    checked = 0
+    with quiet_open(SHIPPED / "paper_experiment_dosmc") as bag:
+        for raw, msg in bag.decoded([t for t, s in bag.topics.items() if s.msgtype == kind]):
+            data = _float64_multi_array_data(raw.data)
+            assert data.dtype == np.float64 and np.array_equal(data, msg.data)
+            checked += 1
+    assert checked > 1000
+    for labels in ([], [""], ["c"], ["chamber"], ["ab", "cdefg", ""]):
+        for n in (0, 1, 4):
+            msg = types[kind](layout=layout(dim=[dim(label=lb, size=n, stride=1) for lb in labels],
+                                            data_offset=3),
+                              data=np.linspace(-2e5, 3e5, n))
+            for little in (True, False):
+                data = _stored(store, msg, kind, little)
+                back = store.deserialize_cdr(data, kind)
+                got = _float64_multi_array_data(data)
+                assert got.dtype == np.float64 and got.shape == back.data.shape
+                assert np.array_equal(got.view(np.uint64),
+                                      np.asarray(back.data, dtype=np.float64).view(np.uint64))
+                assert _float64_multi_array_data(data[:-4]) is None          # truncated
+                assert _float64_multi_array_data(data + b"\0" * 8) is None   # not this layout
+
+
+def test_struct_decoders_only_for_the_standard_definitions():
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    from soft_dosmc_ros.bags.reader import _has_standard_definition
+
+    with quiet_open(SHIPPED / "paper_experiment_dosmc") as bag:
+        for kind in ("sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray",
+                     "geometry_msgs/msg/PoseStamped"):
+            assert _has_standard_definition(bag.typestore, kind)
+        assert not _has_standard_definition(bag.typestore, "tf2_msgs/msg/TFMessage")
+    store = get_typestore(Stores.EMPTY)                     # a bag's own JointState
+    store.register(get_types_from_msg("std_msgs/Header header\nstring[] name\nfloat32[] position",
+                                      "sensor_msgs/msg/JointState"))
+    store.register({k: v for k, v in get_typestore(Stores.ROS2_JAZZY).fielddefs.items()
+                    if k not in store.fielddefs})
+    assert not _has_standard_definition(store, "sensor_msgs/msg/JointState")
+    assert _has_standard_definition(store, "std_msgs/msg/Float64MultiArray")
+
+
+def test_mocap_from_bag_hands_other_topics_to_visit_in_the_same_pass():
+    from soft_dosmc_ros.bags import mocap_from_bag
+
+    mapping = {"seg1": "/vrpn_mocap/seg1_tip/pose", "seg2": "/vrpn_mocap/seg2_tip/pose"}
+    others = ["/soft_arm/reference", "/soft_arm/pressure_command"]
+    with quiet_open(SHIPPED / "controller_fault") as bag:
+        alone = mocap_from_bag(bag, mapping)
+        expected = list(bag.messages(others))
+        seen = []
+        together = mocap_from_bag(bag, mapping, also=others, visit=seen.append)
+        assert seen == expected and len(seen) > 1000
+        assert np.array_equal(together.stamp_ns, alone.stamp_ns)
+        for seg in mapping:
+            assert np.array_equal(together.poses[seg], alone.poses[seg])
+            assert np.array_equal(together.valid[seg], alone.valid[seg])
+            assert np.array_equal(together.recv[seg], alone.recv[seg])
+        with pytest.raises(BagError, match="/not/there"):
+            mocap_from_bag(bag, mapping, also=["/not/there"], visit=seen.append)
+        with pytest.raises(BagError, match="visit"):
+            mocap_from_bag(bag, mapping, also=others)

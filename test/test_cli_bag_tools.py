@@ -118,6 +118,28 @@ def test_replay_of_the_fault_bag_departs_after_the_fault(tmp_path, capsys):
     assert metrics["recorded_command_difference_pa"]["max"] > 1e3
 
 
+def test_replay_struct_decoding_gives_what_the_generic_decoder_gives(monkeypatch):
+    """replay_offline decodes the reference and the recorded commands with struct when their
+    definitions are Jazzy's; forcing the generic decoder must not change a single bit."""
+    import numpy as np
+
+    import soft_dosmc_ros.bags.reader as reader
+    from soft_dosmc_ros.cli.bag_tools import replay_offline
+
+    bag = BAGS / "controller_fault"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, _, fast, fast_rec = replay_offline(str(bag), SCENARIO)
+        monkeypatch.setattr(reader, "_has_standard_definition", lambda store, msgtype: False)
+        _, _, slow, slow_rec = replay_offline(str(bag), SCENARIO)
+    assert fast.keys() == slow.keys() and len(fast["time"]) > 700
+    for key in fast:
+        assert fast[key].dtype == slow[key].dtype, key
+        assert np.array_equal(fast[key], slow[key], equal_nan=fast[key].dtype.kind == "f"), key
+    assert np.array_equal(fast_rec[0], slow_rec[0])
+    assert np.array_equal(fast_rec[1], slow_rec[1], equal_nan=True)
+
+
 # --------------------------------------------------------------------------------- errors
 @pytest.fixture
 def no_mocap_bag(tmp_path):

@@ -44,7 +44,7 @@ from __future__ import annotations
 import heapq
 import struct
 import warnings as _warnings
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -816,8 +816,7 @@ _POSE_STAMPED_PARTS = (_POSE_STAMPED, "std_msgs/msg/Header", "builtin_interfaces
 def _is_standard_pose_stamped(store: Typestore) -> bool:
     """True when the bag's definitions of PoseStamped and its parts are Jazzy's (a bag could
     carry its own definition under the same name: then only the generic decoder is right)."""
-    jazzy = get_typestore(Stores.ROS2_JAZZY).fielddefs
-    return all(store.fielddefs.get(name) == jazzy[name] for name in _POSE_STAMPED_PARTS)
+    return _has_standard_definition(store, _POSE_STAMPED)
 
 
 def _pose_stamped_values(data: bytes) -> tuple[int, tuple[float, ...]] | None:
@@ -842,6 +841,126 @@ def _pose_stamped_values(data: bytes) -> tuple[int, tuple[float, ...]] | None:
     except UnicodeDecodeError:
         return None
     return sec * 1_000_000_000 + nanosec, struct.unpack_from(order + "7d", data, start)
+
+
+#: The other message types with a struct decoder, and the types each is made of (decoded
+#: with ``struct`` only when the bag's definitions of all of them are Jazzy's).
+_JOINT_STATE = "sensor_msgs/msg/JointState"
+_FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
+_STRUCT_DECODED_PARTS = {
+    _POSE_STAMPED: _POSE_STAMPED_PARTS,
+    _JOINT_STATE: (_JOINT_STATE, "std_msgs/msg/Header", "builtin_interfaces/msg/Time"),
+    _FLOAT64_MULTI_ARRAY: (_FLOAT64_MULTI_ARRAY, "std_msgs/msg/MultiArrayLayout",
+                           "std_msgs/msg/MultiArrayDimension"),
+}
+
+
+def _has_standard_definition(store: Typestore, msgtype: str) -> bool:
+    """True when ``msgtype`` has a struct decoder here (PoseStamped, JointState,
+    Float64MultiArray) and ``store`` defines it and its parts exactly as Jazzy does."""
+    parts = _STRUCT_DECODED_PARTS.get(msgtype)
+    if parts is None:
+        return False
+    jazzy = get_typestore(Stores.ROS2_JAZZY).fielddefs
+    return all(store.fielddefs.get(name) == jazzy[name] for name in parts)
+
+
+_U32 = {"<": struct.Struct("<I").unpack_from, ">": struct.Struct(">I").unpack_from}
+_STAMP_AND_LENGTH = {"<": struct.Struct("<iII").unpack_from,
+                     ">": struct.Struct(">iII").unpack_from}
+_F64 = {"<": np.dtype("<f8"), ">": np.dtype(">f8")}
+
+
+def _cdr_order(data: bytes) -> str | None:
+    """``"<"``/``">"`` for plain little/big-endian CDR (encapsulation 00 01 / 00 00)."""
+    if len(data) < 8 or data[0] != 0 or data[1] > 1:
+        return None
+    return "<" if data[1] == 1 else ">"
+
+
+def _cdr_string(data: bytes, pos: int, order: str) -> tuple[str, int]:
+    """The string whose 4-aligned length field is at or after ``pos`` (offsets count from the
+    start of ``data``; CDR alignment from the end of the 4-byte encapsulation header) and the
+    position after it. Raises ValueError/struct.error/UnicodeDecodeError on bad data, as the
+    generic decoder would refuse it."""
+    pos = (pos + 3) & ~3                                  # 4 is aligned like the header end
+    (length,) = _U32[order](data, pos)
+    end = pos + 4 + length
+    if length < 1 or end > len(data) or data[end - 1] != 0:
+        raise ValueError("bad string")
+    return data[pos + 4:end - 1].decode(), end
+
+
+def _cdr_doubles(data: bytes, pos: int, order: str) -> tuple[np.ndarray, int]:
+    """A ``sequence<float64>`` whose count is at or after ``pos``: native float64 array (the
+    same IEEE values the generic decoder returns) and the position after it."""
+    pos = (pos + 3) & ~3
+    (count,) = _U32[order](data, pos)
+    pos += 4
+    if count:
+        pos = 4 + ((pos - 4 + 7) & ~7)                    # doubles aligned to 8 after the header
+    end = pos + 8 * count
+    if end > len(data):
+        raise ValueError("sequence runs past the message")
+    values = np.frombuffer(data, dtype=_F64[order], count=count, offset=pos)
+    return values.astype(np.float64, copy=False), end
+
+
+def _joint_state_values(data: bytes) -> tuple[int, tuple[str, ...], np.ndarray, np.ndarray,
+                                                np.ndarray] | None:
+    """``(stamp_ns, names, position, velocity, effort)`` of a CDR-encoded
+    ``sensor_msgs/msg/JointState`` in the standard Jazzy layout, or None when the bytes are
+    not plain CDR of that layout (the generic decoder then decides, and reports). The arrays
+    are float64 with the same values the generic decoder gives; up to 3 trailing padding bytes
+    are accepted, as it does."""
+    order = _cdr_order(data)
+    if order is None:
+        return None
+    try:
+        sec, nanosec, _length = _STAMP_AND_LENGTH[order](data, 4)
+        _frame, pos = _cdr_string(data, 12, order)
+        pos = (pos + 3) & ~3
+        (count,) = _U32[order](data, pos)
+        pos += 4
+        if pos + 5 * count > len(data):
+            return None
+        names = []
+        for _ in range(count):
+            name, pos = _cdr_string(data, pos, order)
+            names.append(name)
+        position, pos = _cdr_doubles(data, pos, order)
+        velocity, pos = _cdr_doubles(data, pos, order)
+        effort, pos = _cdr_doubles(data, pos, order)
+    except (ValueError, struct.error, UnicodeDecodeError):
+        return None
+    if len(data) - pos > 3:
+        return None
+    return sec * 1_000_000_000 + nanosec, tuple(names), position, velocity, effort
+
+
+def _float64_multi_array_data(data: bytes) -> np.ndarray | None:
+    """``data`` of a CDR-encoded ``std_msgs/msg/Float64MultiArray`` in the standard Jazzy
+    layout (float64, the generic decoder's values), or None when the bytes are not plain CDR
+    of that layout. The layout (dimension labels, sizes, strides, data offset) is checked,
+    not returned."""
+    order = _cdr_order(data)
+    if order is None:
+        return None
+    try:
+        (dims,) = _U32[order](data, 4)
+        pos = 8
+        if pos + dims > len(data):
+            return None
+        for _ in range(dims):
+            _label, pos = _cdr_string(data, pos, order)
+            pos = ((pos + 3) & ~3) + 8                    # uint32 size, uint32 stride
+        pos = ((pos + 3) & ~3) + 4                        # uint32 data_offset
+        values, pos = _cdr_doubles(data, pos, order)
+    except (ValueError, struct.error, UnicodeDecodeError):
+        return None
+    if len(data) - pos > 3 or pos > len(data):
+        return None
+    return values
 
 
 def _quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
@@ -876,9 +995,16 @@ def read_mocap(path: str | PathLike[str], mapping: Mapping[str, object], *,
         return mocap_from_bag(bag, sources)
 
 
-def mocap_from_bag(bag: Bag, mapping: Mapping[str, object]) -> MocapSeries:
+def mocap_from_bag(bag: Bag, mapping: Mapping[str, object], *, also: Iterable[str] = (),
+                   visit: Callable[[RawMessage], None] | None = None) -> MocapSeries:
     """:func:`read_mocap` on an open :class:`Bag` (e.g. to read other topics of the same bag
-    without opening it twice)."""
+    without opening it twice).
+
+    ``also``: other topics read in the same pass over the bag (one read of the MCAP chunks
+    instead of two): each of their messages is handed to ``visit(raw)`` in receive-time order,
+    interleaved with the mocap messages as stored. A topic of ``also`` must be in the bag and
+    decodable (:class:`BagError` otherwise, before any message is read); an exception raised
+    by ``visit`` ends the pass and propagates."""
     if not mapping:
         raise bag_error(bag.path, "read_mocap: the segment mapping is empty")
     sources = {str(seg): _as_source(str(seg), spec) for seg, spec in mapping.items()}
@@ -913,10 +1039,19 @@ def mocap_from_bag(bag: Bag, mapping: Mapping[str, object]) -> MocapSeries:
             return
         store[stamp] = (recv, pose)
 
+    others = set(also)
+    if others and visit is None:
+        raise BagError("mocap_from_bag: 'also' needs a 'visit' callable")
     for name in sorted(by_topic):
         bag._require_decodable(name)  # noqa: SLF001
+    for name in sorted(bag._select(others)):  # noqa: SLF001 - unknown topic: BagError
+        bag._require_decodable(name)  # noqa: SLF001
     fast_pose = _is_standard_pose_stamped(bag.typestore)
-    for raw in bag.messages(by_topic):
+    for raw in bag.messages(others.union(by_topic)):
+        if raw.topic in others:
+            visit(raw)
+            if raw.topic not in by_topic:
+                continue
         segs = by_topic[raw.topic]
         msgtype = raw.msgtype
         if msgtype == _POSE_STAMPED:

@@ -246,6 +246,8 @@ def replay_offline(bag: str, scenario_path: str, controller: str | None = None, 
     scenario's schedule on the time since the first frame.
     """
     from ..bags import BagError, mocap_from_bag, open_bag
+    from ..bags.reader import (_FLOAT64_MULTI_ARRAY, _JOINT_STATE, _float64_multi_array_data,
+                               _has_standard_definition, _joint_state_values)
     from ..core.control.common import Reference
     from ..core.estimation.configuration import ConfigurationEstimator
     from ..core.simulation.closed_loop import ControlStack
@@ -259,29 +261,51 @@ def replay_offline(bag: str, scenario_path: str, controller: str | None = None, 
                {seg.name: mocap_topic.format(rigid_body=seg.rigid_body) for seg in arm.segments})
     wanted = list(scenario.controlled.coordinate_names)
     ref_ns, ref_vals, rec_t, rec_p = [], [], [], []
+    order_of: dict = {}
+
+    def reference_message(raw, stamp, names, position) -> None:
+        index = order_of.get(names)
+        if index is None:
+            missing = [n for n in wanted if n not in names]
+            if missing:
+                raise BagError(f"bag '{bag}', topic '{TOPICS['reference']}': reference "
+                               f"lacks coordinates {missing} (has {list(names)})")
+            index = order_of[names] = [names.index(n) for n in wanted]
+        if position.shape != (len(names),):
+            raise BagError(f"bag '{bag}', topic '{TOPICS['reference']}': {position.size} "
+                           f"positions for {len(names)} names at recv_ns={raw.recv_ns}")
+        ref_ns.append(stamp)
+        ref_vals.append(position[index])
+
     with open_bag(bag) as handle:                      # opened once: ~70 ms per open
-        mocap = mocap_from_bag(handle, mapping)
         topics = [TOPICS[k] for k in ("reference", "pressure") if TOPICS[k] in handle.topics]
-        order_of: dict = {}
-        for raw, msg in (handle.decoded(topics) if topics else ()):   # one pass for both
+        # JointState / Float64MultiArray in the standard Jazzy layout are decoded with struct
+        # (same numbers as the generic decoder, which stays the fallback for anything else)
+        def struct_decodable(key, msgtype) -> bool:
+            info = handle.topics.get(TOPICS[key])
+            return (info is not None and info.msgtype == msgtype
+                    and _has_standard_definition(handle.typestore, msgtype))
+
+        pressure_fast = struct_decodable("pressure", _FLOAT64_MULTI_ARRAY)
+        reference_fast = struct_decodable("reference", _JOINT_STATE)
+
+        def visit(raw) -> None:
             if raw.topic == TOPICS["pressure"]:
+                data = _float64_multi_array_data(raw.data) if pressure_fast else None
+                if data is None:
+                    data = np.asarray(handle.decode(raw).data, dtype=float)
                 rec_t.append(raw.recv_ns * 1e-9)
-                rec_p.append(np.asarray(msg.data, dtype=float))
-                continue
-            names = tuple(msg.name)
-            index = order_of.get(names)
-            if index is None:
-                missing = [n for n in wanted if n not in names]
-                if missing:
-                    raise BagError(f"bag '{bag}', topic '{TOPICS['reference']}': reference "
-                                   f"lacks coordinates {missing} (has {list(names)})")
-                index = order_of[names] = [names.index(n) for n in wanted]
-            position = np.asarray(msg.position, dtype=float)
-            if position.shape != (len(names),):
-                raise BagError(f"bag '{bag}', topic '{TOPICS['reference']}': {position.size} "
-                               f"positions for {len(names)} names at recv_ns={raw.recv_ns}")
-            ref_ns.append(_stamp_ns(msg))
-            ref_vals.append(position[index])
+                rec_p.append(data)
+                return
+            values = _joint_state_values(raw.data) if reference_fast else None
+            if values is None:
+                msg = handle.decode(raw)
+                values = (_stamp_ns(msg), tuple(msg.name),
+                          np.asarray(msg.position, dtype=float))
+            reference_message(raw, values[0], values[1], values[2])
+
+        # one pass over the bag for the mocap, the reference and the recorded commands
+        mocap = mocap_from_bag(handle, mapping, also=topics, visit=visit)
         has_ref = TOPICS["reference"] in topics
         has_pressure = TOPICS["pressure"] in topics
     ref = None
@@ -297,42 +321,57 @@ def replay_offline(bag: str, scenario_path: str, controller: str | None = None, 
     poses = np.stack([mocap.poses[s.name] for s in arm.segments], axis=1)
     stamp_ns = np.asarray(mocap.stamp_ns, dtype=np.int64)
     origin = int(stamp_ns[0])
-    rows = {k: [] for k in ("time", "elapsed", "stamp_ns", "recv_time", "q", "q_d", "qd",
-                            "d_hat", "u", "tau", "zeta", "pressure_cmd", "saturated")}
+    keys = ("time", "elapsed", "stamp_ns", "recv_time", "q", "q_d", "qd", "d_hat", "u", "tau",
+            "zeta", "pressure_cmd", "saturated")
+    rows = {k: [] for k in keys}
+    (row_time, row_elapsed, row_stamp, row_recv, row_q, row_qd_ref, row_qd, row_d_hat, row_u,
+     row_tau, row_zeta, row_p, row_sat) = (rows[k] for k in keys)
     last_t = None
     n_seg = len(arm.segments)
     validity = {flag: np.full(n_seg, flag) for flag in (False, True)}   # not rebuilt per frame
     no_zeta = np.zeros(len(idx))
-    for k in range(len(stamp_ns)):
-        ns = int(stamp_ns[k])
+    # per-frame lookups done once, vectorised (same numbers): stamps, completeness, receive
+    # times, and for a recorded reference the index of the newest one at or before each frame
+    # (one Reference object per recorded reference, not one per frame)
+    ns_list = stamp_ns.tolist()
+    complete_list = complete.tolist()
+    recv_list = np.asarray(mocap.recv_time, dtype=float).tolist()
+    if ref is not None:
+        ref_index = (np.searchsorted(ref[0], stamp_ns, side="right") - 1).tolist()
+        references: dict = {}
+    step, inputs, update = stack.step, stack.mapper.inputs, estimator.update
+    for k, ns in enumerate(ns_list):
         t = (ns - origin) / 1e9          # exact from integers, like the nodes' stamp arithmetic
-        est, est_state = estimator.update(est_state, t, poses[k], validity[bool(complete[k])])
+        est, est_state = update(est_state, t, poses[k], validity[complete_list[k]])
         if est is None:
             continue
         if ref is not None:
-            i = int(np.searchsorted(ref[0], ns, side="right")) - 1
+            i = ref_index[k]
             if i < 0:
                 continue                   # the controller node publishes nothing before it
-            reference = Reference(ref[1][i])
+            reference = references.get(i)
+            if reference is None:
+                reference = references[i] = Reference(ref[1][i])
         else:
             reference = Reference(*scenario.reference.at(t))
         dt = scenario.dt if last_t is None else t - last_t
         last_t = t
-        _, obs, out = stack.step(dt, est.q[idx], est.qd[idx], reference)
-        p, _ = stack.mapper.inputs(out.tau)
-        rows["time"].append(ns * 1e-9)
-        rows["elapsed"].append(t)
-        rows["stamp_ns"].append(ns)
-        rows["recv_time"].append(float(mocap.recv_time[k]))
-        rows["q"].append(est.q[idx])
-        rows["q_d"].append(reference.q_d)
-        rows["qd"].append(est.qd[idx])
-        rows["d_hat"].append(obs.d_hat)
-        rows["u"].append(out.u)
-        rows["tau"].append(out.tau)
-        rows["zeta"].append(np.asarray(out.extras.get("zeta", no_zeta)))
-        rows["pressure_cmd"].append(p)
-        rows["saturated"].append(out.saturated)
+        q_c, qd_c = est.q[idx], est.qd[idx]
+        _, obs, out = step(dt, q_c, qd_c, reference)
+        p, _ = inputs(out.tau)
+        row_time.append(ns * 1e-9)
+        row_elapsed.append(t)
+        row_stamp.append(ns)
+        row_recv.append(recv_list[k])
+        row_q.append(q_c)
+        row_qd_ref.append(reference.q_d)
+        row_qd.append(qd_c)
+        row_d_hat.append(obs.d_hat)
+        row_u.append(out.u)
+        row_tau.append(out.tau)
+        row_zeta.append(np.asarray(out.extras.get("zeta", no_zeta)))
+        row_p.append(p)
+        row_sat.append(out.saturated)
     series = {k: np.asarray(v) for k, v in rows.items()}
     if recorded is not None:
         recorded = (recorded[0], np.asarray(recorded[1]) if recorded[1] else np.empty((0, 0)))

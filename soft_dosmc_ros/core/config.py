@@ -18,12 +18,18 @@ from .errors import ConfigError
 _MISSING = object()
 
 
+#: PyYAML's libyaml-based safe loader when PyYAML was built with it (same documents, same
+#: Python objects: only the scanner/parser is C, the safe constructor is the same), else the
+#: pure-Python one. Several times faster on the scenario files.
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def read_yaml(path: str | Path) -> dict:
     """Load a YAML file into a dict, with errors that name the file."""
     path = Path(path)
     try:
         with path.open("r", encoding="utf-8") as handle:
-            data = yaml.safe_load(handle)
+            data = yaml.load(handle, Loader=_SAFE_LOADER)  # noqa: S506 - a safe loader
     except FileNotFoundError as err:
         raise ConfigError(f"{path}: no such file") from err
     except yaml.YAMLError as err:
