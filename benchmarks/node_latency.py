@@ -9,7 +9,7 @@ in one ``chain_container`` process), on a private ROS_DOMAIN_ID, and listens in
 this process to the mocap of the last segment and to /soft_arm/pressure_command. For each
 pressure command, the latency is its arrival time minus the header stamp of the newest mocap
 frame received before it (both on the system clock: the plant stamps with the wall clock in
-real-time mode). A *missed tick* is a mocap frame followed by the next one with no pressure
+real-time mode); the chain's own share is the arrival time of that frame here to the command. A *missed tick* is a mocap frame followed by the next one with no pressure
 command in between. CPU per node is user+system time from /proc over the measured window.
 """
 from __future__ import annotations
@@ -140,12 +140,14 @@ def main(argv=None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     recv, stamps = f[:, 0], f[:, 1]
-    lat = []
+    lat, chain = [], []
     for tc in c:
         i = np.searchsorted(recv, tc) - 1
         if i >= 0:
             lat.append(tc - stamps[i])
+            chain.append(tc - recv[i])
     lat = np.array(lat) * 1e3
+    chain = np.array(chain) * 1e3
     answered = np.searchsorted(c, recv)               # index of first command after frame i
     missed = int(np.sum(answered[1:] == answered[:-1]))
     rate = len(f) / (t1 - t0)
@@ -156,6 +158,12 @@ def main(argv=None) -> int:
     print(f"| latency mocap stamp -> pressure command, p50 | {np.percentile(lat, 50):.2f} ms |")
     print(f"| latency p99 | {np.percentile(lat, 99):.2f} ms |")
     print(f"| latency max | {lat.max():.2f} ms |")
+    # The simulated plant stamps a frame with the state's time and publishes it after
+    # integrating up to it, so the stamp latency includes the plant's own computation; the
+    # time from the frame's arrival here to the command is the chain alone.
+    print(f"| chain only: mocap arrival -> pressure command, p50 | "
+          f"{np.percentile(chain, 50):.2f} ms |")
+    print(f"| chain only, p99 | {np.percentile(chain, 99):.2f} ms |")
     print(f"| missed ticks (frames with no command) | {missed} of {len(f)} |")
     for name in nodes:
         share = (cpu1[name] - cpu0[name]) / (t1 - t0) * 100.0
