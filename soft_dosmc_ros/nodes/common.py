@@ -48,6 +48,7 @@ never returns to the interpreter, so Python signal handlers would not run (check
 from __future__ import annotations
 
 import array
+import faulthandler
 import math
 import os
 import signal
@@ -699,6 +700,10 @@ def _node_label(node_class, kwargs) -> str:
     return kwargs.get("node_name") or getattr(node_class, "NODE_NAME", None) or node_class.__name__
 
 
+#: longest tear-down (executor, nodes, context) after the shutdown hooks ran, s
+TEARDOWN_TIMEOUT_S = 5.0
+
+
 def run_node(node_class: Callable[..., Node], args: Optional[Sequence[str]] = None,
              spin_timeout_s: float = 0.1, **kwargs) -> int:
     """The ``main()`` body of every node; returns the process exit code (see module docstring)."""
@@ -718,6 +723,7 @@ def run_nodes(node_classes: Sequence[Callable[..., Node]], args: Optional[Sequen
     latch = _SignalLatch()
     latch.install()
     nodes: list = []
+    executor = None
     code = 0
     try:
         for node_class in node_classes:
@@ -757,12 +763,30 @@ def run_nodes(node_classes: Sequence[Callable[..., Node]], args: Optional[Sequen
                 except Exception as error:  # noqa: BLE001
                     node.get_logger().error(f"on_shutdown failed: {type(error).__name__}: {error}")
                     code = code or 1
-        for node in nodes:
-            try:
-                node.destroy_node()
-            except Exception:  # noqa: BLE001
-                pass
-        rclpy.try_shutdown()
-        latch.restore()
+        # Tear-down in rclpy's own order (executor first, then nodes, then the context): a
+        # node destroyed while the EventsExecutor still holds its entities can deadlock in C++,
+        # where no Python signal handler runs. A C-level watchdog (faulthandler) dumps every
+        # thread's stack and exits if tear-down hangs anyway, instead of waiting for SIGKILL.
+        faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT_S, exit=True)
+        try:
+            if executor is not None:
+                for node in nodes:
+                    try:
+                        executor.remove_node(node)
+                    except Exception:  # noqa: BLE001
+                        pass
+                try:
+                    executor.shutdown(timeout_sec=1.0)
+                except Exception:  # noqa: BLE001
+                    pass
+            for node in nodes:
+                try:
+                    node.destroy_node()
+                except Exception:  # noqa: BLE001
+                    pass
+            rclpy.try_shutdown()
+        finally:
+            faulthandler.cancel_dump_traceback_later()
+            latch.restore()
     return code
 
