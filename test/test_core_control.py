@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.linalg import cho_factor, cho_solve
 
 from soft_dosmc_ros.core.control import (Dosmc, DosmcGains, GcPid, GcPidGains, Ismc,
                                          IsmcGains, Reference, saturate_command, sgn, sig,
@@ -18,28 +17,17 @@ from soft_dosmc_ros.core.control import dosmc as dosmc_module
 from soft_dosmc_ros.core.control import gc_pid as gc_pid_module
 from soft_dosmc_ros.core.control import ismc as ismc_module
 from soft_dosmc_ros.core.errors import ConfigError, DimensionError
-from soft_dosmc_ros.core.model.terms import ModelTerms
+from toy_arm import B_INV, B_TRUE, G0, K_DIAG, RK4_SUBSTEPS, toy_terms
 from soft_dosmc_ros.core.observer import ObserverGains, SlidingModeObserver
 
 DT = 0.01
-RK4_SUBSTEPS = 4
-B_TRUE = np.array([[0.5, 0.1], [0.1, 0.3]])
-K_DIAG = np.array([1.0, 1.2])
 D_DIAG = np.array([0.1, 0.1])
-G0 = np.array([0.8, 0.5])
-CHOL = cho_factor(B_TRUE)
-B_INV = np.linalg.inv(B_TRUE)          # test plant only
 Q_D = np.array([1.0, -0.5])
 D_CONST = np.array([1.5, -2.0])        # acceleration-level lumped disturbance
 
 
 def make_terms(q, qd):
-    G = G0 * np.sin(q)
-    Kq = K_DIAG * q
-    Dqd = D_DIAG * qd
-    Cqd = np.zeros(2)
-    F = -cho_solve(CHOL, Cqd + G + Kq + Dqd)
-    return ModelTerms(B=B_TRUE, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, chol=CHOL, F=F)
+    return toy_terms(q, qd, D_DIAG)
 
 
 def clip_at(limit):

@@ -12,30 +12,19 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import cho_solve
 
 from soft_dosmc_ros.core.errors import ConfigError, DimensionError
-from soft_dosmc_ros.core.model.terms import ModelTerms
+from toy_arm import B_INV, CHOL, G0, K_DIAG, RK4_SUBSTEPS, toy_terms
 from soft_dosmc_ros.core.observer import (PARAMS, ObserverGains, SlidingModeObserver,
                                           _quartic_root, phi1, phi2)
 
 DT = 0.01                      # the 100 Hz loop
-RK4_SUBSTEPS = 4
-B_TRUE = np.array([[0.5, 0.1], [0.1, 0.3]])
-K_DIAG = np.array([1.0, 1.2])
 D_DIAG = np.array([0.8, 0.6])
-G0 = np.array([0.8, 0.5])
-CHOL = cho_factor(B_TRUE)
-B_INV = np.linalg.inv(B_TRUE)  # test plant only; the laws never invert
 
 
 def make_terms(q, qd):
-    G = G0 * np.sin(q)
-    Kq = K_DIAG * q
-    Dqd = D_DIAG * qd
-    Cqd = np.zeros(2)
-    F = -cho_solve(CHOL, Cqd + G + Kq + Dqd)
-    return ModelTerms(B=B_TRUE, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, chol=CHOL, F=F)
+    return toy_terms(q, qd, D_DIAG)
 
 
 def plant_step(t, q, qd, tau, d_of_t):

@@ -127,23 +127,37 @@ def _ns(t: float) -> int:
 
 
 class _Recorder:
-    """The topics of one bag and the (recv, pub) convention of :mod:`simulated`."""
+    """The topics of one bag, the (recv, pub) convention of :mod:`simulated` and the message
+    count per topic. Topics are added in a fixed order (mocap, the JointState ``joint_keys``,
+    then the two pressure arrays), which the shipped reference bags depend on."""
 
-    def __init__(self, bag: BagWriter) -> None:
+    def __init__(self, bag: BagWriter, mocap_topics: list[str], joint_keys: tuple[str, ...],
+                 count_order: list[str]) -> None:
         self.bag = bag
         self.handles: dict[str, Any] = {}
+        self.counts = dict.fromkeys(count_order, 0)
+        for topic in mocap_topics:
+            self._topic(topic, _POSE, "best_effort")
+        for key in joint_keys:
+            self._topic(TOPICS[key], _JOINTS)
+        self._topic(TOPICS["pressure_command"], _ARRAY)
+        self._topic(TOPICS["pressure_measured"], _ARRAY)
 
-    def topic(self, name: str, msgtype: str, qos: str = "reliable") -> None:
+    def _topic(self, name: str, msgtype: str, qos: str = "reliable") -> None:
         self.handles[name] = self.bag.add_topic(name, msgtype, qos=qos)
 
-    def put(self, name: str, msg: Any, pub_ns: int) -> None:
+    def put(self, key: str, msg: Any, pub_ns: int) -> None:
+        """A message on ``TOPICS[key]``, published at ``pub_ns``."""
+        name = TOPICS[key]
         self.bag.write_message(self.handles[name], msg, recv_ns=pub_ns + TRANSPORT_NS,
                                pub_ns=pub_ns)
+        self.counts[name] += 1
 
     def pose(self, topic: str, stamp_ns: int, recv_ns: int, pose: np.ndarray) -> None:
         msg = mf.pose_stamped(stamp_ns, "world", pose[:3, 3], matrix_to_quaternion(pose[:3, :3]))
         self.bag.write_message(self.handles[topic], msg, recv_ns=recv_ns,
                                pub_ns=recv_ns - TRANSPORT_NS)
+        self.counts[topic] += 1
 
 
 def _mocap_topics(scenario: Scenario) -> list[str]:
@@ -186,22 +200,12 @@ def write_run_bag(result: RunResult, scenario: Scenario, path: str | PathLike[st
     # ticks where the chain produced an estimate (and so a control step and a command)
     estimated = np.isfinite(s["q_full_meas"]).all(axis=1)
     vented = s["vented"] if "vented" in s else np.zeros(n_ticks, dtype=bool)
-    counts = dict.fromkeys(mocap_topics + list(TOPICS.values()), 0)
-
     with BagWriter(path, overwrite=overwrite) as bag:
-        rec = _Recorder(bag)
-        for topic in mocap_topics:
-            rec.topic(topic, _POSE, "best_effort")
-        for key in ("joint_states", "reference", "disturbance_estimate", "control_input",
-                    "generalized_forces", "truth", "disturbance"):
-            rec.topic(TOPICS[key], _JOINTS)
-        rec.topic(TOPICS["pressure_command"], _ARRAY)
-        rec.topic(TOPICS["pressure_measured"], _ARRAY)
-
-        def put(key: str, msg: Any, pub_ns: int) -> None:
-            rec.put(TOPICS[key], msg, pub_ns)
-            counts[TOPICS[key]] += 1
-
+        rec = _Recorder(bag, mocap_topics,
+                        ("joint_states", "reference", "disturbance_estimate", "control_input",
+                         "generalized_forces", "truth", "disturbance"),
+                        mocap_topics + list(TOPICS.values()))
+        put = rec.put
         for k in range(n_ticks):
             t = float(s["time"][k])
             stamp = _ns(t)
@@ -217,7 +221,6 @@ def write_run_bag(result: RunResult, scenario: Scenario, path: str | PathLike[st
             for i, topic in enumerate(mocap_topics):
                 if bool(s["mocap_valid"][k, i]):
                     rec.pose(topic, stamp, arrive, s["mocap_poses"][k, i])
-                    counts[topic] += 1
             # the chain: IK -> observer -> controller -> pressure node
             if estimated[k]:
                 put("joint_states", mf.joint_state(stamp, full, position=s["q_full_meas"][k],
@@ -238,7 +241,7 @@ def write_run_bag(result: RunResult, scenario: Scenario, path: str | PathLike[st
             # the regulator measurement at the end of the tick (published with tick k + 1)
             put("pressure_measured", mf.float64_multi_array(s["pressure_meas"][k]),
                 _ns(t + dt))
-    return counts
+    return rec.counts
 
 
 def sweep_profile(upper: np.ndarray, lower: np.ndarray, duration_s: float,
@@ -291,22 +294,12 @@ def sweep_bag(scenario: Scenario, path: str | PathLike[str], *, duration_s: floa
     full = list(plant.arm.coordinate_names)
     ctl_names = list(scenario.controlled.coordinate_names)
     mocap_topics = _mocap_topics(scenario)
-    counts = dict.fromkeys(mocap_topics + [TOPICS[k] for k in (
-        "pressure_command", "pressure_measured", "truth", "disturbance")], 0)
     state = plant.initial_state(scenario.plant.initial_q)
     with BagWriter(path, overwrite=overwrite) as bag:
-        rec = _Recorder(bag)
-        for topic in mocap_topics:
-            rec.topic(topic, _POSE, "best_effort")
-        rec.topic(TOPICS["truth"], _JOINTS)
-        rec.topic(TOPICS["disturbance"], _JOINTS)
-        rec.topic(TOPICS["pressure_command"], _ARRAY)
-        rec.topic(TOPICS["pressure_measured"], _ARRAY)
-
-        def put(key: str, msg: Any, pub_ns: int) -> None:
-            rec.put(TOPICS[key], msg, pub_ns)
-            counts[TOPICS[key]] += 1
-
+        rec = _Recorder(bag, mocap_topics, ("truth", "disturbance"),
+                        mocap_topics + [TOPICS[k] for k in (
+                            "pressure_command", "pressure_measured", "truth", "disturbance")])
+        put = rec.put
         for k in range(n_ticks):
             t = k * dt
             stamp = _ns(t)
@@ -321,9 +314,8 @@ def sweep_bag(scenario: Scenario, path: str | PathLike[str], *, duration_s: floa
             for i, topic in enumerate(mocap_topics):
                 if bool(frame.valid[i]):
                     rec.pose(topic, stamp, arrive, frame.poses[i])
-                    counts[topic] += 1
             command = sweep_profile(upper, lower, duration_s, t)
             put("pressure_command", mf.float64_multi_array(command), stamp)
             p_meas, state = plant.advance(state, command, (k + 1) * dt, rng)
             put("pressure_measured", mf.float64_multi_array(p_meas), _ns((k + 1) * dt))
-    return counts
+    return rec.counts
