@@ -183,9 +183,7 @@ class IkNode(SoftArmNode):
         ik.finish()
         self.mocap_input = self.declare_value(
             "mocap.input", _DEFAULT.kind, "mocap message shape: " + " | ".join(MOCAP_INPUTS))
-        if self.mocap_input not in MOCAP_INPUTS:
-            raise ConfigError(f"mocap.input: expected one of {list(MOCAP_INPUTS)}, got "
-                              f"{self.mocap_input!r}")
+        MocapInput(self.mocap_input)            # the core's checks, before any import
         extra = sorted(k for k in self.get_parameters_by_prefix("mocap") if k != "input")
         if extra:
             raise ConfigError("unknown key(s): " + ", ".join(f"mocap.{k}" for k in extra))
@@ -212,16 +210,14 @@ class IkNode(SoftArmNode):
                                 for segment in self.arm.segments]
         self.pose_topics = []
         if shared is None:
-            pattern = self.declare_topic("mocap_pattern", _DEFAULT.pattern)
-            if "{rigid_body}" not in pattern:
-                raise ConfigError(f"topics.mocap_pattern: expected a pattern containing "
-                                  f"'{{rigid_body}}', got {pattern!r}")
+            mocap = MocapInput(self.mocap_input,
+                               self.declare_topic("mocap_pattern", _DEFAULT.pattern))
             if self.mocap_input == "pose":
                 msg_type, to_matrix = PoseStamped, pose_stamped_matrix
             else:
                 msg_type, to_matrix = TransformStamped, transform_stamped_matrix
             for i, segment in enumerate(self.arm.segments):
-                topic = pattern.format(rigid_body=segment.rigid_body)
+                topic = mocap.topic_for(segment.rigid_body)
                 self.pose_topics.append(topic)
                 self.subscribe(msg_type, topic, self._single_body_callback(i, to_matrix),
                                SENSOR_QOS, watch_timeout_s=timeout_s, watch_name=segment.name)

@@ -73,6 +73,15 @@ class MocapInput:
     tf_topic: str = "/tf"
     rigid_bodies_topic: str = "/rigid_bodies"
 
+    def __post_init__(self) -> None:
+        """The checks of the parameters, shared by the scenario loader and ik_node."""
+        if self.kind not in MOCAP_INPUT_TYPES:
+            raise ConfigError(f"mocap.input: expected one of {list(MOCAP_INPUT_TYPES)}, got "
+                              f"{self.kind!r}")
+        if "{rigid_body}" not in self.pattern:
+            raise ConfigError(f"topics.mocap_pattern: expected a pattern containing "
+                              f"'{{rigid_body}}', got {self.pattern!r}")
+
     @property
     def msgtype(self) -> str:
         return MOCAP_INPUT_TYPES[self.kind]
@@ -98,16 +107,12 @@ def _mocap_input(section: Section) -> MocapInput:
     node's business)."""
     default = MocapInput()
     mocap = section.section("mocap", optional=True)
-    kind = mocap.str("input", default.kind, choices=tuple(MOCAP_INPUT_TYPES))
+    kind = mocap.str("input", default.kind)
     mocap.finish()
     topics = dict(section.raw("topics", {}) or {})
-    found = MocapInput(kind, str(topics.get("mocap_pattern", default.pattern)),
-                       str(topics.get("mocap_tf", default.tf_topic)),
-                       str(topics.get("mocap_rigid_bodies", default.rigid_bodies_topic)))
-    if "{rigid_body}" not in found.pattern:
-        raise ConfigError(f"topics.mocap_pattern: expected a pattern containing '{{rigid_body}}', "
-                          f"got {found.pattern!r}")
-    return found
+    return MocapInput(kind, str(topics.get("mocap_pattern", default.pattern)),
+                      str(topics.get("mocap_tf", default.tf_topic)),
+                      str(topics.get("mocap_rigid_bodies", default.rigid_bodies_topic)))
 
 
 @dataclass
