@@ -25,7 +25,10 @@
 #     the bag's own /soft_arm/joint_states, disturbance_estimate, ... would collide with what
 #     the replayed nodes publish. It starts only when the graph is wired (every link of the
 #     chain, the recorder's subscriptions and the /clock subscriptions of the sim-time nodes
-#     are visible; --ready-timeout), waits for one matched subscriber per topic, then
+#     are visible; --ready-timeout), waits for one matched subscriber per topic and for
+#     every link of the replay and the chain to be matched at both ends, as each node reports
+#     it in its diagnostics (replay.confirm_matched; a link matched only at the writer loses
+#     the first frame, which once made a lockstep replay differ from the offline one), then
 #     --start-delay more (default 1.0 s): without it the replay node's own warm-up made the
 #     first messages ~0.3 s late, and the catch-up burst overflowed ik_node's 5-deep
 #     best-effort mocap queue (the first ~60 frames were lost in a measured run).
@@ -47,8 +50,8 @@
 #   * --record DIR: recorder_node records what the chain produces: /soft_arm/joint_states,
 #     disturbance_estimate, control_input, generalized_forces, saturation_law,
 #     pressure_command, /diagnostics, and the /soft_arm/reference the controller used (so
-#     `soft-dosmc analyze DIR` works; a replayed reference is subscribed once the replay
-#     publishes it, so its first messages may be missing). DIR must not exist.
+#     `soft-dosmc analyze DIR` works; the replay waits until the recorder has subscribed to
+#     a replayed reference too). DIR must not exist.
 #   * Waits until every node logged READY (--ready-timeout, default 30 s each), then until the
 #     replay node logs REPLAY DONE and exits (--wall-timeout, default bag length / R + 60 s,
 #     with --lockstep 4 x bag length + 60 s,
@@ -209,7 +212,8 @@ node_args() {   # extra --ros-args of one node
     if [[ "$node" == bag_replay_node ]]; then
         args+=(-p "replay.bag:=$BAG" -p "replay.rate:=$RATE" -p replay.publish_clock:=true
                -p "replay.topics:=[${REPLAY_TOPICS}]" -p replay.min_subscribers:=1
-               -p "replay.wait_for_subscribers_s:=${READY_TIMEOUT}.0" -p "replay.start_delay_s:=${START_DELAY}")
+               -p "replay.wait_for_subscribers_s:=${READY_TIMEOUT}.0" -p "replay.start_delay_s:=${START_DELAY}"
+               -p replay.confirm_matched:=true -p "replay.confirm_topics:=[$(confirm_topics)]")
         if [[ "$LOCKSTEP" == 1 ]]; then
             args+=(-p replay.answer_topic:=/soft_arm/pressure_command
                    -p "replay.frame_topics:=[${MOCAP_TOPICS}]")
@@ -255,6 +259,17 @@ graph_requirements() {
         req+=("/soft_arm/reference:1:$((1 + rec))")
     fi
     printf '%s\n' "${req[@]}"
+}
+
+confirm_topics() {   # the chain's links, as /topic:N for replay.confirm_topics
+    local entry out=""
+    while IFS= read -r entry; do
+        out+="${out:+,}'${entry%:*:*}:${entry##*:}'"
+    done < <(graph_requirements)
+    # the recorder subscribes to a replayed reference once the replay node publishes it:
+    # counted here, where the replay node exists (replay.confirm_topics keeps the larger N)
+    if [[ "$BAG_HAS_REFERENCE" == 1 && -n "$RECORD" ]]; then out+=",'/soft_arm/reference:2'"; fi
+    printf '%s' "$out"
 }
 
 wait_for_graph() {   # status 1 when the graph is not complete within $1 seconds

@@ -169,9 +169,10 @@ node_overrides() {   # NAME:=VALUE parameter overrides of one node, one per line
                     graph+=",'/soft_arm/pressure_measured:1:1'"
                 fi
                 set+=("wait_for_graph:=[${graph}]")
-                # The graph being complete (wait_for_graph) precedes every writer having
-                # matched its readers by a moment; tick 0 is lost if a link is still matching.
-                set+=(plant.start_delay_s:=2.0)
+                # The graph being complete (wait_for_graph) precedes every link having
+                # matched at both ends; tick 0 is lost if a reader is still matching. The plant
+                # waits until every node reports its side matched (plant.confirm_matched).
+                set+=(plant.confirm_matched:=true plant.start_delay_s:=0.0)
             fi
             if [[ -n "$DURATION" ]]; then set+=("plant.duration_s:=$DURATION"); fi ;;
         controller_node)

@@ -281,6 +281,43 @@ def test_echo_live_parameters_and_sigint(start_node, listener):
     assert log.count("Traceback") == 1  # only the guarded bad-input callback, logged once
 
 
+def test_match_gate_confirms_links_from_both_ends(start_node, listener):
+    """MatchGate: a link counts only when the node at the other end reports, in its
+    diagnostics, that it has matched too; a subscriber that reports nothing stays unconfirmed
+    however long one waits; a missing subscription is named."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from soft_dosmc_ros.nodes.common import CONTROL_QOS, MatchGate
+
+    start_node(NODE, name=NODE, params=demo_params())
+    listener.node.create_publisher(JointState, IN, CONTROL_QOS)
+    listener.subscribe(OUT, JointState)
+    gate = MatchGate(listener.node, {IN: 1, OUT: 1})
+    ros_harness.wait_until(lambda: not gate.missing(), 20.0,
+                           message=f"both ends of {IN} and {OUT} confirmed: {gate.missing()}")
+    report = listener.wait_for("/diagnostics", DiagnosticArray, lambda m: any(
+        kv.key == f"{IN}.matched_publishers" for s in m.status for kv in s.values), timeout=5.0)
+    values = {kv.key: kv.value for kv in report.status[0].values}
+    assert values[f"{IN}.matched_publishers"] == "1"
+    assert values[f"{OUT}.matched_subscribers"] == "1"
+
+    assert f"{IN}: 1 of 3 subscriptions" in MatchGate(listener.node, {IN: 3}).missing()
+
+    silent = rclpy.create_node("silent_subscriber", context=listener.context)
+    try:
+        silent.create_subscription(JointState, IN, lambda _m: None, CONTROL_QOS)
+        expected = f"silent_subscriber on {IN}: no report of 1 publishers"
+        ros_harness.wait_until(lambda: expected in gate.missing(), 10.0,
+                               message=f"the silent subscriber named: {gate.missing()}")
+        since = listener.count("/diagnostics")
+        ros_harness.wait_until(lambda: listener.count("/diagnostics") >= since + 2, 10.0,
+                               message="two more diagnostics rounds")
+        assert gate.missing() == [expected]
+    finally:
+        silent.destroy_node()
+
+
 def test_sim_time_stamps_and_sigterm(start_node, listener):
     from builtin_interfaces.msg import Time
     from diagnostic_msgs.msg import DiagnosticArray

@@ -433,5 +433,10 @@ def test_flow_control_configuration_errors_exit_2(tmp_path, start_node):
         "answer_type": (PLAY, play_params(good, answer_topic=ANSWER,
                                           answer_type="no_pkg/msg/Nope"),
                         ["replay.answer_type", "no_pkg/msg/Nope"]),
+        "confirm_without_gate": (PLAY, play_params(good, confirm_topics=["/x"]),
+                                 ["replay.confirm_topics", "confirm_matched is false"]),
+        "confirm_entry": (PLAY, play_params(good, confirm_matched=True,
+                                            confirm_topics=["/x:many"]),
+                          ["replay.confirm_topics", re.escape("'/x:many'")]),
     }
     assert_exit_2(start_node, cases)

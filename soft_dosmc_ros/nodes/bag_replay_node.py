@@ -39,7 +39,12 @@ replay (``soft-dosmc replay``) to rounding.
 Start: the publishers are created at construction; with ``replay.min_subscribers > 0`` the
 replay waits until every replayed topic (and ``/clock`` when published) has that many matched
 subscriptions, at most ``replay.wait_for_subscribers_s`` (then it warns and starts), and then
-``replay.start_delay_s`` more.
+``replay.start_delay_s`` more. With ``replay.confirm_matched`` it also waits (within the same
+``wait_for_subscribers_s``) until every link on the replayed topics, ``/clock``, the answer
+topic and ``replay.confirm_topics`` (``/topic`` or ``/topic:N``, at least N subscriptions) is
+matched at both ends, as the nodes of the graph report in their diagnostics
+(``common.MatchGate``): a publisher's own subscription count says only that the writer has
+matched, and a first frame written before the reader has matched too is lost.
 
 End: when the last message of the selection has been published and ``replay.loop`` is false,
 the node waits (at most 2 s) until reliable subscribers acknowledged everything, logs
@@ -65,6 +70,8 @@ Parameters (``bag_replay_node`` section or ``/**``):
     replay.min_subscribers         0      wait for this many subscribers per topic
     replay.wait_for_subscribers_s  5.0    ... but at most this long
     replay.start_delay_s           0.0    then wait this long
+    replay.confirm_matched         false  wait until every link is matched at both ends
+    replay.confirm_topics          []     ... on these topics too (/topic or /topic:N)
     replay.qos_depth               100    KEEP_LAST depth of the publishers
     replay.answer_topic            ""     flow control: wait for a message here after each frame
     replay.answer_type             std_msgs/msg/Float64MultiArray   type of the answer topic
@@ -96,7 +103,7 @@ from ..bags import BagError, open_bag
 from ..bags.errors import bag_error
 from ..core.errors import ConfigError
 from ..core.params import ParamSpec
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node
+from .common import CONTROL_QOS, Diagnostics, MatchGate, SoftArmNode, run_node
 from .conversions import ns_to_stamp
 from .recorder_node import check_unknown_keys, declare_string_list, message_class
 
@@ -115,6 +122,9 @@ SPECS = (
               low=0.0),
     ParamSpec("start_delay_s", "float", 0.0, "extra wait before the first message [s]",
               low=0.0),
+    ParamSpec("confirm_matched", "bool", False,
+              "also wait until every link on the replayed and confirm topics is matched at "
+              "both ends, as the nodes' diagnostics report it"),
     ParamSpec("qos_depth", "int", 100, "KEEP_LAST depth of the publishers", low=1,
               high=100000),
     ParamSpec("answer_topic", "str", "", "flow control: topic whose message answers a frame"),
@@ -123,7 +133,7 @@ SPECS = (
     ParamSpec("answer_timeout_s", "float", 1.0, "flow control: longest wait for an answer [s]",
               positive=True, high=3600.0),
 )
-LISTS = ("topics", "remap", "frame_topics")
+LISTS = ("topics", "remap", "frame_topics", "confirm_topics")
 ACK_TIMEOUT_S = 2.0
 
 #: exit code of the last replay of this process (corrupt data found mid-replay -> 2)
@@ -273,11 +283,36 @@ class BagReplayNode(SoftArmNode):
         except Exception:
             self._bag.close()
             raise
+        self._gate: Optional[MatchGate] = None
+        confirm = declare_string_list(self, "replay.confirm_topics",
+                                      "confirm_matched: more topics, as topic or topic:N "
+                                      "(at least N subscriptions)")
+        if p["confirm_matched"]:
+            self._gate = MatchGate(self, self._gate_requirements(confirm))
+        elif confirm:
+            raise ConfigError("replay.confirm_topics: set, but replay.confirm_matched is false")
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="replay", daemon=True)
         self._thread.start()
 
     # ---------------------------------------------------------------- construction
+
+    def _gate_requirements(self, confirm: list[str]) -> dict[str, int]:
+        wanted = self._p["min_subscribers"]
+        requirements = {pub.topic_name: wanted for pub in self._all_publishers().values()}
+        if self._answer_sub is not None:
+            requirements.setdefault(self._answer_sub.topic_name, 0)
+        for entry in confirm:
+            topic, _, count = entry.partition(":")
+            try:
+                n = int(count) if count else 0
+            except ValueError:
+                n = -1
+            if not topic.startswith("/") or n < 0:
+                raise ConfigError(f"replay.confirm_topics: {entry!r} is not '/topic' or "
+                                  "'/topic:N' with N >= 0")
+            requirements[topic] = max(n, requirements.get(topic, 0))
+        return requirements
 
     def _open(self, path: Path):
         with warnings.catch_warnings(record=True) as caught:
@@ -435,9 +470,33 @@ class BagReplayNode(SoftArmNode):
                     break
                 if self._stop.wait(0.01):
                     return False
+        if self._gate is not None and not self._confirm_links():
+            return False
         if self._p["start_delay_s"] > 0.0 and self._stop.wait(self._p["start_delay_s"]):
             return False
         self.get_logger().info(f"REPLAY START {self._bag_path} at rate {self._rate}")
+        return True
+
+    def _confirm_links(self) -> bool:
+        """Wait for the :class:`MatchGate` (at most ``wait_for_subscribers_s``); False on
+        shutdown. Unconfirmed links at the deadline are named in a warning."""
+        start = time.monotonic()
+        deadline = start + self._p["wait_for_subscribers_s"]
+        while True:
+            missing = self._gate.missing()
+            if not missing:
+                self.get_logger().info(f"every link matched at both ends after "
+                                       f"{time.monotonic() - start:.2f} s")
+                break
+            if time.monotonic() >= deadline:
+                shown = "; ".join(missing[:8]) + (f"; ... {len(missing) - 8} more"
+                                                  if len(missing) > 8 else "")
+                self.get_logger().warn(f"starting with links not confirmed at both ends after "
+                                       f"{self._p['wait_for_subscribers_s']} s: {shown}")
+                break
+            if self._stop.wait(0.02):
+                return False
+        self._gate.close()
         return True
 
     def _sleep_until(self, target_ns: int) -> bool:

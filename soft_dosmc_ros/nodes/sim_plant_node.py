@@ -33,6 +33,8 @@ file's ``plant`` mapping but from ``-p`` overrides (or a node-only parameter fil
     plant.wait_for_reference   bool   true    lockstep: do the reference handshake
     plant.skip_incomplete      bool   true    lockstep: expect no answer to an incomplete frame
     plant.start_delay_s        float  0.5     lockstep: settle time once the chain is matched
+    plant.confirm_matched      bool   false   lockstep: wait for both ends of every link
+    plant.confirm_timeout_s    float  30.0    ... at most this long, then start with a warning
     plant.frame_id             str    "world"
 
 Real-time mode: a steady-clock timer at ``plant.mocap.rate_hz`` (at most 500 Hz) integrates the
@@ -46,7 +48,10 @@ graph's latency takes its place. Stamps are ROS (system) time.
 Lockstep protocol (``plant.mode: lockstep``), with ``t_k = k / rate`` and stamps = ``t_k``:
 
 1. start: wait until ``pressure_command`` has a publisher and every mocap topic a subscriber,
-   then ``start_delay_s`` more (the other links of the chain match meanwhile);
+   with ``confirm_matched`` until every link on those topics, ``/clock``, the reference and
+   ``wait_for_graph``'s topics is matched at both ends as each node reports it in its
+   diagnostics (``common.MatchGate``; a reader that has not matched yet drops tick 0), then
+   ``start_delay_s`` more (the other links of the chain match meanwhile);
 2. tick k: publish ``/clock = t_k``; if a reference publisher exists and
    ``wait_for_reference``, wait (<= ``reference_timeout_s``) for a ``/soft_arm/reference``
    with stamp >= t_k, so the controller holds the reference of this tick before the frame
@@ -91,7 +96,7 @@ from ..core.params import ParamSpec
 from ..core.simulation.closed_loop import make_plant
 from ..core.simulation.mocap import MocapEmulator
 from ..core.simulation.scenario import load_scenario
-from .common import CONTROL_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node
+from .common import CONTROL_QOS, SENSOR_QOS, Diagnostics, MatchGate, SoftArmNode, run_node
 from .conversions import float_array, joint_state, matrix_to_pose, ns_to_stamp, stamp_to_ns
 
 NODE_SPECS = (
@@ -110,6 +115,10 @@ NODE_SPECS = (
     ParamSpec("skip_incomplete", "bool", True, "lockstep: expect no answer to incomplete frames"),
     ParamSpec("start_delay_s", "float", 0.5, "lockstep: settle time after matching, s",
               low=0.0, high=60.0),
+    ParamSpec("confirm_matched", "bool", False, "lockstep: before tick 0, wait until every "
+              "link is matched at both ends, as the nodes' diagnostics report it"),
+    ParamSpec("confirm_timeout_s", "float", 30.0, "lockstep: longest wait for confirm_matched, s",
+              positive=True, high=600.0),
     ParamSpec("frame_id", "str", "world", "frame_id of the mocap poses"),
 )
 NODE_KEYS = frozenset(spec.name for spec in NODE_SPECS)
@@ -244,6 +253,17 @@ class SimPlantNode(SoftArmNode):
             self._deadline = 0.0
             self._reference_wait = self.cfg["wait_for_reference"]
             self._reference_misses = 0
+            self._gate: Optional[MatchGate] = None
+            self._gate_since: Optional[float] = None
+            self._gate_next = 0.0
+            if self.cfg["confirm_matched"]:
+                requirements = {topic: subs for topic, _pubs, subs in self._wait_for_graph}
+                for topic in [pub.topic_name for pub in self.mocap_pubs]:
+                    requirements[topic] = max(1, requirements.get(topic, 0))
+                for topic in (self.command_sub.topic_name, "/clock",
+                              self.reference_sub.topic_name):
+                    requirements.setdefault(topic, 0)
+                self._gate = MatchGate(self, requirements)
             self.every(0.002, self._lockstep_poll, steady=True, name="lockstep poll")
         else:
             self._steady0 = time.monotonic_ns()
@@ -378,6 +398,30 @@ class SimPlantNode(SoftArmNode):
                 return False
         return True
 
+    def _gate_passed(self, now: float) -> bool:
+        """The :class:`MatchGate` of ``confirm_matched``, asked every 50 ms (graph queries are
+        not free); True once confirmed or after ``confirm_timeout_s`` (with a warning)."""
+        if now < self._gate_next:
+            return False
+        self._gate_next = now + 0.05
+        if self._gate_since is None:
+            self._gate_since = now
+        missing = self._gate.missing()
+        waited = now - self._gate_since
+        if missing and waited < self.cfg["confirm_timeout_s"]:
+            return False
+        if missing:
+            self.get_logger().warning(
+                f"lockstep: starting with links not confirmed at both ends after {waited:.1f} s: "
+                + "; ".join(missing[:8]) + (f"; ... {len(missing) - 8} more"
+                                            if len(missing) > 8 else ""))
+        else:
+            self.get_logger().info(f"lockstep: every link matched at both ends after "
+                                   f"{waited:.2f} s")
+        self._gate.close()
+        self._gate = None
+        return True
+
     def _lockstep_poll(self) -> None:
         now = time.monotonic()
         if self.phase == "starting":
@@ -390,6 +434,8 @@ class SimPlantNode(SoftArmNode):
                     self._last_wait_log = now
                     self.get_logger().info("lockstep: waiting for the chain (a pressure_command "
                                            "publisher and a subscriber on every mocap topic)")
+                return
+            if self._gate is not None and not self._gate_passed(now):
                 return
             if self._matched_since is None:
                 self._matched_since = now
