@@ -4,7 +4,7 @@
 #
 # Usage
 #   scripts/run_hardware.sh SCENARIO --vtem HOST[:PORT] [--controller NAME] [--record DIR]
-#                           [--duration S] [--log-dir DIR] [--mocap-timeout S]
+#                           [--duration S] [--log-dir DIR] [--mocap-timeout S] [--container]
 #   scripts/run_hardware.sh SCENARIO --emulate [--controller NAME] [--record DIR] ...
 #
 # Contract
@@ -19,6 +19,12 @@
 #   * --emulate: runs vtem_emulator on a free loopback port and a mocap stand-in: the
 #     simulated arm (sim_plant_node, real time) driven by the *emulator's actual pressures*
 #     (/soft_arm/pressure_measured from the driver), so the whole hardware path runs here.
+#   * --container: pressure, observer, ik and controller nodes run in one process
+#     (chain_container: the same nodes, names, parameters and topics on one executor).
+#     benchmarks/hardware_loop.py compares both with --emulate; on this 2-core machine the
+#     difference was within the spread of its load.
+#   * --emulate also gives pressure_node's stale-input vent and the driver's watchdog 0.5 s
+#     (80 / 100 ms on the arm): a loaded 2-core machine running the whole loop stalls longer.
 #   * Runs for --duration seconds (default: until Ctrl-C). On Ctrl-C, SIGTERM or when any
 #     node dies it stops everything; the driver's shutdown vents all chambers, waits for
 #     them to exhaust and switches regulation off before it exits.
@@ -31,6 +37,7 @@ SCRIPT_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 
 usage() { sed -n '5,7p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
 SCENARIO="" VTEM="" EMULATE=0 CONTROLLER="" RECORD="" DURATION="" LOG_DIR="" MOCAP_TIMEOUT=5
+CONTAINER=0
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --vtem) VTEM="${2:?--vtem needs HOST[:PORT]}"; shift 2 ;;
@@ -40,6 +47,7 @@ while [[ $# -gt 0 ]]; do
         --duration) DURATION="${2:?}"; shift 2 ;;
         --log-dir) LOG_DIR="${2:?}"; shift 2 ;;
         --mocap-timeout) MOCAP_TIMEOUT="${2:?}"; shift 2 ;;
+        --container) CONTAINER=1; shift ;;
         -h|--help) usage ;;
         -*) sdr_log "unknown option: $1"; usage ;;
         *) SCENARIO="$1"; shift ;;
@@ -125,6 +133,13 @@ DRIVER_PARAMS=("vtem.host:=\"$HOST\"" "vtem.port:=$PORT")
 # The same holds for the command watchdog: the graph itself can stall for more than 100 ms on
 # a loaded 2-core machine, and a latched driver stays vented until re-armed.
 [[ "$EMULATE" == 0 ]] || DRIVER_PARAMS+=(vtem.timeout_s:=1.0 vtem.watchdog_timeout_s:=0.5)
+# And for pressure_node's stale-input vent (80 ms on the arm): a CI run of the emulated loop
+# once stalled the chain for 80-170 ms fifty times in 20 s, and each vent deflated the arm.
+PRESSURE_ARGS=(--ros-args --params-file "$SCENARIO")
+if [[ "$EMULATE" == 1 ]]; then
+    PRESSURE_ARGS+=(--params-file "$(sdr_node_params "$LOG_DIR/pressure_node.params.yaml" \
+        pressure_node pressure.watchdog_timeout_s:=0.5)")
+fi
 
 sdr_log "waiting for mocap on $MOCAP_TOPICS (${MOCAP_TIMEOUT} s)"
 if ! "$SDR_PYTHON" -m soft_dosmc_ros.nodes.mocap_probe --topics "$MOCAP_TOPICS" \
@@ -140,15 +155,21 @@ if [[ -n "$RECORD" ]]; then
 fi
 start vtem_driver_node --ros-args --params-file "$SCENARIO" --params-file \
     "$(sdr_node_params "$LOG_DIR/vtem_override.yaml" vtem_driver_node "${DRIVER_PARAMS[@]}")"
-for node in pressure_node observer_node ik_node; do
-    start "$node" --ros-args --params-file "$SCENARIO"
-done
 ctl=(--ros-args --params-file "$SCENARIO")
 if [[ -n "$CONTROLLER" ]]; then
     ctl+=(--params-file "$(sdr_node_params "$LOG_DIR/controller_node.params.yaml" \
         controller_node "controller:=\"$CONTROLLER\"")")
 fi
-start controller_node "${ctl[@]}"
+if [[ "$CONTAINER" == 1 ]]; then
+    # one process; each override file names its node, so only that node reads it
+    start chain_container "${ctl[@]}" "${PRESSURE_ARGS[@]:3}"
+else
+    start pressure_node "${PRESSURE_ARGS[@]}"
+    for node in observer_node ik_node; do
+        start "$node" --ros-args --params-file "$SCENARIO"
+    done
+    start controller_node "${ctl[@]}"
+fi
 # Last: the schedule starts at the reference's first tick, i.e. once the loop is running
 # (node start-up takes seconds; started first, an 8 s step could pass before the controller).
 start reference_node --ros-args --params-file "$SCENARIO"

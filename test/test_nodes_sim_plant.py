@@ -136,12 +136,16 @@ def test_realtime_pressure_lag_and_response_sign(start_node, listener):
 
 class StandInChain:
     """Answers every complete mocap frame (all bodies with one stamp) with a constant command,
-    like the real chain does (an incomplete frame is skipped by the estimator)."""
+    like the real chain does (an incomplete frame is skipped by the estimator).
+
+    It also reports its side of every link on ``/diagnostics`` (``matched_counts``), as the
+    package's nodes do, so the plant's ``confirm_matched`` gate can wait for it."""
 
     def __init__(self, listener, command):
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
         from geometry_msgs.msg import PoseStamped
         from std_msgs.msg import Float64MultiArray
-        from soft_dosmc_ros.nodes.common import CONTROL_QOS, SENSOR_QOS
+        from soft_dosmc_ros.nodes.common import CONTROL_QOS, SENSOR_QOS, matched_counts
         from soft_dosmc_ros.nodes.conversions import float_array
 
         self._msg = float_array(command)
@@ -152,6 +156,15 @@ class StandInChain:
         self._subs = [listener.node.create_subscription(
             PoseStamped, topic, lambda m, b=body: self._on_pose(b, m), SENSOR_QOS)
             for topic, body in zip(POSE_TOPICS, BODIES)]
+        node = listener.node
+        self._diag_pub = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+        def report():
+            status = DiagnosticStatus(name=node.get_name(), values=[
+                KeyValue(key=k, value=v) for k, v in matched_counts(node).items()])
+            self._diag_pub.publish(DiagnosticArray(status=[status]))
+
+        self._timer = node.create_timer(0.1, report)
 
     def _on_pose(self, body, msg):
         stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
@@ -164,9 +177,11 @@ class StandInChain:
                 self._pub.publish(self._msg)
 
     def close(self, listener):
+        listener.node.destroy_timer(self._timer)
         for sub in self._subs:
             listener.node.destroy_subscription(sub)
         listener.node.destroy_publisher(self._pub)
+        listener.node.destroy_publisher(self._diag_pub)
 
 
 def expected_lockstep(document, command, n_ticks):
@@ -204,7 +219,8 @@ def lockstep_run(start_node, listener, document, command, duration_s, tag):
     t0 = time.monotonic()
     proc = start_node(NODE, name=NODE, params=document, log_name=f"lockstep_{tag}",
                       ros_args=["-p", "lockstep:=true", "-p", f"plant.duration_s:={duration_s}",
-                                "-p", "plant.exit_at_end:=true", "-p", "plant.start_delay_s:=0.2"])
+                                "-p", "plant.exit_at_end:=true", "-p", "plant.confirm_matched:=true",
+                                "-p", "plant.start_delay_s:=0.0"])
     try:
         proc.wait_for_log(r"SIM DONE", 60.0)
         assert proc.wait(10.0) == 0
@@ -213,6 +229,7 @@ def lockstep_run(start_node, listener, document, command, duration_s, tag):
     wall = time.monotonic() - t0
     log = proc.log()
     assert "unanswered" not in log, log[-2000:]
+    assert "every link matched at both ends" in log, log[-2000:]
     n = int(round(duration_s * 100.0))
     ros_harness.wait_until(lambda: listener.count(TRUTH) >= truth0 + n, 5.0,
                            message=f"{n} ground-truth samples")

@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import numpy as np
+import yaml
 
 import ros_harness
 
@@ -32,6 +33,10 @@ def test_emulated_hardware_loop_converges_and_vents_on_stop(ros_env, tmp_path):
     result = _run([SCENARIO, "--emulate", "--duration", "22", "--record", bag,
                    "--log-dir", logs], env, timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]
+    # --emulate relaxes pressure_node's stale-input vent: a loaded CI machine once ran this
+    # loop at 28 Hz with 80-170 ms stalls, and the 80 ms vent fired 50 times
+    override = yaml.safe_load((logs / "pressure_node.params.yaml").read_text())
+    assert override["pressure_node"]["ros__parameters"]["pressure"]["watchdog_timeout_s"] == 0.5
     driver_log = (logs / "vtem_driver_node.log").read_text()
     assert "switch-off not written" not in driver_log
     run = load_run_from_bag(str(bag), str(SCENARIO))
@@ -48,15 +53,46 @@ def test_emulated_hardware_loop_converges_and_vents_on_stop(ros_env, tmp_path):
     window = (t > t_step + 6.0) & (t < t_step + 9.0)
     err = np.abs(s["q"][window] - s["q_d"][window])
     # 300 ticks at 100 Hz; a loaded 2-core machine running the 9 processes of this graph in
-    # real time (emulator and simulated arm included) has been seen to drop to ~33 Hz
+    # real time (emulator and simulated arm included) has been seen to drop to 18 Hz (the
+    # simulated arm itself then publishes fewer frames); 20 samples still make a mean
     print(f"{window.sum()} control ticks in the 3 s window")
-    assert window.sum() > 45
+    assert window.sum() > 20
     print(f"mean |e| {err.mean():.3f} 6-9 s after the step")
     assert err.mean() < 0.2, (f"mean |e| {err.mean():.3f} 6-9 s after the step; driver log:\n"
                                + driver_log[-2000:])
     # Every command that went to the valves stayed within the scenario's pressure limits.
     p = s["pressure_cmd"]
     assert np.isfinite(p).all() and (p >= 0).all() and (p <= 0.55e5 + 1e-6).all()
+
+
+def test_emulated_hardware_path_with_the_chain_in_one_process(ros_env, tmp_path):
+    """--container: the four chain nodes in chain_container. Commands reach the valves
+    through the driver and the emulator (measured pressures rise), stay within the limits,
+    and the stop vents (convergence is judged above, with the same nodes as processes)."""
+    from rosbags.highlevel import AnyReader
+
+    env = dict(ros_env, SDR_PYTHON=sys.executable)
+    bag = tmp_path / "bag"
+    logs = tmp_path / "logs"
+    result = _run([SCENARIO, "--emulate", "--container", "--duration", "8", "--record", bag,
+                   "--log-dir", logs], env, timeout=180)
+    assert result.returncode == 0, result.stderr[-3000:]
+    container_log = (logs / "chain_container.log").read_text()
+    for node in ("pressure_node", "observer_node", "ik_node", "controller_node"):
+        assert f"READY {node}" in container_log
+        assert not (logs / f"{node}.log").exists()
+    measured, commanded = [], []
+    with AnyReader([bag]) as reader:
+        wanted = {"/soft_arm/pressure_measured": measured, "/soft_arm/pressure_command": commanded}
+        connections = [c for c in reader.connections if c.topic in wanted]
+        for connection, _t, raw in reader.messages(connections=connections):
+            wanted[connection.topic].append(reader.deserialize(raw, connection.msgtype).data)
+    commanded, measured = np.array(commanded), np.array(measured)
+    assert len(commanded) > 50 and len(measured) > 50
+    assert np.isfinite(commanded).all() and (commanded >= 0).all()
+    assert (commanded <= 0.55e5 + 1e-6).all()
+    assert measured.max() > 1e3, "no chamber pressure rose: commands did not reach the valves"
+    assert "setpoints 0, exhausted" in (logs / "vtem_driver_node.log").read_text()
 
 
 def test_refuses_to_start_without_mocap(ros_env, tmp_path):
