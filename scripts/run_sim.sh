@@ -154,6 +154,13 @@ node_overrides() {   # NAME:=VALUE parameter overrides of one node, one per line
         sim_plant_node)
             if [[ "$LOCKSTEP" == 1 ]]; then
                 set+=(lockstep:=true plant.exit_at_end:=true)
+                # No per-tick reference handshake: controller_node (sync_reference) already
+                # waits for the reference stamped t_k, which reference_node publishes at the
+                # /clock of tick k, so the handshake only put two hops in series with the
+                # chain. 16 s experiment, one sitting, plant's "wall=" with / without it:
+                # separate nodes 21.7 / 18.5 and 26.9 / 19.8 s, --container 19.3 / 17.4 and
+                # 16.6 / 15.0 s. The trajectory is unchanged (4.4e-15 rad from the offline).
+                set+=(plant.wait_for_reference:=false)
                 # Tick 0 only once every link inside the chain is in the graph (its messages
                 # would be lost otherwise). /clock: the five sim-time nodes (+ recorder).
                 # With --record the recorder is one more subscriber on every topic it records
