@@ -23,4 +23,4 @@ def toy_terms(q, qd, damping) -> ModelTerms:
     Dqd = damping * qd
     Cqd = np.zeros(2)
     F = -cho_solve(CHOL, Cqd + G + Kq + Dqd)
-    return ModelTerms(B=B_TRUE, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, chol=CHOL, F=F)
+    return ModelTerms(B=B_TRUE, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, F=F)

@@ -77,7 +77,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .control.common import PHI_MIN, check_dt, check_state_dim, check_vector, frozen
+from .control.common import PHI_MIN, all_finite, check_dt, check_state_dim, check_vector, frozen
 from .errors import ConfigError
 from .params import ParamSpec, parse_params
 
@@ -312,7 +312,7 @@ class SlidingModeObserver:
                     start + lam * delta + (0.5 * dt * (lam * lam - lam)) * dF)
                 accel = F_prev + ((j - 0.5) / steps) * dF + u
                 x2_hat, d_hat = self._implicit_step(h, target, x2_hat, d_hat, accel)
-        if not (np.isfinite(x2_hat).all() and np.isfinite(d_hat).all()):
+        if not (all_finite(x2_hat) and all_finite(d_hat)):
             raise ValueError("observer: non-finite estimate (inputs out of numeric range)")
         new_state = ObserverState(frozen(x2_hat), frozen(d_hat), frozen(qd.copy()),
                                   frozen(F.copy()))

@@ -149,14 +149,20 @@ class PressureRegulator:
         if not isinstance(params, RegulatorParams):
             raise ConfigError(f"params: expected RegulatorParams, got {type(params).__name__}")
         self.params = params
+        self._limits_cache = None
 
     def _limits(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        cached = self._limits_cache
+        if cached is not None and cached[0] == m:   # the plant asks 1000 times a second
+            return cached[1]
         prm = self.params
         for name, arr in (("p_min_pa", prm.p_min_pa), ("p_max_pa", prm.p_max_pa)):
             if arr.ndim == 1 and arr.shape[0] != m:
                 raise DimensionError(f"{name}: has shape {arr.shape}, but the regulator has "
                                      f"{m} channels")
-        return (np.broadcast_to(prm.p_min_pa, (m,)), np.broadcast_to(prm.p_max_pa, (m,)))
+        limits = (np.broadcast_to(prm.p_min_pa, (m,)), np.broadcast_to(prm.p_max_pa, (m,)))
+        self._limits_cache = (m, limits)
+        return limits
 
     def initial_state(self, m: int, p0=0.0) -> RegulatorState:
         """``m`` channels at rest at pressure ``p0`` (scalar or (m,), clamped to the limits);

@@ -58,12 +58,21 @@ def sig(x: np.ndarray, power: float | np.ndarray, phi: float | np.ndarray = 0.0)
 
 
 # --------------------------------------------------------------------------- input checks
+_ALL = np.logical_and.reduce
+
+
+def all_finite(x: np.ndarray) -> bool:
+    """``np.isfinite(x).all()`` without the ``ndarray.all`` Python wrapper (a dozen of these
+    run per control tick)."""
+    return bool(_ALL(np.isfinite(x), axis=None))
+
+
 def check_vector(name: str, value, n: int) -> np.ndarray:
     """A finite float vector of shape (n,), else DimensionError / ValueError naming ``name``."""
     arr = np.asarray(value, dtype=float)
     if arr.shape != (n,):
         raise DimensionError(f"{name}: expected shape ({n},), got {arr.shape}")
-    if not np.isfinite(arr).all():
+    if not all_finite(arr):
         raise ValueError(f"{name}: expected finite values, got {arr}")
     return arr
 
@@ -84,13 +93,13 @@ def check_terms(terms, n: int, *, need_B: bool = True) -> None:
     F = terms.F
     if F.shape != (n,):
         raise DimensionError(f"terms.F: expected shape ({n},), got {F.shape}")
-    if not np.isfinite(F).all():
+    if not all_finite(F):
         raise ValueError(f"terms.F: expected finite values, got {F}")
     if need_B:
         B = terms.B
         if B.shape != (n, n):
             raise DimensionError(f"terms.B: expected shape ({n}, {n}), got {B.shape}")
-        if not np.isfinite(B).all():
+        if not all_finite(B):
             raise ValueError("terms.B: expected finite values")
 
 
@@ -156,24 +165,24 @@ def saturate_command(terms, saturate: Saturator, *, u_c: np.ndarray | None = Non
     Give exactly one of ``u_c`` (virtual input; ``tau_c = B u_c``) or ``tau_c`` (generalized
     forces; ``u_c = B^-1 tau_c``). ``saturate(tau_c)`` must return a finite (n,) vector. When it
     changes nothing (within ``SAT_ATOL``/``SAT_RTOL``) ``u = u_c`` and ``delta_u = 0`` exactly;
-    otherwise ``u = B^-1 tau`` by the Cholesky factor. Non-finite commands raise ValueError so
+    otherwise ``u = B^-1 tau`` by a linear solve. Non-finite commands raise ValueError so
     that nothing non-finite ever leaves a law.
     """
     if (u_c is None) == (tau_c is None):
         raise ValueError("saturate_command: give exactly one of u_c or tau_c")
     if u_c is not None:
-        if not np.isfinite(u_c).all():
+        if not all_finite(u_c):
             raise ValueError(f"u_c: the law produced a non-finite command {u_c}")
         tau_c = terms.B @ u_c
     else:
-        if not np.isfinite(tau_c).all():
+        if not all_finite(tau_c):
             raise ValueError(f"tau_c: the law produced a non-finite command {tau_c}")
         u_c = terms.solve(tau_c)
     n = tau_c.shape[0]
     tau = np.asarray(saturate(tau_c), dtype=float)
     if tau.shape != (n,):
         raise DimensionError(f"saturate: expected a result of shape ({n},), got {tau.shape}")
-    if not np.isfinite(tau).all():
+    if not all_finite(tau):
         raise ValueError(f"saturate: returned non-finite generalized forces {tau}")
     saturated = np.abs(tau - tau_c) > SAT_ATOL + SAT_RTOL * np.abs(tau_c)
     if saturated.any():

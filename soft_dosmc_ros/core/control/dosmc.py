@@ -63,7 +63,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..params import ParamSpec, parse_params
-from .common import (PHI_MIN, ControlOutput, Reference, Saturator, check_dt,
+from .common import (PHI_MIN, ControlOutput, Reference, Saturator, all_finite, check_dt,
                      check_state_dim, check_terms, check_vector, frozen, output_from,
                      saturate_command)
 
@@ -279,7 +279,7 @@ class Dosmc:
         result = saturate_command(terms, self.saturate, u_c=u_c)
         if self.use_saturation_law and (result.saturated.any() or zeta.any()):
             zeta_next = self._zeta_update(zeta, result.delta_u, s, dt)
-            if not np.isfinite(zeta_next).all():
+            if not all_finite(zeta_next):
                 raise ValueError("dosmc: non-finite saturation-law state")
             new_state = DosmcState(frozen(zeta_next))
         else:

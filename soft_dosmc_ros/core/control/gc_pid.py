@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import ConfigError, DimensionError
 from ..params import ParamSpec, parse_params
-from .common import (ControlOutput, Reference, Saturator, check_dt, check_state_dim,
+from .common import (ControlOutput, Reference, Saturator, all_finite, check_dt, check_state_dim,
                      check_terms, check_vector, frozen, output_from, saturate_command)
 
 PREFIX = "gc_pid."
@@ -110,7 +110,7 @@ class GcPid:
         G = terms.G
         if G.shape != (n,):
             raise DimensionError(f"terms.G: expected shape ({n},), got {G.shape}")
-        if not np.isfinite(G).all():
+        if not all_finite(G):
             raise ValueError(f"terms.G: expected finite values, got {G}")
         e = q - q_d
         ed = qd - qd_d

@@ -357,10 +357,10 @@ class Arm:
                 own = XR[:, :, :k]
                 Tdd = T[:, :, p + 1] + XR[:, :, k] + 2.0 * (Xd[:, None] @ Ld)
                 Td = None if i == last else T[:, nq, p + 2] + XR[:, nq, k + 1]
-                dT_all[:, :p, nodes] = np.moveaxis(prior[:, :nq], 2, 1)
+                dT_all[:, :p, nodes] = prior[:, :nq].swapaxes(1, 2)
             T_all[:, nodes] = XL[:, :nq]
             Tdd_all[:, nodes] = Tdd[:, :nq]
-            dT_all[:, sl, nodes] = np.moveaxis(own[:, :nq], 2, 1)
+            dT_all[:, sl, nodes] = own[:, :nq].swapaxes(1, 2)
             if jdot:
                 dXd = self._jdot_segment(Jd_all, i, nodes, left, p, L, dL, dLd, Ld, dXd)
             if i < last:                        # the tip is the prefix of the next segment
@@ -383,14 +383,14 @@ class Arm:
         nq = self._nq
         if left is None:
             own = dLd
-            Jd[:, self.slices[i], nodes] = np.moveaxis(own[:, :nq], 2, 1)
+            Jd[:, self.slices[i], nodes] = own[:, :nq].swapaxes(1, 2)
             return own[:, nq]
         X, Xd = left[:, 0], left[:, p + 2]
         dX_prev = left[:, 1:p + 1]
         prior = dXd_prev[:, None] @ L[:, :, None] + dX_prev[:, None] @ Ld[:, :, None]
         own = Xd[:, None, None] @ dL + X[:, None, None] @ dLd
-        Jd[:, :p, nodes] = np.moveaxis(prior[:, :nq], 2, 1)
-        Jd[:, self.slices[i], nodes] = np.moveaxis(own[:, :nq], 2, 1)
+        Jd[:, :p, nodes] = prior[:, :nq].swapaxes(1, 2)
+        Jd[:, self.slices[i], nodes] = own[:, :nq].swapaxes(1, 2)
         return np.concatenate([prior[:, nq], own[:, nq]], axis=1)
 
     def node_kinematics(self, q, qd) -> NodeKinematics:
@@ -398,7 +398,7 @@ class Arm:
         q = self._check("q", q)
         qd = self._check("qd", qd)
         V, J, A, _ = self._chain(q[None], qd[None])
-        return NodeKinematics(V[0], np.moveaxis(J[0], 0, 1), A[0])
+        return NodeKinematics(V[0], J[0].swapaxes(0, 1), A[0])
 
     def _terms_batch(self, q: np.ndarray, qd: np.ndarray):
         _, J, Acc, _ = self._chain(q, qd)
@@ -419,16 +419,15 @@ class Arm:
         return self._terms_batch(q, qd)
 
     def terms(self, q, qd) -> ModelTerms:
-        """All terms of (1) and the drift ``F`` of (3) at one state; ``B`` Cholesky-factored."""
+        """All terms of (1) and the drift ``F`` of (3) at one state (one solve, no inverse)."""
         q = self._check("q", q)
         qd = self._check("qd", qd)
         B, Cqd, G = self._terms_batch(q[None], qd[None])
         B, Cqd, G = B[0], Cqd[0], G[0]
         Kq = self.K * q
         Dqd = self.D * qd
-        chol = np.linalg.cholesky(B)
         F = -np.linalg.solve(B, Cqd + G + Kq + Dqd)
-        return ModelTerms(B=B, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, chol=chol, F=F)
+        return ModelTerms(B=B, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, F=F)
 
     def accelerations(self, q, qd, tau_q) -> np.ndarray:
         """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)`` with one solve (the plant's hot path)."""

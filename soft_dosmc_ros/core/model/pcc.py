@@ -302,7 +302,7 @@ def local_jets_rates(q_local, qd_local, sigma, length, d, extensible, scale13=No
     (each ``(..., N, 4, 4)``), computed as small matrix products."""
     L, dL, dLd = local_jets(q_local, qd_local, sigma, length, d, extensible, scale13)
     k = dL.shape[-3]
-    w = np.broadcast_to(qd_local[..., None, None, :], dL.shape[:-3] + (1, k))
+    w = qd_local[..., None, None, :]               # (..., 1, 1, k): matmul broadcasts it
     Ld = (w @ dL.reshape(dL.shape[:-2] + (16,))).reshape(dL.shape[:-3] + (4, 4))
     Ldd = (w @ dLd.reshape(dLd.shape[:-2] + (16,))).reshape(dL.shape[:-3] + (4, 4))
     return L, dL, dLd, Ld, Ldd

@@ -12,8 +12,10 @@ class ModelTerms:
 
     Attributes (``n`` coordinates): ``B`` (n, n) inertia; ``Cqd`` (n,) Coriolis/centrifugal
     vector ``C(q, qd) qd``; ``G`` (n,) gravity; ``Kq`` (n,) and ``Dqd`` (n,) elastic and damping
-    forces; ``chol`` the lower Cholesky factor of ``B`` (computing it also proves ``B`` is
-    positive definite); ``F`` (n,) ``-B^-1 (Cqd + G + Kq + Dqd)``, the drift of (3).
+    forces; ``F`` (n,) ``-B^-1 (Cqd + G + Kq + Dqd)``, the drift of (3). :attr:`chol`, the
+    lower Cholesky factor of ``B``, is computed on request only: no law needs it per tick
+    (``B = sum w J^T J`` with positive weights is positive semi-definite by construction, and
+    a singular one already fails the solve for ``F``).
 
     Solves go to LAPACK directly through ``numpy.linalg.solve``: for ``n <= 9`` that is
     several times faster than scipy's ``cho_solve`` wrappers (measured), and no inverse is
@@ -25,8 +27,13 @@ class ModelTerms:
     G: np.ndarray
     Kq: np.ndarray
     Dqd: np.ndarray
-    chol: tuple
     F: np.ndarray
+
+    @property
+    def chol(self) -> np.ndarray:
+        """Lower Cholesky factor of ``B`` (``numpy.linalg.LinAlgError`` if not positive
+        definite)."""
+        return np.linalg.cholesky(self.B)
 
     @property
     def n(self) -> int:
