@@ -2,7 +2,9 @@
 
     python benchmarks/core_speed.py [--repeat N] [--skip-sim]
 
-Median wall time of many calls (``time.perf_counter``), single-threaded. Figures:
+Median and best wall time of many calls (``time.perf_counter``), single-threaded; on a
+virtual machine whose host load varies, the best time shows what the code costs and the
+median what the machine allowed. Figures:
 - 2-segment extensible arm (6 coordinates, paper simulation): B + C qd + G, F(q, qd),
   a batch of 1000 states, one observer + DOSMC step including the model terms;
 - IK of 2 segments from mocap frames plus the velocity update (experiment arm);
@@ -31,14 +33,15 @@ from soft_dosmc_ros.core.simulation.mocap import MocapEmulator  # noqa: E402
 from soft_dosmc_ros.core.simulation.scenario import load_scenario  # noqa: E402
 
 
-def median_us(fn, repeat: int) -> float:
+def median_us(fn, repeat: int) -> tuple[float, float]:
+    """(median, best) of ``repeat`` calls, in microseconds."""
     fn()
     samples = np.empty(repeat)
     for i in range(repeat):
         t0 = time.perf_counter()
         fn()
         samples[i] = time.perf_counter() - t0
-    return float(np.median(samples) * 1e6)
+    return float(np.median(samples) * 1e6), float(samples.min() * 1e6)
 
 
 def main(argv=None) -> int:
@@ -86,16 +89,16 @@ def main(argv=None) -> int:
                  median_us(lambda: est.update(state0, 0.01, frame.poses), args.repeat),
                  "<= 50 us"))
     print()
-    print("| quantity | median | target |")
-    print("|---|---|---|")
-    for name, value, target in rows:
-        print(f"| {name} | {value:.1f} us | {target} |")
+    print("| quantity | median | best | target |")
+    print("|---|---|---|---|")
+    for name, (median, best), target in rows:
+        print(f"| {name} | {median:.1f} us | {best:.1f} us | {target} |")
     if not args.skip_sim:
         t0 = time.perf_counter()
         run_closed_loop(sim2, "dosmc")
         wall = time.perf_counter() - t0
         print(f"| paper_sim_2seg 25 s, DOSMC, 1 kHz plant | {wall:.2f} s wall, "
-              f"{sim2.duration_s / wall:.1f}x real time | >= 10x |")
+              f"{sim2.duration_s / wall:.1f}x real time | (one run) | >= 10x |")
     return 0
 
 
