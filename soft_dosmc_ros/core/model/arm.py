@@ -246,9 +246,22 @@ class Arm:
         return np.stack(out, axis=-4)
 
     def forward_kinematics(self, q) -> np.ndarray:
-        """Tip frame of every segment in the base frame: ``(..., n_segments, 4, 4)``."""
+        """Tip frame of every segment in the base frame: ``(..., n_segments, 4, 4)``.
+
+        ``frames(q, [1.0])`` evaluates each segment's tip transform twice (once on the
+        sigma axis for the output, once for the next segment's base); this evaluates it once,
+        as the emulated mocap needs every frame. For one configuration the numbers are the
+        same; for a batch they can differ from ``frames`` in the last bit (numpy sums the
+        Taylor series by another kernel for the extra axis)."""
         q = self._check("q", q, batch=True)
-        return self.frames(q, [1.0])[..., 0, :, :]
+        X = np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4))
+        out = []
+        for i in range(len(self.segments)):
+            dx, dy, dl, L0, d = self._local_q(q, i)
+            Ltip = local_transform(dx, dy, dl, 1.0, L0, d)
+            out.append((X[..., None, :, :] @ Ltip[..., None, :, :])[..., 0, :, :])
+            X = X @ Ltip
+        return np.stack(out, axis=-3)
 
     def backbone_points(self, q, points_per_segment: int = 20) -> np.ndarray:
         """Backbone positions from base to tip, shape ``(n_segments * m + 1, 3)``."""
