@@ -55,7 +55,9 @@ Lockstep protocol (``plant.mode: lockstep``), with ``t_k = k / rate`` and stamps
 2. tick k: publish ``/clock = t_k``; if a reference publisher exists and
    ``wait_for_reference``, wait (<= ``reference_timeout_s``) for a ``/soft_arm/reference``
    with stamp >= t_k, so the controller holds the reference of this tick before the frame
-   arrives (after 3 consecutive misses the handshake is dropped with a warning);
+   arrives (after 3 consecutive misses the handshake is dropped with a warning).
+   ``scripts/run_sim.sh`` turns it off: ``controller_node`` with ``sync_reference`` waits
+   for the reference stamped ``t_k`` itself, so the handshake only adds two hops per tick;
 3. publish ground truth and the disturbance at t_k, ``pressure_measured``, then the mocap
    frame of t_k (noise and drops from the shared rng, exactly as offline);
 4. the answer: the first ``pressure_command`` arriving after the frame answers it
