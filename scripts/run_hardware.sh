@@ -135,9 +135,9 @@ DRIVER_PARAMS=("vtem.host:=\"$HOST\"" "vtem.port:=$PORT")
 [[ "$EMULATE" == 0 ]] || DRIVER_PARAMS+=(vtem.timeout_s:=1.0 vtem.watchdog_timeout_s:=0.5)
 # And for pressure_node's stale-input vent (80 ms on the arm): a CI run of the emulated loop
 # once stalled the chain for 80-170 ms fifty times in 20 s, and each vent deflated the arm.
-PRESSURE_ARGS=(--ros-args --params-file "$SCENARIO")
+PRESSURE_OVERRIDE=()
 if [[ "$EMULATE" == 1 ]]; then
-    PRESSURE_ARGS+=(--params-file "$(sdr_node_params "$LOG_DIR/pressure_node.params.yaml" \
+    PRESSURE_OVERRIDE=(--params-file "$(sdr_node_params "$LOG_DIR/pressure_node.params.yaml" \
         pressure_node pressure.watchdog_timeout_s:=0.5)")
 fi
 
@@ -162,9 +162,9 @@ if [[ -n "$CONTROLLER" ]]; then
 fi
 if [[ "$CONTAINER" == 1 ]]; then
     # one process; each override file names its node, so only that node reads it
-    start chain_container "${ctl[@]}" "${PRESSURE_ARGS[@]:3}"
+    start chain_container "${ctl[@]}" "${PRESSURE_OVERRIDE[@]}"
 else
-    start pressure_node "${PRESSURE_ARGS[@]}"
+    start pressure_node --ros-args --params-file "$SCENARIO" "${PRESSURE_OVERRIDE[@]}"
     for node in observer_node ik_node; do
         start "$node" --ros-args --params-file "$SCENARIO"
     done

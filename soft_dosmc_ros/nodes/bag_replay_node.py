@@ -484,19 +484,11 @@ class BagReplayNode(SoftArmNode):
         deadline = start + self._p["wait_for_subscribers_s"]
         while True:
             missing = self._gate.missing()
-            if not missing:
-                self.get_logger().info(f"every link matched at both ends after "
-                                       f"{time.monotonic() - start:.2f} s")
-                break
-            if time.monotonic() >= deadline:
-                shown = "; ".join(missing[:8]) + (f"; ... {len(missing) - 8} more"
-                                                  if len(missing) > 8 else "")
-                self.get_logger().warn(f"starting with links not confirmed at both ends after "
-                                       f"{self._p['wait_for_subscribers_s']} s: {shown}")
+            if not missing or time.monotonic() >= deadline:
                 break
             if self._stop.wait(0.02):
                 return False
-        self._gate.close()
+        self._gate.conclude(self.get_logger(), time.monotonic() - start, missing)
         return True
 
     def _sleep_until(self, target_ns: int) -> bool:

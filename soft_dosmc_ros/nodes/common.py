@@ -230,8 +230,8 @@ class Diagnostics:
 
     The status aggregates: every registered :class:`InputWatch` (stale -> WARN), the callback
     exception count (> 0 -> WARN), the matched counts of the node's endpoints
-    (:func:`matched_counts`, read by :class:`MatchGate`), and any ``add_task(fn)`` where ``fn()`` returns
-    ``(level, message, {key: value})`` (level is ``DiagnosticStatus.OK/WARN/ERROR``, as bytes).
+    (:func:`matched_counts`, read by :class:`MatchGate`), and any ``add_task(fn)`` where
+    ``fn()`` returns ``(level, message, {key: value})`` (level is ``DiagnosticStatus.OK/WARN/ERROR``, as bytes).
     Runs on a steady-clock timer, so it also reports while a simulation clock is stopped.
     """
 
@@ -370,6 +370,18 @@ class MatchGate:
         stays: destroying it from a caller's thread would race the executor."""
         self._closed = True
         self._reports.clear()
+
+    def conclude(self, logger, waited_s: float, missing: Sequence[str]) -> None:
+        """Log the outcome of the wait (confirmed, or the first unconfirmed links) and
+        :meth:`close` the gate; ``logger`` prefixes are the caller's."""
+        if missing:
+            shown = "; ".join(missing[:8]) + (f"; ... {len(missing) - 8} more"
+                                              if len(missing) > 8 else "")
+            logger.warning(f"starting with links not confirmed at both ends after "
+                           f"{waited_s:.1f} s: {shown}")
+        else:
+            logger.info(f"every link matched at both ends after {waited_s:.2f} s")
+        self.close()
 
     def _reported(self, name: str, key: str) -> Optional[int]:
         values = matched_counts(self._node) if name == self._own else self._reports.get(name)

@@ -412,15 +412,7 @@ class SimPlantNode(SoftArmNode):
         waited = now - self._gate_since
         if missing and waited < self.cfg["confirm_timeout_s"]:
             return False
-        if missing:
-            self.get_logger().warning(
-                f"lockstep: starting with links not confirmed at both ends after {waited:.1f} s: "
-                + "; ".join(missing[:8]) + (f"; ... {len(missing) - 8} more"
-                                            if len(missing) > 8 else ""))
-        else:
-            self.get_logger().info(f"lockstep: every link matched at both ends after "
-                                   f"{waited:.2f} s")
-        self._gate.close()
+        self._gate.conclude(self.get_logger(), waited, missing)
         self._gate = None
         return True
 
