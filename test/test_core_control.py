@@ -5,6 +5,8 @@ Closed loops use a coupled 2-DoF mass-spring-damper with pendulum-like gravity,
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -294,6 +296,39 @@ def test_dosmc_outputs_are_finite_at_the_origin_and_inputs_are_checked():
         law.step(state, dt=DT, q=np.zeros(3), qd=np.zeros(2), reference=Reference(Q_D),
                  terms=terms)
 
+
+
+@pytest.mark.parametrize("make_law", ["dosmc", "ismc", "gc_pid"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_every_law_names_the_non_finite_input_and_never_returns_one(make_law, bad):
+    """The laws check shapes on the way in and finiteness once, on the command; a non-finite
+    input must still raise, naming that input, whatever the actuator clips."""
+    law = {"dosmc": lambda: dosmc(limit=1.0),
+           "ismc": lambda: Ismc(IsmcGains.from_mapping({}, 2), clip_at(1.0)),
+           "gc_pid": lambda: GcPid(GcPidGains.from_mapping({}, 2), clip_at(1.0))}[make_law]()
+    state = law.initial_state(2)
+    good = make_terms(Q_D, np.zeros(2))
+    vec = np.array([bad, 0.0])
+    cases = [("q", {"q": vec}), ("qd", {"qd": vec}),
+             ("reference.q_d", {"reference": Reference(vec)}),
+             ("reference.qd_d", {"reference": Reference(Q_D, qd_d=vec)})]
+    drift = ("terms.G", "G") if make_law == "gc_pid" else ("terms.F", "F")
+    cases.append((drift[0], {"terms": replace(good, **{drift[1]: vec})}))
+    cases.append(("terms.B", {"terms": replace(good, B=np.diag([bad, 1.0]))}))
+    if make_law == "dosmc":
+        cases.append(("d_hat", {"d_hat": vec}))
+    for name, kwargs in cases:
+        args = dict(dt=DT, q=Q_D, qd=np.zeros(2), reference=Reference(Q_D), terms=good)
+        args.update(kwargs)
+        with pytest.raises(ValueError, match=name.replace(".", r"\.")):
+            law.step(state, **args)
+
+
+def test_saturate_command_refuses_a_non_finite_inverse_image():
+    """Whatever ``saturate`` returns goes back through ``B^-1``; that result is checked too."""
+    terms = replace(make_terms(Q_D, np.zeros(2)), B=np.diag([1e-300, 1.0]))
+    with pytest.raises(ValueError, match=r"u: B\^-1 tau is not finite"):
+        saturate_command(terms, lambda tau: np.array([1e10, 0.0]), u_c=np.zeros(2))
 
 def test_dosmc_gain_swap_keeps_state():
     law = dosmc(limit=TIGHT)

@@ -338,3 +338,19 @@ def test_load_arm_errors_name_the_key(mutate, message):
     mutate(cfg)
     with pytest.raises(ConfigError, match=message):
         load_arm({"arm": cfg})
+
+
+def test_solve_square_matches_numpy_and_refuses_a_singular_matrix():
+    """The per-tick LAPACK solve gives numpy's LU result for one and several right-hand
+    sides, and raises LinAlgError, as numpy does, for a singular matrix."""
+    from soft_dosmc_ros.core.model.terms import solve_square
+    rng = np.random.default_rng(3)
+    M = rng.normal(size=(6, 6))
+    A = M @ M.T + np.eye(6)
+    for b in (rng.normal(size=6), rng.normal(size=(6, 3))):
+        x = solve_square(A, b)
+        assert x.shape == b.shape
+        np.testing.assert_allclose(A @ x, b, atol=1e-12)
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-13, atol=1e-15)
+    with pytest.raises(np.linalg.LinAlgError):
+        solve_square(np.ones((3, 3)), np.ones(3))

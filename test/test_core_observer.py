@@ -109,6 +109,15 @@ def test_quartic_root_accuracy_over_a_wide_sweep():
         assert np.all(np.abs(residual) <= ROOT_RTOL * R)
 
 
+
+def test_quartic_root_keeps_the_dead_band_at_zero_and_propagates_nan():
+    """R = 0 (dead band) gives r = 0 exactly; a NaN is passed on, never turned into a root
+    (the observer's output guard must see it)."""
+    one = np.ones(3)
+    r = _quartic_root(one, one, one, one, np.array([0.0, np.nan, 2.0]), one, one)
+    assert r[0] == 0.0 and np.isnan(r[1])
+    assert r[2] * (1 + r[2] * (1 + r[2] * (1 + r[2]))) == pytest.approx(2.0, rel=1e-12)
+
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.floats(-50, 50), min_size=2, max_size=2),
        st.lists(st.floats(-30, 30), min_size=2, max_size=2),

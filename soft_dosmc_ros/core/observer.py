@@ -75,9 +75,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+import math
+
 import numpy as np
 
-from .control.common import PHI_MIN, all_finite, check_dt, check_state_dim, check_vector, frozen
+from .control.common import (PHI_MIN, all_finite, any_true, as_vector, blame_nonfinite, check_dt,
+                             check_state_dim, check_vector, frozen)
 from .errors import ConfigError
 from .params import ParamSpec, parse_params
 
@@ -178,30 +181,53 @@ _TINY = 1e-300
 def _quartic_root(a1, a2, a3, a4, R, a3_floor, a4_floor, derived=None):
     """The root ``r >= 0`` of ``a4 r^4 + a3 r^3 + a2 r^2 + a1 r = R`` (``R >= 0``, ``a2 > 0``,
     ``a1 >= 0``,
-    ``a3, a4 >= 0``) by Newton's method.
+    ``a3, a4 >= 0``), per coordinate, by Newton's method.
 
     Start: the smallest of three upper bounds, the root of the quadratic part
-    ``a2 r^2 + a1 r = R`` and ``(R / a3)^(1/3)``, ``(R / a4)^(1/4)``. The polynomial is increasing
+    ``a2 r^2 + a1 r = R`` and ``(R / a3)^(1/3)``, ``(R / a4)^(1/4)`` (the last two only where
+    ``R > 1``, where the cubic/quartic terms may dominate). The polynomial is increasing
     and convex on ``r >= 0``, so from an upper bound the iterates decrease monotonically to the
-    root (no overshoot, no divergence).
+    root (no overshoot, no divergence). A coordinate stops once the residual of its previous
+    iterate is at ``NEWTON_RTOL`` of its own ``R``.
+
+    The iteration runs on Python floats, one coordinate at a time: an arm has at most a few
+    dozen coordinates, and a scalar Newton step costs less than one of the ~20 numpy calls
+    of a vectorised step on such short arrays (29 -> 9 us for six coordinates, measured).
 
     ``derived``: ``(a1 * a1, 4 a2, 2 a2, 3 a3, 4 a4)`` when the caller has them cached (they
-    depend on the gains and the step only; the same products, so the same numbers)."""
+    depend on the gains and the step only)."""
     if derived is None:
         derived = (a1 * a1, 4.0 * a2, 2.0 * a2, 3.0 * a3, 4.0 * a4)
-    a1_sq, a2_x4, b2, b3, b4 = derived
-    r = 2.0 * R / (a1 + np.sqrt(a1_sq + a2_x4 * R) + _TINY)
-    r_max = float(R.max())
-    if r_max > 1.0:         # large errors: the cubic/quartic terms may dominate, tighter start
-        r = np.minimum(r, np.minimum(np.cbrt(R / a3_floor), np.sqrt(np.sqrt(R / a4_floor))))
-    tol = NEWTON_RTOL * r_max
-    for k in range(NEWTON_MAX_ITERATIONS):
-        p = r * (a1 + r * (a2 + r * (a3 + r * a4))) - R
-        r = r - p / (a1 + r * (b2 + r * (b3 + r * b4)) + _TINY)
-        # the iterates decrease monotonically: stop once the residual is at round-off
-        if k and float(np.abs(p).max()) <= tol:
-            break
-    return np.maximum(r, 0.0)
+    return _quartic_root_rows(_root_rows(a1, a2, a3, a4, a3_floor, a4_floor, derived),
+                              R.tolist())
+
+
+def _root_rows(a1, a2, a3, a4, a3_floor, a4_floor, derived) -> list[tuple[float, ...]]:
+    """Per coordinate, the floats :func:`_quartic_root_rows` reads (cached by the observer)."""
+    n = max(np.size(c) for c in (a1, a2, a3, a4))
+    cols = [np.broadcast_to(c, (n,)).tolist()
+            for c in (a1, a2, a3, a4, a3_floor, a4_floor, *derived[1:])]
+    return list(zip(*cols))
+
+
+def _quartic_root_rows(rows, R) -> np.ndarray:
+    """:func:`_quartic_root` on ``rows`` from :func:`_root_rows` and ``R`` a list of floats."""
+    out = []
+    for Ri, (c1, c2, c3, c4, f3, f4, c2x4, b2, b3, b4) in zip(R, rows):
+        if not Ri > 0.0:            # R = 0 (dead band) gives r = 0; NaN propagates
+            out.append(0.0 if Ri == 0.0 else Ri)
+            continue
+        r = 2.0 * Ri / (c1 + math.sqrt(c1 * c1 + c2x4 * Ri))
+        if Ri > 1.0:
+            r = min(r, (Ri / f3) ** (1.0 / 3.0), math.sqrt(math.sqrt(Ri / f4)))
+        tol = NEWTON_RTOL * Ri
+        for k in range(NEWTON_MAX_ITERATIONS):
+            p = r * (c1 + r * (c2 + r * (c3 + r * c4))) - Ri
+            r -= p / (c1 + r * (b2 + r * (b3 + r * b4)))
+            if k and abs(p) <= tol:
+                break
+        out.append(0.0 if r < 0.0 else r)        # NaN propagates
+    return np.array(out)
 
 
 class SlidingModeObserver:
@@ -255,30 +281,37 @@ class SlidingModeObserver:
         a3_floor = np.maximum(a3, _COEFF_FLOOR)
         a4_floor = np.maximum(a4, _COEFF_FLOOR)
         derived = (a1 * a1, 4.0 * a2, 2.0 * a2, 3.0 * a3, 4.0 * a4)   # see _quartic_root
-        self._cache = (hk1, a1, a2, a3, a4, a3_floor, a4_floor, jump, threshold, a2_inner,
-                       derived)
+        outer_rows = _root_rows(a1, a2, a3, a4, a3_floor, a4_floor, derived)
+        if a2_inner is None:
+            inner_rows = None
+        else:
+            # inside the layer: no sig^(1/2) term (a1 = 0), the secants join a2
+            zero = np.zeros_like(a1)
+            inner_rows = _root_rows(zero, a2_inner, a3, a4, a3_floor, a4_floor,
+                                    (zero, 4.0 * a2_inner, 2.0 * a2_inner, 3.0 * a3, 4.0 * a4))
+        self._cache = (hk1, jump, threshold, outer_rows, inner_rows)
         self._cache_h = h
         return self._cache
 
     def _implicit_step(self, h, x2_target, x2_hat, d_hat, accel):
-        hk1, a1, a2, a3, a4, a3_floor, a4_floor, jump, threshold, a2_inner, derived = \
-            self._coefficients(h)
+        hk1, jump, threshold, outer_rows, inner_rows = self._coefficients(h)
         mu = self.gains.mu
         c = x2_target - x2_hat - h * (accel + d_hat)
         ac = np.abs(c)
         outer = ac > threshold
         sc = np.sign(c)
-        if a2_inner is None:
-            if not outer.any():
+        if inner_rows is None:
+            if not any_true(outer):
                 # every coordinate in the dead band: e+ = 0, d_hat absorbs the whole residual
                 return x2_target, d_hat + c / h
             R = np.where(outer, ac - jump, 0.0)
-            r = _quartic_root(a1, a2, a3, a4, R, a3_floor, a4_floor, derived)
+            r = _quartic_root_rows(outer_rows, R.tolist())
             phi1_y = sc * (r * (1.0 + mu * (r * r)))               # Phi1(e+)
         else:
             R = np.where(outer, ac - jump, ac)
-            r = _quartic_root(np.where(outer, a1, 0.0), np.where(outer, a2, a2_inner), a3, a4,
-                              R, a3_floor, a4_floor)
+            rows = [o if is_outer else i
+                    for o, i, is_outer in zip(outer_rows, inner_rows, outer.tolist())]
+            r = _quartic_root_rows(rows, R.tolist())
             r_lin = np.where(outer, 1.0, r / np.sqrt(self.gains.phi))
             phi1_y = sc * (r * (r_lin + mu * (r * r)))
         y = sc * (r * r)                                           # e+ = x2 - x2_hat+
@@ -290,9 +323,9 @@ class SlidingModeObserver:
         """Advance over the sample interval that just ended (see module docstring)."""
         n = self.n
         dt = check_dt(dt)
-        qd = check_vector("qd", qd, n)
-        F = check_vector("F", F, n)
-        u = check_vector("u", u, n)
+        qd = as_vector("qd", qd, n)       # finiteness: checked on the result (as_vector)
+        F = as_vector("F", F, n)
+        u = as_vector("u", u, n)
         F_prev = F if state.F_prev is None else state.F_prev
         x2_hat, d_hat = state.x2_hat, state.d_hat
         steps = self.gains.substeps
@@ -313,7 +346,8 @@ class SlidingModeObserver:
                 accel = F_prev + ((j - 0.5) / steps) * dF + u
                 x2_hat, d_hat = self._implicit_step(h, target, x2_hat, d_hat, accel)
         if not (all_finite(x2_hat) and all_finite(d_hat)):
-            raise ValueError("observer: non-finite estimate (inputs out of numeric range)")
+            blame_nonfinite((("qd", qd), ("F", F), ("u", u)),
+                            "observer: non-finite estimate (inputs out of numeric range)")
         new_state = ObserverState(frozen(x2_hat), frozen(d_hat), frozen(qd.copy()),
                                   frozen(F.copy()))
         return ObserverOutput(d_hat=d_hat, qd_hat=x2_hat), new_state

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NoReturn
 
 import numpy as np
 
@@ -59,6 +59,12 @@ def sig(x: np.ndarray, power: float | np.ndarray, phi: float | np.ndarray = 0.0)
 
 # --------------------------------------------------------------------------- input checks
 _ALL = np.logical_and.reduce
+_ANY = np.logical_or.reduce
+
+
+def any_true(x: np.ndarray) -> bool:
+    """``x.any()`` (any non-zero entry) without the ``ndarray.any`` Python wrapper."""
+    return bool(_ANY(x, axis=None))
 
 
 def all_finite(x: np.ndarray) -> bool:
@@ -69,12 +75,32 @@ def all_finite(x: np.ndarray) -> bool:
 
 def check_vector(name: str, value, n: int) -> np.ndarray:
     """A finite float vector of shape (n,), else DimensionError / ValueError naming ``name``."""
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != (n,):
-        raise DimensionError(f"{name}: expected shape ({n},), got {arr.shape}")
+    arr = as_vector(name, value, n)
     if not all_finite(arr):
         raise ValueError(f"{name}: expected finite values, got {arr}")
     return arr
+
+
+def as_vector(name: str, value, n: int) -> np.ndarray:
+    """A float vector of shape (n,), else DimensionError naming ``name``.
+
+    The per-tick steps check only shapes on the way in: every input flows into the command,
+    so one finiteness check of the result catches a non-finite input, and only then
+    :func:`blame_nonfinite` looks for the input to name (a dozen checks fewer per tick).
+    """
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n,):
+        raise DimensionError(f"{name}: expected shape ({n},), got {arr.shape}")
+    return arr
+
+
+def blame_nonfinite(inputs, fallback: str) -> NoReturn:
+    """Raise ValueError naming the first non-finite ``(name, array)`` of ``inputs`` (``None``
+    arrays skipped), or with ``fallback`` when every input is finite."""
+    for name, arr in inputs:
+        if arr is not None and not all_finite(arr):
+            raise ValueError(f"{name}: expected finite values, got {arr}")
+    raise ValueError(fallback)
 
 
 def check_dt(dt) -> float:
@@ -89,12 +115,13 @@ def check_dt(dt) -> float:
 
 
 def check_terms(terms, n: int, *, need_B: bool = True) -> None:
-    """Check the parts of ``ModelTerms`` a law reads (``F`` always, ``B`` when ``need_B``)."""
+    """Check the parts of ``ModelTerms`` a law reads: the shape of ``F``, and shape and
+    finiteness of ``B`` when ``need_B``. ``F`` enters the command additively, so its
+    finiteness is checked through the command (name it in ``saturate_command``'s ``inputs``);
+    ``B`` only multiplies, and a saturating actuator could clip what it does to ``tau_c``."""
     F = terms.F
     if F.shape != (n,):
         raise DimensionError(f"terms.F: expected shape ({n},), got {F.shape}")
-    if not all_finite(F):
-        raise ValueError(f"terms.F: expected finite values, got {F}")
     if need_B:
         B = terms.B
         if B.shape != (n, n):
@@ -118,13 +145,20 @@ class Reference:
     qd_d: np.ndarray | None = None
     qdd_d: np.ndarray | None = None
 
-    def resolve(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Checked ``(q_d, qd_d, qdd_d)`` arrays of shape (n,), zeros for missing entries."""
-        q_d = check_vector("reference.q_d", self.q_d, n)
-        qd_d = np.zeros(n) if self.qd_d is None else check_vector("reference.qd_d", self.qd_d, n)
-        qdd_d = (np.zeros(n) if self.qdd_d is None
-                 else check_vector("reference.qdd_d", self.qdd_d, n))
+    def resolve(self, n: int, *, finite: bool = True
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(q_d, qd_d, qdd_d)`` arrays of shape (n,), zeros for missing entries; checked
+        finite unless ``finite=False`` (a law that guards its command instead, see
+        :func:`as_vector`)."""
+        conv = check_vector if finite else as_vector
+        q_d = conv("reference.q_d", self.q_d, n)
+        qd_d = np.zeros(n) if self.qd_d is None else conv("reference.qd_d", self.qd_d, n)
+        qdd_d = np.zeros(n) if self.qdd_d is None else conv("reference.qdd_d", self.qdd_d, n)
         return q_d, qd_d, qdd_d
+
+    def named(self, q_d, qd_d, qdd_d) -> tuple:
+        """``(name, array)`` pairs of resolved arrays, for :func:`blame_nonfinite`."""
+        return (("reference.q_d", q_d), ("reference.qd_d", qd_d), ("reference.qdd_d", qdd_d))
 
 
 # --------------------------------------------------------------------------- output
@@ -159,25 +193,28 @@ class SaturationResult:
 
 
 def saturate_command(terms, saturate: Saturator, *, u_c: np.ndarray | None = None,
-                     tau_c: np.ndarray | None = None) -> SaturationResult:
+                     tau_c: np.ndarray | None = None, inputs=()) -> SaturationResult:
     """Round trip of a command through the actuator limits.
 
     Give exactly one of ``u_c`` (virtual input; ``tau_c = B u_c``) or ``tau_c`` (generalized
     forces; ``u_c = B^-1 tau_c``). ``saturate(tau_c)`` must return a finite (n,) vector. When it
     changes nothing (within ``SAT_ATOL``/``SAT_RTOL``) ``u = u_c`` and ``delta_u = 0`` exactly;
     otherwise ``u = B^-1 tau`` by a linear solve. Non-finite commands raise ValueError so
-    that nothing non-finite ever leaves a law.
+    that nothing non-finite ever leaves a law; the message names the first non-finite of
+    ``inputs`` (``(name, array)`` pairs: what the law computed the command from), if any.
     """
     if (u_c is None) == (tau_c is None):
         raise ValueError("saturate_command: give exactly one of u_c or tau_c")
     if u_c is not None:
         if not all_finite(u_c):
-            raise ValueError(f"u_c: the law produced a non-finite command {u_c}")
+            blame_nonfinite(inputs, f"u_c: the law produced a non-finite command {u_c}")
         tau_c = terms.B @ u_c
     else:
         if not all_finite(tau_c):
-            raise ValueError(f"tau_c: the law produced a non-finite command {tau_c}")
+            blame_nonfinite(inputs, f"tau_c: the law produced a non-finite command {tau_c}")
         u_c = terms.solve(tau_c)
+        if not all_finite(u_c):
+            raise ValueError(f"u_c: B^-1 tau_c is not finite ({u_c}); terms.B is singular")
     n = tau_c.shape[0]
     tau = np.asarray(saturate(tau_c), dtype=float)
     if tau.shape != (n,):
@@ -185,8 +222,10 @@ def saturate_command(terms, saturate: Saturator, *, u_c: np.ndarray | None = Non
     if not all_finite(tau):
         raise ValueError(f"saturate: returned non-finite generalized forces {tau}")
     saturated = np.abs(tau - tau_c) > SAT_ATOL + SAT_RTOL * np.abs(tau_c)
-    if saturated.any():
+    if any_true(saturated):
         u = terms.solve(tau)
+        if not all_finite(u):
+            raise ValueError(f"u: B^-1 tau is not finite ({u}); terms.B is singular")
         delta_u = u - u_c
     else:
         u = u_c

@@ -63,8 +63,8 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..params import ParamSpec, parse_params
-from .common import (PHI_MIN, ControlOutput, Reference, Saturator, all_finite, check_dt,
-                     check_state_dim, check_terms, check_vector, frozen, output_from,
+from .common import (PHI_MIN, ControlOutput, Reference, Saturator, all_finite, any_true,
+                     as_vector, check_dt, check_state_dim, check_terms, frozen, output_from,
                      saturate_command)
 
 PREFIX = "dosmc."
@@ -181,7 +181,7 @@ def sliding_surface(e: np.ndarray, ed: np.ndarray, alpha, beta, nu: float, delta
     lin = alpha * e
     sig_nu = sgn_e * ae ** nu
     near = ae < delta
-    if not near.any():                               # all |e| >= delta: plain sig^nu
+    if not any_true(near):                               # all |e| >= delta: plain sig^nu
         s_nu = sig_nu
         slope = nu * ae ** (nu - 1.0)
     else:
@@ -258,9 +258,9 @@ class Dosmc:
         n = self.n
         g = self.gains
         dt = check_dt(dt)
-        q = check_vector("q", q, n)
-        qd = check_vector("qd", qd, n)
-        q_d, qd_d, qdd_d = reference.resolve(n)
+        q = as_vector("q", q, n)
+        qd = as_vector("qd", qd, n)
+        q_d, qd_d, qdd_d = reference.resolve(n, finite=False)
         check_terms(terms, n)
         e = q - q_d
         ed = qd - qd_d
@@ -272,12 +272,15 @@ class Dosmc:
         u_c = qdd_d - terms.F - (g.beta * sdot_nu + g.alpha * ed + g.kappa1 * s
                                  + g.kappa2 * power)
         if d_hat is not None:
-            u_c = u_c - check_vector("d_hat", d_hat, n)
+            d_hat = as_vector("d_hat", d_hat, n)
+            u_c = u_c - d_hat
         zeta = state.zeta
         if self.use_saturation_law:
             u_c = u_c + g.k_zeta * zeta
-        result = saturate_command(terms, self.saturate, u_c=u_c)
-        if self.use_saturation_law and (result.saturated.any() or zeta.any()):
+        inputs = (("q", q), ("qd", qd), *reference.named(q_d, qd_d, qdd_d),
+                  ("terms.F", terms.F), ("d_hat", d_hat))
+        result = saturate_command(terms, self.saturate, u_c=u_c, inputs=inputs)
+        if self.use_saturation_law and (any_true(result.saturated) or any_true(zeta)):
             zeta_next = self._zeta_update(zeta, result.delta_u, s, dt)
             if not all_finite(zeta_next):
                 raise ValueError("dosmc: non-finite saturation-law state")

@@ -28,8 +28,8 @@ import numpy as np
 
 from ..errors import ConfigError, DimensionError
 from ..params import ParamSpec, parse_params
-from .common import (ControlOutput, Reference, Saturator, all_finite, check_dt, check_state_dim,
-                     check_terms, check_vector, frozen, output_from, saturate_command)
+from .common import (ControlOutput, Reference, Saturator, as_vector, check_dt, check_state_dim,
+                     check_terms, frozen, output_from, saturate_command)
 
 PREFIX = "gc_pid."
 
@@ -103,22 +103,22 @@ class GcPid:
         n = self.n
         g = self.gains
         dt = check_dt(dt)
-        q = check_vector("q", q, n)
-        qd = check_vector("qd", qd, n)
-        q_d, qd_d, _ = reference.resolve(n)
+        q = as_vector("q", q, n)
+        qd = as_vector("qd", qd, n)
+        q_d, qd_d, _ = reference.resolve(n, finite=False)
         check_terms(terms, n)
         G = terms.G
         if G.shape != (n,):
             raise DimensionError(f"terms.G: expected shape ({n},), got {G.shape}")
-        if not all_finite(G):
-            raise ValueError(f"terms.G: expected finite values, got {G}")
         e = q - q_d
         ed = qd - qd_d
         xi = state.integral
         tau_c = G - g.kp * e - g.kd * ed - g.ki * xi
         if g.elastic_compensation:
             tau_c = tau_c + terms.Kq
-        result = saturate_command(terms, self.saturate, tau_c=tau_c)
+        inputs = (("q", q), ("qd", qd), *reference.named(q_d, qd_d, None), ("terms.G", G),
+                  ("terms.Kq", terms.Kq if g.elastic_compensation else None))
+        result = saturate_command(terms, self.saturate, tau_c=tau_c, inputs=inputs)
         if g.anti_windup and result.saturated.any():
             unwinds = (result.tau_c - result.tau) * e > 0.0
             increment = np.where(~result.saturated | unwinds, e, 0.0)

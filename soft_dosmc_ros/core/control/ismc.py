@@ -33,8 +33,8 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..params import ParamSpec, parse_params
-from .common import (ControlOutput, Reference, Saturator, check_dt, check_state_dim,
-                     check_terms, check_vector, frozen, output_from, saturate_command, sgn)
+from .common import (ControlOutput, Reference, Saturator, as_vector, check_dt, check_state_dim,
+                     check_terms, frozen, output_from, saturate_command, sgn)
 
 PREFIX = "ismc."
 
@@ -111,16 +111,18 @@ class Ismc:
         n = self.n
         g = self.gains
         dt = check_dt(dt)
-        q = check_vector("q", q, n)
-        qd = check_vector("qd", qd, n)
-        q_d, qd_d, qdd_d = reference.resolve(n)
+        q = as_vector("q", q, n)
+        qd = as_vector("qd", qd, n)
+        q_d, qd_d, qdd_d = reference.resolve(n, finite=False)
         check_terms(terms, n)
         e = q - q_d
         ed = qd - qd_d
         xi = state.integral
         s = ed + g.k1 * e + g.k2 * xi
         u_c = (qdd_d - terms.F - g.k1 * ed - g.k2 * e - g.k_s * s - g.eta * sgn(s, g.phi))
-        result = saturate_command(terms, self.saturate, u_c=u_c)
+        inputs = (("q", q), ("qd", qd), *reference.named(q_d, qd_d, qdd_d),
+                  ("terms.F", terms.F))
+        result = saturate_command(terms, self.saturate, u_c=u_c, inputs=inputs)
         if g.anti_windup and result.saturated.any():
             unwinds = (result.tau_c - result.tau) * e > 0.0
             increment = np.where(~result.saturated | unwinds, e, 0.0)

@@ -29,7 +29,7 @@ from numpy.polynomial.legendre import leggauss
 
 from ..errors import DimensionError
 from .pcc import _scale13, local_jets_first, local_jets_rates, local_transform
-from .terms import ModelTerms
+from .terms import ModelTerms, solve_square
 
 _TRACKED_ALL = [0, 1, 3]   # columns of the 4x4 transform: R e_x, R e_y, position
 
@@ -439,13 +439,13 @@ class Arm:
         B, Cqd, G = B[0], Cqd[0], G[0]
         Kq = self.K * q
         Dqd = self.D * qd
-        F = -np.linalg.solve(B, Cqd + G + Kq + Dqd)
+        F = -solve_square(B, Cqd + G + Kq + Dqd)
         return ModelTerms(B=B, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, F=F)
 
     def accelerations(self, q, qd, tau_q) -> np.ndarray:
         """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)`` with one solve (the plant's hot path)."""
         B, Cqd, G = self._terms_batch(np.asarray(q, float)[None], np.asarray(qd, float)[None])
-        return np.linalg.solve(B[0], tau_q - Cqd[0] - G[0] - self.K * q - self.D * qd)
+        return solve_square(B[0], tau_q - Cqd[0] - G[0] - self.K * q - self.D * qd)
 
     def F(self, q, qd) -> np.ndarray:
         """Drift of the state form (3): ``-B^-1 (C qd + G + K q + D qd)``."""
