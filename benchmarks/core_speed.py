@@ -9,7 +9,8 @@ median what the machine allowed. Figures:
   a batch of 1000 states, one observer + DOSMC step including the model terms;
 - IK of 2 segments from mocap frames plus the velocity update (experiment arm);
 - the 25 s two-segment paper simulation, closed loop with DOSMC, 1 kHz plant substeps
-  (the scenario's 500 Hz chain), as a real-time factor.
+  (the scenario's 500 Hz chain), as a real-time factor, and the floor that the best times
+  put under it (one model evaluation per plant step plus one control step per tick).
 """
 from __future__ import annotations
 
@@ -93,6 +94,18 @@ def main(argv=None) -> int:
     print("|---|---|---|---|")
     for name, (median, best), target in rows:
         print(f"| {name} | {median:.1f} us | {best:.1f} us | {target} |")
+    # The least the simulation row can cost: one model evaluation per plant step and one
+    # observer + DOSMC tick per chain period, at the best times above (IK, emulated mocap,
+    # the ground-truth disturbance and the loop itself not even counted).
+    plant_steps = int(round(sim2.duration_s / sim2.plant.internal_dt))
+    ticks = int(round(sim2.duration_s * sim2.rate_hz))
+    best = {name: b for name, (_, b), _ in rows}
+    best_eval, best_step = best["B, C qd, G (6 coords)"], best["observer + DOSMC step incl. terms"]
+    floor_s = (plant_steps * best_eval + ticks * best_step) * 1e-6
+    print(f"\nfloor of the 25 s simulation from the best times: {plant_steps} plant evaluations "
+          f"x {best_eval:.1f} us + {ticks} control ticks x {best_step:.1f} us = {floor_s:.2f} s, "
+          f"at most {sim2.duration_s / floor_s:.1f}x real time (10x needs <= "
+          f"{sim2.duration_s / 10.0:.2f} s)\n")
     if not args.skip_sim:
         t0 = time.perf_counter()
         run_closed_loop(sim2, "dosmc")
