@@ -157,6 +157,8 @@ class Arm:
         gw = w / 2.0
         tracked = _TRACKED_ALL if any(s.cross_section_radius_m > 0 for s in self.segments) else [3]
         self._cols = tracked
+        # the position column alone (line masses) is a slice: views instead of gathered copies
+        self._col_index = slice(3, 4) if tracked == [3] else tracked
         weights = []
         for seg in self.segments:
             rot = seg.mass_kg * seg.cross_section_radius_m ** 2 / 4.0
@@ -383,11 +385,11 @@ class Arm:
                 tip += [own[:, nq], Tdd[:, nq, None], Td[:, None]]
                 left = np.concatenate(tip, axis=1)
             p += k
-        cols = self._cols
-        V = T_all[..., :3, :][..., cols]
-        J = dT_all[..., :3, :][..., cols]                  # (M, n, N, 3, c), contiguous
-        Acc = Tdd_all[..., :3, :][..., cols]
-        Jd = Jd_all[..., :3, :][..., cols] if jdot else None
+        cols = self._col_index
+        V = T_all[..., :3, cols]
+        J = dT_all[..., :3, cols]                          # (M, n, N, 3, c)
+        Acc = Tdd_all[..., :3, cols]
+        Jd = Jd_all[..., :3, cols] if jdot else None
         return V, J, Acc, Jd
 
     def _jdot_segment(self, Jd, i, nodes, left, p, L, dL, dLd, Ld, dXd_prev):

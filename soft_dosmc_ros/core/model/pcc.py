@@ -204,6 +204,7 @@ _FEATURES, _FLAT = _build_feature_matrix()
 _N_FIRST = 16 * 4                       # value + (a, b, l) first derivatives
 _FEATURES_FIRST = _FEATURES[:, :_N_FIRST]
 _POW = np.arange(5.0)
+_MAX = np.maximum.reduce          # x.max() without the ndarray method's Python wrapper
 
 
 # Taylor table for the 13 function values a feature needs: [1, f1, f1', f1'', g1, g1', g1'',
@@ -241,7 +242,7 @@ def _jets(a, b, ell, d, first_only: bool = False, scale13=None) -> np.ndarray:
     if scale13 is None:
         scale13 = _scale13(d)
     x = (a * a + b * b) / (d * d)
-    if x.size and x.max() < _X_SERIES_ONLY:
+    if x.size and _MAX(x, axis=None) < _X_SERIES_ONLY:
         fx = _powers(x, _N_TAYLOR) @ _TAYLOR13
     else:
         fx = np.moveaxis(bend_functions(x), 0, -1)[..., _ORDER13 - 1]
