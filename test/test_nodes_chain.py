@@ -445,9 +445,9 @@ def test_pressure_watchdog_nan_and_finite(start_node, listener, scenario):
     nan_delays = best_of_three(nan_trial, lambda delay: delay < 0.09)
     assert min(nan_delays) < 0.09, f"NaN vented after {nan_delays} s"
 
-    # valid again, then the source dies: the default watchdog (80 ms, checked every quarter
-    # period) vents within the required 100 ms of the last tau; one period of slack for
-    # delivery and scheduling. While stale it keeps venting at about the control rate.
+    # valid again, then the source dies: the default watchdog (80 ms, checked every 5 ms)
+    # vents within the required 100 ms of the last tau; one period of slack for delivery and
+    # scheduling. While stale it keeps venting at about the control rate.
     def stale_trial():
         resumed = time.monotonic()
         last = stream(0.3)

@@ -10,18 +10,22 @@ Every valid ``tau`` is mapped and published at once (event-driven, no added dela
 * a non-finite or malformed ``tau`` publishes the vent command (all zeros) at once and does
   not count as a valid input for the watchdog;
 * watchdog on the steady clock (``time.monotonic``, independent of ``use_sim_time``): once a
-  valid ``tau`` has been seen, if none arrives for ``pressure.watchdog_timeout_s`` (0.1 s) the
-  node publishes the safe command (``pressure.on_stale``: ``vent`` = zeros, default, or
-  ``hold`` = the last valid command) immediately and then every ``1 / scenario.rate_hz`` until
-  valid ``tau`` returns; the check runs every quarter period, so the safe command follows the
-  last valid ``tau`` within ``timeout + period / 4``. Before the first valid ``tau`` nothing is
+  valid ``tau`` has been seen, if none arrives for ``pressure.watchdog_timeout_s`` (0.08 s)
+  the node publishes the safe command (``pressure.on_stale``: ``vent`` = zeros, default, or
+  ``hold`` = the last valid command) immediately and then every ``1 / scenario.rate_hz``
+  (to the check's granularity) until valid ``tau`` returns. The check runs every
+  ``min(1 / scenario.rate_hz, timeout / 16)`` (5 ms at 100 Hz with the default timeout, never
+  under 0.1 ms), so the safe command follows the last valid ``tau`` within ``timeout +
+  check`` (85 ms). A check every quarter period, as this node first did, cost 400 wake-ups a
+  second at 100 Hz and 2000 at 500 Hz for a deadline that the timeout sets anyway.
+  Before the first valid ``tau`` nothing is
   published (the pressure driver starts vented and has its own watchdog; unsolicited commands
   would also confuse a lockstep simulation);
 * no non-finite value is ever published (each outgoing command is checked; vent otherwise);
 * on shutdown (SIGINT/SIGTERM) the vent command is published and its delivery awaited.
 
 Parameters: ``/**`` ``scenario.rate_hz``, ``scenario.controlled_segments``, ``arm.*``; own
-``pressure.base_pressure_bar`` (0.0), ``pressure.watchdog_timeout_s`` (0.1),
+``pressure.base_pressure_bar`` (0.0), ``pressure.watchdog_timeout_s`` (0.08),
 ``pressure.on_stale`` (vent | hold); ``topics.*``. All start-up only.
 
 Run: ``python -m soft_dosmc_ros.nodes.pressure_node --ros-args --params-file FILE``.
@@ -86,8 +90,8 @@ class PressureNode(SoftArmNode):
         self.published = None
         self.counts = {"commands": 0, "invalid_tau": 0, "vented_invalid": 0, "stale_events": 0,
                        "safe_commands": 0, "non_finite_blocked": 0}
-        check = min(self.period_ns, self.timeout_ns) / 4.0 * 1e-9
-        self.every(check, self._watchdog, steady=True, name="watchdog")
+        self.check_ns = max(min(self.period_ns, self.timeout_ns // 16), 100_000)
+        self.every(self.check_ns * 1e-9, self._watchdog, steady=True, name="watchdog")
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add_watch(self.watches["generalized_forces"])
         self.diagnostics.add_task(self._diag)
@@ -151,8 +155,8 @@ class PressureNode(SoftArmNode):
             self.get_logger().warn(f"no valid generalized forces for "
                                    f"{(now - self.last_valid_ns) * 1e-9:.3f} s: "
                                    f"{'holding' if self.hold else 'venting'}")
-        elif now - self.last_safe_ns < self.period_ns * 0.9:
-            return
+        elif now - self.last_safe_ns < self.period_ns - self.check_ns // 2:
+            return                  # repeat at the control rate, to the check's granularity
         self.last_safe_ns = now
         self._publish(self._safe_command())
         self.counts["safe_commands"] += 1
