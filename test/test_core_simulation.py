@@ -9,7 +9,7 @@ from scipy.integrate import solve_ivp
 
 from soft_dosmc_ros.core.actuation.mapper import PressureMapper
 from soft_dosmc_ros.core.estimation.configuration import ConfigurationEstimator
-from soft_dosmc_ros.core.errors import ConfigError
+from soft_dosmc_ros.core.errors import ConfigError, SimulationError
 from soft_dosmc_ros.core.simulation.closed_loop import make_plant
 from soft_dosmc_ros.core.simulation.metrics import compute_metrics
 from soft_dosmc_ros.core.simulation.mocap import MocapEmulator
@@ -176,3 +176,23 @@ def test_scenario_mocap_input_maps_segments_to_topics_as_ik_node_subscribes():
                                              topics={"mocap_pattern": "/vrpn/pose"})
     with pytest.raises(ConfigError, match=r"topics\.mocap_pattern: .*'/vrpn/pose'"):
         load_scenario(doc)
+
+
+@pytest.mark.parametrize("integrator", ["semi_implicit_euler", "rk4"])
+def test_plant_refuses_to_integrate_past_zero_segment_length(integrator):
+    """Within its input limits the paper's 1-segment arm can be compressed through zero
+    length (|tau_dL| <= 15 N against 1 N/m); advance must raise, naming the segment, rather
+    than return the non-finite states that follow. A state inside the range passes."""
+    sc = load_scenario(CONFIG / "paper_sim_1seg.yaml")
+    plant = make_plant(sc)
+    plant = SimulatedPlant(plant.arm, disturbance=plant.disturbance, internal_dt=1e-3,
+                           integrator=integrator)
+    state = plant.initial_state()
+    _, state = plant.advance(state, np.array([0.0, 0.0, 15.0]), 0.1)     # stretching: fine
+    assert np.isfinite(state.q).all() and state.q[2] > 0.0
+    state = plant.initial_state()
+    compress = np.array([0.0, 0.0, -15.0])
+    with pytest.raises(SimulationError, match=r"seg1 length .* positive length"):
+        for k in range(1, 1001):
+            _, state = plant.advance(state, compress, k * 0.002)
+    assert state.q[2] > -1.0 and np.isfinite(state.q).all()     # the last state returned

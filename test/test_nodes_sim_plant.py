@@ -281,3 +281,21 @@ def test_lockstep_rate_mismatch_is_a_config_error(start_node):
                       ros_args=["-p", "lockstep:=true"])
     assert proc.wait(20.0) == 2
     assert "plant.mocap.rate_hz" in proc.log()
+
+
+def test_arm_leaving_the_model_range_is_a_fatal_exit(start_node, listener):
+    """The paper's 1-segment simulation allows |tau_dL| <= 15 N against a stiffness of 1 N/m:
+    holding the compressive limit shortens the segment through zero length within a fraction
+    of a second. The plant must then say so and exit 1, not keep ticking on NaN."""
+    from std_msgs.msg import Float64MultiArray
+    from soft_dosmc_ros.nodes.conversions import float_array
+
+    document = yaml.safe_load((REPO / "config" / "paper_sim_1seg.yaml").read_text())
+    proc = start_node(NODE, name=NODE, params=document,
+                      ros_args=["-p", "plant.command_timeout_s:=5.0"])
+    listener.wait_for_subscribers(CMD, Float64MultiArray)
+    listener.publish(CMD, float_array(np.array([0.0, 0.0, -15.0])))
+    assert proc.wait(20.0) == 1, proc.tail()
+    log = proc.log()
+    assert "seg1 length" in log and "the model needs a positive length" in log, proc.tail()
+    assert log.count("stopping the simulation") == 1

@@ -1,4 +1,4 @@
-"""Exceptions of the core. Both derive from ``ValueError`` so callers may catch either."""
+"""Exceptions of the core. All derive from ``ValueError`` so callers may catch any of them."""
 
 
 class ConfigError(ValueError):
@@ -10,3 +10,8 @@ class ConfigError(ValueError):
 
 class DimensionError(ValueError):
     """An array argument has the wrong shape; the message names the argument and both shapes."""
+
+
+class SimulationError(ValueError):
+    """The simulated arm left the range where its model holds (a non-finite state, a segment
+    shortened to zero length, a singular inertia); the message says when and how."""

@@ -772,6 +772,16 @@ class SoftArmNode(Node):
         """Ask :func:`run_node` to stop spinning (e.g. after a fatal condition)."""
         self._shutdown_requested.set()
 
+    #: process exit status :func:`run_node` returns for this node (set by :meth:`fail`)
+    exit_code = 0
+
+    def fail(self, message: str, code: int = 1) -> None:
+        """A fatal condition: log ``message`` once, stop spinning, exit with ``code``."""
+        if not self.exit_code:
+            self.exit_code = code
+            self.get_logger().fatal(message)
+        self.request_shutdown()
+
     @property
     def shutdown_requested(self) -> bool:
         return self._shutdown_requested.is_set()
@@ -867,6 +877,7 @@ def run_nodes(node_classes: Sequence[Callable[..., Node]], args: Optional[Sequen
             for node in nodes:
                 node.get_logger().info(
                     f"shutdown requested by {signal.Signals(latch.signum).name}")
+        code = max((getattr(node, "exit_code", 0) for node in nodes), default=0)
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
     except Exception as error:  # noqa: BLE001

@@ -45,6 +45,11 @@ length is replaced by the vent command; with no command for ``command_timeout_s`
 vents until the next one. The emulated ``mocap.latency_s`` is not added in this mode: the real
 graph's latency takes its place. Stamps are ROS (system) time.
 
+In both modes, a simulated arm that leaves its model's range (``SimulationError``: a segment
+shortened to zero length, a non-finite state) stops the node with a fatal log line saying
+when and how, and exit status 1, so that ``run_sim.sh`` reports the failure instead of a
+graph whose plant silently stopped publishing.
+
 Lockstep protocol (``plant.mode: lockstep``), with ``t_k = k / rate`` and stamps = ``t_k``:
 
 1. start: wait until ``pressure_command`` has a publisher and every mocap topic a subscriber,
@@ -92,7 +97,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from ..core.config import Section
-from ..core.errors import ConfigError
+from ..core.errors import ConfigError, SimulationError
 from ..core.model import arm_from_section
 from ..core.params import ParamSpec
 from ..core.simulation.closed_loop import make_plant
@@ -224,7 +229,8 @@ class SimPlantNode(SoftArmNode):
                                            "/soft_arm/ground_truth/disturbance"), CONTROL_QOS)
         self.command_topic = self.declare_topic("pressure_command", "/soft_arm/pressure_command")
         self.reference_topic = self.declare_topic("reference", "/soft_arm/reference")
-        self.command_sub = self.subscribe(Float64MultiArray, self.command_topic, self._on_command,
+        self.command_sub = self.subscribe(Float64MultiArray, self.command_topic,
+                                          self._stops_on_failure(self._on_command),
                                           CONTROL_QOS, watch_name="pressure_command",
                                           watch_timeout_s=None if self.lockstep
                                           else self.cfg["command_timeout_s"])
@@ -247,7 +253,8 @@ class SimPlantNode(SoftArmNode):
         if self.lockstep:
             self.clock_pub = self.create_publisher(Clock, "/clock", CONTROL_QOS)
             self.reference_sub = self.create_subscription(
-                JointState, self.reference_topic, self.guard(self._on_reference, "reference"),
+                JointState, self.reference_topic,
+                self.guard(self._stops_on_failure(self._on_reference), "reference"),
                 CONTROL_QOS)
             self.phase = "starting"
             self._matched_since: Optional[float] = None
@@ -266,18 +273,36 @@ class SimPlantNode(SoftArmNode):
                               self.reference_sub.topic_name):
                     requirements.setdefault(topic, 0)
                 self._gate = MatchGate(self, requirements)
-            self.every(0.002, self._lockstep_poll, steady=True, name="lockstep poll")
+            self.every(0.002, self._stops_on_failure(self._lockstep_poll), steady=True,
+                       name="lockstep poll")
         else:
             self._steady0 = time.monotonic_ns()
             self._ros0 = self.get_clock().now().nanoseconds
             self._last_command_ns: Optional[int] = None
-            self.every(self.dt, self._realtime_tick, steady=True, name="realtime tick")
+            self.every(self.dt, self._stops_on_failure(self._realtime_tick), steady=True,
+                       name="realtime tick")
         self.get_logger().info(
             f"{'lockstep' if self.lockstep else 'realtime'} plant of scenario '{sc.name}': "
             f"{self.plant.arm.n} coordinates, {self.m} actuators, mocap {self.rate_hz:g} Hz on "
             f"{', '.join(self.bodies)}, duration {self.duration_s:g} s, seed {sc.seed}")
 
     # ------------------------------------------------------------------ shared pieces
+
+    def _stops_on_failure(self, callback):
+        """``callback`` that turns a :class:`SimulationError` (the simulated arm left its
+        model's range) into a fatal exit with status 1, and does nothing once that happened:
+        every later tick would fail the same way, and a graph without a plant must not look
+        alive."""
+        def run(*args):
+            if self.exit_code:
+                return None
+            try:
+                return callback(*args)
+            except SimulationError as error:
+                self.fail(f"stopping the simulation at tick {self.k}: {error}")
+                return None
+        run.__qualname__ = getattr(callback, "__qualname__", "plant callback")
+        return run
 
     def _parse_command(self, msg: Float64MultiArray) -> np.ndarray:
         command = np.array(msg.data, dtype=float)

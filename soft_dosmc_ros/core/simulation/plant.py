@@ -11,6 +11,13 @@ default, one model evaluation per substep, which keeps the energy error bounded 
 lightly damped arm; classical RK4 is available for accuracy checks. The command is held
 between calls of :meth:`SimulatedPlant.advance`, which may end at any time (so a command
 that arrives with a latency splits a control interval exactly).
+
+The PCC model only holds while every segment has a positive length. Inputs within the
+limits can still leave that range (the paper's simulation: stiffness 1 N/m against
+``|tau_dL| <= 15 N`` compresses an uncontrolled extensible segment through zero length in
+a fraction of a second), after which the state turns non-finite. :meth:`advance` therefore
+checks the state it returns and raises :class:`~soft_dosmc_ros.core.errors.SimulationError`
+saying when and how the arm left the range, instead of integrating NaN.
 """
 from __future__ import annotations
 
@@ -20,6 +27,8 @@ from typing import Callable
 import numpy as np
 
 from ..actuation import PressureRegulator, RegulatorParams, RegulatorState
+from ..control.common import all_finite
+from ..errors import SimulationError
 from ..model import Arm
 
 Disturbance = Callable[[float], np.ndarray]
@@ -67,6 +76,12 @@ class SimulatedPlant:
         self.internal_dt = float(internal_dt)
         self.integrator = integrator
         self._A = self.actuation.A
+        # coordinate index and rest length of every extensible segment's dL
+        ext = [(arm.slices[i].start + 2, seg.length_m, seg.name)
+               for i, seg in enumerate(arm.segments) if seg.extensible]
+        self._dl_index = np.array([e[0] for e in ext], dtype=int)
+        self._rest_length = np.array([e[1] for e in ext])
+        self._dl_names = [e[2] for e in ext]
 
     @property
     def m(self) -> int:
@@ -101,20 +116,39 @@ class SimulatedPlant:
         command = np.asarray(command, dtype=float)
         remaining = until - t
         p_measured = p
-        while remaining > 1e-12:
-            h = min(self.internal_dt, remaining)
-            out, reg = self.regulator.step(reg, command, h, rng=rng)
-            p_next, p_measured = out.p_actual, out.p_measured
-            if self.integrator == "rk4":
-                q, qd = self._rk4(t, q, qd, p_next, h)
-            else:
-                qdd = self.accelerations(t, q, qd, p_next)
-                qd = qd + h * qdd
-                q = q + h * qd
-            p = p_next
-            t += h
-            remaining = until - t
+        try:
+            while remaining > 1e-12:
+                h = min(self.internal_dt, remaining)
+                out, reg = self.regulator.step(reg, command, h, rng=rng)
+                p_next, p_measured = out.p_actual, out.p_measured
+                if self.integrator == "rk4":
+                    q, qd = self._rk4(t, q, qd, p_next, h)
+                else:
+                    qdd = self.accelerations(t, q, qd, p_next)
+                    qd = qd + h * qdd
+                    q = q + h * qd
+                p = p_next
+                t += h
+                remaining = until - t
+        except np.linalg.LinAlgError as err:
+            raise SimulationError(f"simulated arm: singular inertia at t={t:.4f} s "
+                                  f"(q={np.array2string(q, precision=4)})") from err
+        self._check_range(until, q, qd)
         return p_measured, PlantState(until, q, qd, reg, p)
+
+    def _check_range(self, t: float, q: np.ndarray, qd: np.ndarray) -> None:
+        """Raise SimulationError unless the state is finite and every segment is longer than
+        zero (checked once per :meth:`advance`: a state that left the range turns non-finite
+        within a few substeps, so nothing is lost by not checking each one)."""
+        lengths = self._rest_length + q[self._dl_index]
+        if all_finite(q) and all_finite(qd) and not (lengths <= 0.0).any():
+            return
+        short = [f"{name} length {length:.3g} m" for name, length
+                 in zip(self._dl_names, lengths.tolist()) if not length > 0.0]
+        what = ("; ".join(short) + " (the model needs a positive length)") if short \
+            else "non-finite state"
+        raise SimulationError(f"simulated arm left the model's range by t={t:.4f} s: {what}; "
+                              f"q={np.array2string(q, precision=4)}")
 
     def _rk4(self, t, q, qd, p, h):
         f = self.accelerations
