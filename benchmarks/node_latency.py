@@ -9,8 +9,11 @@ in one ``chain_container`` process), on a private ROS_DOMAIN_ID, and listens in
 this process to the mocap of the last segment and to /soft_arm/pressure_command. For each
 pressure command, the latency is its arrival time minus the header stamp of the newest mocap
 frame received before it (both on the system clock: the plant stamps with the wall clock in
-real-time mode); the chain's own share is the arrival time of that frame here to the command. A *missed tick* is a mocap frame followed by the next one with no pressure
-command in between. CPU per node is user+system time from /proc over the measured window.
+real-time mode); the chain's own share is the arrival time of that frame here to the
+command. A *missed tick* is a mocap frame followed by the next one with no pressure command
+in between. CPU per node is user+system time from /proc over the measured window. If a node
+exits before the window ends (e.g. the plant stopping on a ``SimulationError`` because the
+real-time loop lost control of the arm), no figures are printed and the status is 1.
 """
 from __future__ import annotations
 
@@ -40,7 +43,11 @@ NODES = ("reference_node", "pressure_node", "controller_node", "observer_node", 
 
 
 def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    """User + system CPU time of a running process (nan once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        return float("nan")
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
@@ -121,6 +128,7 @@ def main(argv=None) -> int:
         t0 = time.time()
         time.sleep(args.duration)
         t1 = time.time()
+        died = {n: p.poll() for n, p in procs.items() if p.poll() is not None}
         cpu1 = {n: cpu_seconds(p.pid) for n, p in procs.items()}
         with lock:
             f = np.array(frames)
@@ -139,6 +147,14 @@ def main(argv=None) -> int:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+    if died:
+        # figures over a window in which part of the graph was gone would mislead
+        for name, code in died.items():
+            tail = (logs / f"{name}.log").read_text().strip().splitlines()[-3:]
+            print(f"{name} exited with status {code} during the measurement:")
+            print("\n".join("    " + line[:300] for line in tail))
+        print(f"no figures: the graph did not survive the run (node logs in {logs})")
+        return 1
     recv, stamps = f[:, 0], f[:, 1]
     lat, chain = [], []
     for tc in c:
