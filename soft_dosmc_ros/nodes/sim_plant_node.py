@@ -277,7 +277,6 @@ class SimPlantNode(SoftArmNode):
                        name="lockstep poll")
         else:
             self._steady0 = time.monotonic_ns()
-            self._ros0 = self.get_clock().now().nanoseconds
             self._last_command_ns: Optional[int] = None
             self.every(self.dt, self._stops_on_failure(self._realtime_tick), steady=True,
                        name="realtime tick")
@@ -404,10 +403,15 @@ class SimPlantNode(SoftArmNode):
             self.get_logger().warning(
                 f"no pressure_command for {self.cfg['command_timeout_s']} s: venting")
         now = self._elapsed_s()
+        # the frame is the state at `now` (steady clock, which the integration follows), stamped
+        # with the ROS clock read at the same instant: a stamp derived from the steady clock
+        # drifts from the system time that every other node compares it with whenever the
+        # system clock is slewed (0.5 % seen on this VM, 100 ms over a 30 s run)
+        stamp_ns = self.get_clock().now().nanoseconds
         if now > self.state.t:
             self.p_measured, self.state = self.plant.advance(self.state, self.command, now, self.rng)
         self.k += 1
-        self._publish_tick(self._ros0 + int(round(self.state.t * _NS)), self.state.t)
+        self._publish_tick(stamp_ns, self.state.t)
         if not self.done and self.state.t >= self.duration_s:
             self._sim_done()
 
