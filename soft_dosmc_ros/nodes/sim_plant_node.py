@@ -63,8 +63,8 @@ Lockstep protocol (``plant.mode: lockstep``), with ``t_k = k / rate`` and stamps
    arrives (after 3 consecutive misses the handshake is dropped with a warning).
    ``scripts/run_sim.sh`` turns it off: ``controller_node`` with ``sync_reference`` waits
    for the reference stamped ``t_k`` itself, so the handshake only adds two hops per tick;
-3. publish ground truth and the disturbance at t_k, ``pressure_measured``, then the mocap
-   frame of t_k (noise and drops from the shared rng, exactly as offline);
+3. publish the mocap frame of t_k (noise and drops from the shared rng, exactly as
+   offline), then ground truth and the disturbance at t_k and ``pressure_measured``;
 4. the answer: the first ``pressure_command`` arriving after the frame answers it
    (Float64MultiArray has no header, so arrival order is the matching rule). An incomplete
    frame (a body dropped) gets no answer offline (the estimator skips it), so with
@@ -318,9 +318,18 @@ class SimPlantNode(SoftArmNode):
         return command
 
     def _publish_tick(self, stamp_ns: int, t: float) -> bool:
-        """Ground truth, disturbance, measured pressure, then the mocap frame at plant time
-        ``t``; returns whether the frame is complete."""
+        """The mocap frame at plant time ``t``, then ground truth, disturbance and measured
+        pressure; returns whether the frame is complete. The frame goes first because the
+        chain waits for it; the ground truth (two model evaluations) is for evaluation only."""
         state = self.state
+        frame = self.mocap.capture(t, state.q, self.rng)
+        for i, pub in enumerate(self.mocap_pubs):
+            if not frame.valid[i]:
+                continue
+            msg = self.pose_msgs[i]
+            ns_to_stamp(stamp_ns, out=msg.header.stamp)
+            matrix_to_pose(frame.poses[i], out=msg.pose)
+            pub.publish(msg)
         stamp = ns_to_stamp(stamp_ns)
         self.truth_pub.publish(joint_state(self.full_names, stamp, position=state.q,
                                            velocity=state.qd))
@@ -330,14 +339,6 @@ class SimPlantNode(SoftArmNode):
         d_true = qdd[self.idx] - nominal.F - nominal.solve(tau)
         self.disturbance_pub.publish(joint_state(self.controlled_names, stamp, effort=d_true))
         self.pressure_pub.publish(float_array(self.p_measured))
-        frame = self.mocap.capture(t, state.q, self.rng)
-        for i, pub in enumerate(self.mocap_pubs):
-            if not frame.valid[i]:
-                continue
-            msg = self.pose_msgs[i]
-            ns_to_stamp(stamp_ns, out=msg.header.stamp)
-            matrix_to_pose(frame.poses[i], out=msg.pose)
-            pub.publish(msg)
         return bool(np.all(frame.valid)) and bool(np.isfinite(frame.poses).all())
 
     def _diagnostic_values(self):
