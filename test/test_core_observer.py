@@ -103,7 +103,7 @@ def test_quartic_root_accuracy_over_a_wide_sweep():
         a2 = np.full(6, 1 + 2 * h * h * k2 * mu)
         a3 = np.full(6, h * k1 * mu)
         a4 = np.full(6, 1.5 * h * h * k2 * mu * mu)
-        r = _quartic_root(a1, a2, a3, a4, R, np.maximum(a3, 1e-200), np.maximum(a4, 1e-200))
+        r = _quartic_root(a1, a2, a3, a4, R)
         residual = r * (a1 + r * (a2 + r * (a3 + r * a4))) - R
         assert np.all(r >= 0.0)
         assert np.all(np.abs(residual) <= ROOT_RTOL * R)
@@ -114,7 +114,7 @@ def test_quartic_root_keeps_the_dead_band_at_zero_and_propagates_nan():
     """R = 0 (dead band) gives r = 0 exactly; a NaN is passed on, never turned into a root
     (the observer's output guard must see it)."""
     one = np.ones(3)
-    r = _quartic_root(one, one, one, one, np.array([0.0, np.nan, 2.0]), one, one)
+    r = _quartic_root(one, one, one, one, np.array([0.0, np.nan, 2.0]))
     assert r[0] == 0.0 and np.isnan(r[1])
     assert r[2] * (1 + r[2] * (1 + r[2] * (1 + r[2]))) == pytest.approx(2.0, rel=1e-12)
 

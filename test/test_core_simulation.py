@@ -199,16 +199,19 @@ def test_plant_refuses_to_integrate_past_zero_segment_length(integrator):
 
 
 def test_plant_accelerations_reuse_the_state_terms_only_for_the_same_state():
-    """The plant keeps the last state's model terms: the same (q, qd) under another input
-    gives exactly Arm.accelerations' result, and a state changed in place is re-evaluated."""
+    """The arm keeps the last state's model terms: the same (q, qd) under another input gives
+    exactly a fresh arm's result, and a state changed in place is re-evaluated."""
     sc = load_scenario(CONFIG / "paper_sim_2seg.yaml")
     plant = make_plant(sc)
+
+    def fresh_qdd(q, qd, p):                  # a new arm object: nothing remembered
+        arm = make_plant(sc).arm
+        return arm.accelerations(q, qd, plant.actuation.A @ p) + plant.disturbance(0.3)
+
     rng = np.random.default_rng(11)
     q, qd = rng.uniform(-0.5, 0.5, plant.arm.n), rng.normal(size=plant.arm.n)
     for _ in range(3):                       # first call evaluates, the next two reuse
         p = rng.uniform(plant.actuation.input_lower, plant.actuation.input_upper)
-        expected = plant.arm.accelerations(q, qd, plant.actuation.A @ p) + plant.disturbance(0.3)
-        assert np.array_equal(plant.accelerations(0.3, q, qd, p), expected)
+        assert np.array_equal(plant.accelerations(0.3, q, qd, p), fresh_qdd(q, qd, p))
     q[0] += 0.1                               # mutated in place: must not hit the old entry
-    expected = plant.arm.accelerations(q, qd, plant.actuation.A @ p) + plant.disturbance(0.3)
-    assert np.array_equal(plant.accelerations(0.3, q, qd, p), expected)
+    assert np.array_equal(plant.accelerations(0.3, q, qd, p), fresh_qdd(q, qd, p))

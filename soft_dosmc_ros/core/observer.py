@@ -174,14 +174,11 @@ def phi2(e: np.ndarray, mu: np.ndarray, phi: float = 0.0) -> np.ndarray:
 #: Floor for the a3/a4 coefficients in the starting bound when mu = 0 (the bound then is huge
 #: and never the minimum); the Newton iteration itself uses the true (zero) coefficients.
 _COEFF_FLOOR = 1e-200
-#: Added to denominators that vanish only where R = 0 (inside the boundary layer, r = 0).
-_TINY = 1e-300
 
 
-def _quartic_root(a1, a2, a3, a4, R, a3_floor, a4_floor, derived=None):
+def _quartic_root(a1, a2, a3, a4, R):
     """The root ``r >= 0`` of ``a4 r^4 + a3 r^3 + a2 r^2 + a1 r = R`` (``R >= 0``, ``a2 > 0``,
-    ``a1 >= 0``,
-    ``a3, a4 >= 0``), per coordinate, by Newton's method.
+    ``a1 >= 0``, ``a3, a4 >= 0``), per coordinate, by Newton's method.
 
     Start: the smallest of three upper bounds, the root of the quadratic part
     ``a2 r^2 + a1 r = R`` and ``(R / a3)^(1/3)``, ``(R / a4)^(1/4)`` (the last two only where
@@ -192,22 +189,20 @@ def _quartic_root(a1, a2, a3, a4, R, a3_floor, a4_floor, derived=None):
 
     The iteration runs on Python floats, one coordinate at a time: an arm has at most a few
     dozen coordinates, and a scalar Newton step costs less than one of the ~20 numpy calls
-    of a vectorised step on such short arrays (29 -> 9 us for six coordinates, measured).
-
-    ``derived``: ``(a1 * a1, 4 a2, 2 a2, 3 a3, 4 a4)`` when the caller has them cached (they
-    depend on the gains and the step only)."""
-    if derived is None:
-        derived = (a1 * a1, 4.0 * a2, 2.0 * a2, 3.0 * a3, 4.0 * a4)
-    return _quartic_root_rows(_root_rows(a1, a2, a3, a4, a3_floor, a4_floor, derived),
-                              R.tolist())
+    of a vectorised step on such short arrays (29 -> 6 us for six coordinates, measured).
+    The observer caches the rows (:func:`_root_rows`) per step size and calls
+    :func:`_quartic_root_rows` directly."""
+    return _quartic_root_rows(_root_rows(a1, a2, a3, a4), np.asarray(R, float).tolist())
 
 
-def _root_rows(a1, a2, a3, a4, a3_floor, a4_floor, derived) -> list[tuple[float, ...]]:
-    """Per coordinate, the floats :func:`_quartic_root_rows` reads (cached by the observer)."""
+def _root_rows(a1, a2, a3, a4) -> list[tuple[float, ...]]:
+    """Per coordinate, the floats :func:`_quartic_root_rows` reads: the coefficients, the
+    floored ``a3, a4`` of the starting bounds, and ``4 a2, 2 a2, 3 a3, 4 a4``."""
     n = max(np.size(c) for c in (a1, a2, a3, a4))
-    cols = [np.broadcast_to(c, (n,)).tolist()
-            for c in (a1, a2, a3, a4, a3_floor, a4_floor, *derived[1:])]
-    return list(zip(*cols))
+    a1, a2, a3, a4 = (np.broadcast_to(np.asarray(c, float), (n,)) for c in (a1, a2, a3, a4))
+    cols = (a1, a2, a3, a4, np.maximum(a3, _COEFF_FLOOR), np.maximum(a4, _COEFF_FLOOR),
+            4.0 * a2, 2.0 * a2, 3.0 * a3, 4.0 * a4)
+    return list(zip(*(c.tolist() for c in cols)))
 
 
 def _quartic_root_rows(rows, R) -> np.ndarray:
@@ -278,17 +273,9 @@ class SlidingModeObserver:
         else:
             threshold = jump
             a2_inner = None
-        a3_floor = np.maximum(a3, _COEFF_FLOOR)
-        a4_floor = np.maximum(a4, _COEFF_FLOOR)
-        derived = (a1 * a1, 4.0 * a2, 2.0 * a2, 3.0 * a3, 4.0 * a4)   # see _quartic_root
-        outer_rows = _root_rows(a1, a2, a3, a4, a3_floor, a4_floor, derived)
-        if a2_inner is None:
-            inner_rows = None
-        else:
-            # inside the layer: no sig^(1/2) term (a1 = 0), the secants join a2
-            zero = np.zeros_like(a1)
-            inner_rows = _root_rows(zero, a2_inner, a3, a4, a3_floor, a4_floor,
-                                    (zero, 4.0 * a2_inner, 2.0 * a2_inner, 3.0 * a3, 4.0 * a4))
+        outer_rows = _root_rows(a1, a2, a3, a4)
+        # inside the layer: no sig^(1/2) term (a1 = 0), the secants join a2
+        inner_rows = None if a2_inner is None else _root_rows(0.0, a2_inner, a3, a4)
         self._cache = (hk1, jump, threshold, outer_rows, inner_rows)
         self._cache_h = h
         return self._cache

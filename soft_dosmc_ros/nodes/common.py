@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import array
 import faulthandler
+import functools
 import math
 import os
 import signal
@@ -724,8 +725,34 @@ class SoftArmNode(Node):
 
     # ----------------------------------------------------------------- callbacks
 
+    #: exception types that end the node (:meth:`fail`, exit status 1) instead of being
+    #: logged and counted by the guard: conditions that every later callback would hit again
+    FATAL_ERRORS: tuple = ()
+
     def guard(self, callback: Callable, name: Optional[str] = None) -> Callable:
+        """``callback`` wrapped by :func:`guarded`; one of :attr:`FATAL_ERRORS` makes the node
+        :meth:`fail` (with :meth:`fatal_message`), and once it has failed no callback runs."""
+        if self.FATAL_ERRORS:
+            callback = self._ends_on_fatal(callback)
         return guarded(callback, logger=self.get_logger(), stats=self.callback_stats, name=name)
+
+    def _ends_on_fatal(self, callback: Callable) -> Callable:
+        fatal = self.FATAL_ERRORS
+
+        @functools.wraps(callback)
+        def run(*args, **kwargs):
+            if self.exit_code:
+                return None
+            try:
+                return callback(*args, **kwargs)
+            except fatal as error:
+                self.fail(self.fatal_message(error))
+                return None
+        return run
+
+    def fatal_message(self, error: BaseException) -> str:
+        """The log line of a fatal error (override for context)."""
+        return f"stopping: {type(error).__name__}: {error}"
 
     def watch(self, name: str, timeout_s: Optional[float] = None) -> InputWatch:
         """Get or create the :class:`InputWatch` called ``name``."""

@@ -230,7 +230,7 @@ class SimPlantNode(SoftArmNode):
         self.command_topic = self.declare_topic("pressure_command", "/soft_arm/pressure_command")
         self.reference_topic = self.declare_topic("reference", "/soft_arm/reference")
         self.command_sub = self.subscribe(Float64MultiArray, self.command_topic,
-                                          self._stops_on_failure(self._on_command),
+                                          self._on_command,
                                           CONTROL_QOS, watch_name="pressure_command",
                                           watch_timeout_s=None if self.lockstep
                                           else self.cfg["command_timeout_s"])
@@ -254,7 +254,7 @@ class SimPlantNode(SoftArmNode):
             self.clock_pub = self.create_publisher(Clock, "/clock", CONTROL_QOS)
             self.reference_sub = self.create_subscription(
                 JointState, self.reference_topic,
-                self.guard(self._stops_on_failure(self._on_reference), "reference"),
+                self.guard(self._on_reference, "reference"),
                 CONTROL_QOS)
             self.phase = "starting"
             self._matched_since: Optional[float] = None
@@ -273,13 +273,11 @@ class SimPlantNode(SoftArmNode):
                               self.reference_sub.topic_name):
                     requirements.setdefault(topic, 0)
                 self._gate = MatchGate(self, requirements)
-            self.every(0.002, self._stops_on_failure(self._lockstep_poll), steady=True,
-                       name="lockstep poll")
+            self.every(0.002, self._lockstep_poll, steady=True, name="lockstep poll")
         else:
             self._steady0 = time.monotonic_ns()
             self._last_command_ns: Optional[int] = None
-            self.every(self.dt, self._stops_on_failure(self._realtime_tick), steady=True,
-                       name="realtime tick")
+            self.every(self.dt, self._realtime_tick, steady=True, name="realtime tick")
         self.get_logger().info(
             f"{'lockstep' if self.lockstep else 'realtime'} plant of scenario '{sc.name}': "
             f"{self.plant.arm.n} coordinates, {self.m} actuators, mocap {self.rate_hz:g} Hz on "
@@ -287,21 +285,12 @@ class SimPlantNode(SoftArmNode):
 
     # ------------------------------------------------------------------ shared pieces
 
-    def _stops_on_failure(self, callback):
-        """``callback`` that turns a :class:`SimulationError` (the simulated arm left its
-        model's range) into a fatal exit with status 1, and does nothing once that happened:
-        every later tick would fail the same way, and a graph without a plant must not look
-        alive."""
-        def run(*args):
-            if self.exit_code:
-                return None
-            try:
-                return callback(*args)
-            except SimulationError as error:
-                self.fail(f"stopping the simulation at tick {self.k}: {error}")
-                return None
-        run.__qualname__ = getattr(callback, "__qualname__", "plant callback")
-        return run
+    #: the simulated arm left its model's range: every later tick would fail the same way,
+    #: and a graph without a plant must not look alive (SoftArmNode.guard)
+    FATAL_ERRORS = (SimulationError,)
+
+    def fatal_message(self, error: BaseException) -> str:
+        return f"stopping the simulation at tick {self.k}: {error}"
 
     def _parse_command(self, msg: Float64MultiArray) -> np.ndarray:
         command = np.array(msg.data, dtype=float)

@@ -156,7 +156,8 @@ class Reference:
         qdd_d = np.zeros(n) if self.qdd_d is None else conv("reference.qdd_d", self.qdd_d, n)
         return q_d, qd_d, qdd_d
 
-    def named(self, q_d, qd_d, qdd_d) -> tuple:
+    @staticmethod
+    def named(q_d, qd_d, qdd_d) -> tuple:
         """``(name, array)`` pairs of resolved arrays, for :func:`blame_nonfinite`."""
         return (("reference.q_d", q_d), ("reference.qd_d", qd_d), ("reference.qdd_d", qdd_d))
 
@@ -193,7 +194,8 @@ class SaturationResult:
 
 
 def saturate_command(terms, saturate: Saturator, *, u_c: np.ndarray | None = None,
-                     tau_c: np.ndarray | None = None, inputs=()) -> SaturationResult:
+                     tau_c: np.ndarray | None = None,
+                     inputs: Callable[[], tuple] | None = None) -> SaturationResult:
     """Round trip of a command through the actuator limits.
 
     Give exactly one of ``u_c`` (virtual input; ``tau_c = B u_c``) or ``tau_c`` (generalized
@@ -201,17 +203,20 @@ def saturate_command(terms, saturate: Saturator, *, u_c: np.ndarray | None = Non
     changes nothing (within ``SAT_ATOL``/``SAT_RTOL``) ``u = u_c`` and ``delta_u = 0`` exactly;
     otherwise ``u = B^-1 tau`` by a linear solve. Non-finite commands raise ValueError so
     that nothing non-finite ever leaves a law; the message names the first non-finite of
-    ``inputs`` (``(name, array)`` pairs: what the law computed the command from), if any.
+    ``inputs()`` (``(name, array)`` pairs: what the law computed the command from), if any.
+    ``inputs`` is called only then, so a law builds no list of its inputs on a normal tick.
     """
     if (u_c is None) == (tau_c is None):
         raise ValueError("saturate_command: give exactly one of u_c or tau_c")
     if u_c is not None:
         if not all_finite(u_c):
-            blame_nonfinite(inputs, f"u_c: the law produced a non-finite command {u_c}")
+            blame_nonfinite(inputs() if inputs else (),
+                            f"u_c: the law produced a non-finite command {u_c}")
         tau_c = terms.B @ u_c
     else:
         if not all_finite(tau_c):
-            blame_nonfinite(inputs, f"tau_c: the law produced a non-finite command {tau_c}")
+            blame_nonfinite(inputs() if inputs else (),
+                            f"tau_c: the law produced a non-finite command {tau_c}")
         u_c = terms.solve(tau_c)
         if not all_finite(u_c):
             raise ValueError(f"u_c: B^-1 tau_c is not finite ({u_c}); terms.B is singular")

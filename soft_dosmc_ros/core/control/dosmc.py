@@ -277,9 +277,10 @@ class Dosmc:
         zeta = state.zeta
         if self.use_saturation_law:
             u_c = u_c + g.k_zeta * zeta
-        inputs = (("q", q), ("qd", qd), *reference.named(q_d, qd_d, qdd_d),
-                  ("terms.F", terms.F), ("d_hat", d_hat))
-        result = saturate_command(terms, self.saturate, u_c=u_c, inputs=inputs)
+        result = saturate_command(
+            terms, self.saturate, u_c=u_c,
+            inputs=lambda: (("q", q), ("qd", qd), *Reference.named(q_d, qd_d, qdd_d),
+                            ("terms.F", terms.F), ("d_hat", d_hat)))
         if self.use_saturation_law and (any_true(result.saturated) or any_true(zeta)):
             zeta_next = self._zeta_update(zeta, result.delta_u, s, dt)
             if not all_finite(zeta_next):

@@ -116,9 +116,11 @@ class GcPid:
         tau_c = G - g.kp * e - g.kd * ed - g.ki * xi
         if g.elastic_compensation:
             tau_c = tau_c + terms.Kq
-        inputs = (("q", q), ("qd", qd), *reference.named(q_d, qd_d, None), ("terms.G", G),
-                  ("terms.Kq", terms.Kq if g.elastic_compensation else None))
-        result = saturate_command(terms, self.saturate, tau_c=tau_c, inputs=inputs)
+        result = saturate_command(
+            terms, self.saturate, tau_c=tau_c,
+            inputs=lambda: (("q", q), ("qd", qd), *Reference.named(q_d, qd_d, None),
+                            ("terms.G", G),
+                            ("terms.Kq", terms.Kq if g.elastic_compensation else None)))
         if g.anti_windup and result.saturated.any():
             unwinds = (result.tau_c - result.tau) * e > 0.0
             increment = np.where(~result.saturated | unwinds, e, 0.0)

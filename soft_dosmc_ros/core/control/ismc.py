@@ -120,9 +120,10 @@ class Ismc:
         xi = state.integral
         s = ed + g.k1 * e + g.k2 * xi
         u_c = (qdd_d - terms.F - g.k1 * ed - g.k2 * e - g.k_s * s - g.eta * sgn(s, g.phi))
-        inputs = (("q", q), ("qd", qd), *reference.named(q_d, qd_d, qdd_d),
-                  ("terms.F", terms.F))
-        result = saturate_command(terms, self.saturate, u_c=u_c, inputs=inputs)
+        result = saturate_command(
+            terms, self.saturate, u_c=u_c,
+            inputs=lambda: (("q", q), ("qd", qd), *Reference.named(q_d, qd_d, qdd_d),
+                            ("terms.F", terms.F)))
         if g.anti_windup and result.saturated.any():
             unwinds = (result.tau_c - result.tau) * e > 0.0
             increment = np.where(~result.saturated | unwinds, e, 0.0)

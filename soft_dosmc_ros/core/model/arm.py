@@ -148,6 +148,7 @@ class Arm:
         self._setup_quadrature(quadrature_points)
         self._actuation = None
         self._mocap_const = None
+        self._accel_memo = (None, None)      # see accelerations()
 
     # ------------------------------------------------------------------ setup
     def _setup_quadrature(self, n_points: int) -> None:
@@ -445,9 +446,23 @@ class Arm:
         return ModelTerms(B=B, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, F=F)
 
     def accelerations(self, q, qd, tau_q) -> np.ndarray:
-        """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)`` with one solve (the plant's hot path)."""
-        B, Cqd, G = self._terms_batch(np.asarray(q, float)[None], np.asarray(qd, float)[None])
-        return solve_square(B[0], tau_q - Cqd[0] - G[0] - self.K * q - self.D * qd)
+        """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)`` with one solve (the plant's hot path).
+
+        The state terms of the last call are kept, keyed by the bytes of ``q`` and ``qd`` (a
+        state changed in place is evaluated afresh): the closed loops evaluate the true
+        acceleration at ``t_k`` for the ground truth and then start integrating from that very
+        state, so one model evaluation of every tick's few is a repeat."""
+        q = np.asarray(q, float)
+        qd = np.asarray(qd, float)
+        key = q.tobytes() + qd.tobytes()
+        memo_key, memo = self._accel_memo
+        if key == memo_key:
+            B, Cqd, G, Kq, Dqd = memo
+        else:
+            Bb, Cb, Gb = self._terms_batch(q[None], qd[None])
+            B, Cqd, G, Kq, Dqd = Bb[0], Cb[0], Gb[0], self.K * q, self.D * qd
+            self._accel_memo = (key, (B, Cqd, G, Kq, Dqd))
+        return solve_square(B, tau_q - Cqd - G - Kq - Dqd)
 
     def F(self, q, qd) -> np.ndarray:
         """Drift of the state form (3): ``-B^-1 (C qd + G + K q + D qd)``."""

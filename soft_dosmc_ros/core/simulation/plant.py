@@ -30,7 +30,6 @@ from ..actuation import PressureRegulator, RegulatorParams, RegulatorState
 from ..control.common import all_finite
 from ..errors import SimulationError
 from ..model import Arm
-from ..model.terms import solve_square
 
 Disturbance = Callable[[float], np.ndarray]
 
@@ -83,8 +82,6 @@ class SimulatedPlant:
         self._dl_index = np.array([e[0] for e in ext], dtype=int)
         self._rest_length = np.array([e[1] for e in ext])
         self._dl_names = [e[2] for e in ext]
-        self._memo_key = None          # see accelerations()
-        self._memo = None
 
     @property
     def m(self) -> int:
@@ -101,21 +98,8 @@ class SimulatedPlant:
         return np.zeros(self.arm.n) if self.disturbance is None else self.disturbance(t)
 
     def accelerations(self, t: float, q: np.ndarray, qd: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """``qdd`` of the true arm under delivered inputs ``p`` plus the disturbance.
-
-        The state-dependent terms of the last state are kept (keyed by the bytes of ``q`` and
-        ``qd``): the closed loops evaluate the true acceleration at ``t_k`` for the ground
-        truth and then start :meth:`advance` from that very state, so one model evaluation in
-        every tick's few is a repeat. The arithmetic is ``Arm.accelerations``', in the same
-        order, so results are bit-identical."""
-        key = (q.tobytes(), qd.tobytes())
-        if key == self._memo_key:
-            B, Cqd, G, Kq, Dqd = self._memo
-        else:
-            Bb, Cb, Gb = self.arm.dynamics_batch(q, qd)
-            B, Cqd, G, Kq, Dqd = Bb[0], Cb[0], Gb[0], self.arm.K * q, self.arm.D * qd
-            self._memo_key, self._memo = key, (B, Cqd, G, Kq, Dqd)
-        qdd = solve_square(B, self._A @ p - Cqd - G - Kq - Dqd)
+        """``qdd`` of the true arm under delivered inputs ``p`` plus the disturbance."""
+        qdd = self.arm.accelerations(q, qd, self._A @ p)
         if self.disturbance is not None:
             qdd = qdd + self.disturbance(t)
         return qdd
