@@ -39,7 +39,7 @@ setup(
         (f"share/{PACKAGE}/scripts", sorted(glob("scripts/*.sh"))),
     ],
     python_requires=">=3.10",
-    install_requires=["numpy>=1.24", "scipy>=1.10", "pyyaml>=6.0", "rosbags>=0.10", "mcap>=1.1",
+    install_requires=["numpy>=1.24", "scipy>=1.10", "numba>=0.59", "pyyaml>=6.0", "rosbags>=0.10", "mcap>=1.1",
                       "matplotlib>=3.6"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],

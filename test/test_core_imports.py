@@ -1,6 +1,7 @@
 """The numerical core stays free of ROS: nothing under soft_dosmc_ros/core imports rclpy,
 rosbags, mcap or a message package, statically (the import statements) or at run time (what
-importing every core module pulls into sys.modules)."""
+importing every core module pulls into sys.modules). Its allowed third-party imports are
+numpy, scipy and numba, and yaml in core/config.py alone (the one reader of parameter files)."""
 from __future__ import annotations
 
 import ast
@@ -12,7 +13,9 @@ CORE = Path(__file__).resolve().parents[1] / "soft_dosmc_ros" / "core"
 FORBIDDEN = ("rclpy", "rosbags", "mcap", "rosidl_runtime_py", "std_msgs", "sensor_msgs",
              "geometry_msgs", "diagnostic_msgs", "rosgraph_msgs", "rcl_interfaces", "tf2_msgs",
              "builtin_interfaces", "std_srvs", "pymodbus")
-ALLOWED = {"numpy", "scipy", "yaml", "__future__"}
+ALLOWED = {"numpy", "scipy", "numba", "__future__"}
+#: third-party imports allowed in one file of the core only (path relative to core/)
+ALLOWED_IN = {"config.py": {"yaml"}}
 
 
 def _imported_roots(path: Path) -> set[str]:
@@ -25,14 +28,17 @@ def _imported_roots(path: Path) -> set[str]:
     return roots
 
 
-def test_core_source_imports_only_numpy_scipy_and_stdlib():
+def test_core_source_imports_only_numpy_scipy_numba_and_stdlib():
     stdlib = set(sys.stdlib_module_names)
     offenders = {}
     for path in sorted(CORE.rglob("*.py")):
-        bad = {r for r in _imported_roots(path) if r not in ALLOWED and r not in stdlib}
+        rel = path.relative_to(CORE).as_posix()
+        allowed = ALLOWED | ALLOWED_IN.get(rel, set())
+        bad = {r for r in _imported_roots(path) if r not in allowed and r not in stdlib}
         if bad:
-            offenders[str(path.relative_to(CORE))] = sorted(bad)
-    assert not offenders, f"core imports outside numpy/scipy/stdlib: {offenders}"
+            offenders[rel] = sorted(bad)
+    assert not offenders, (f"core imports outside numpy/scipy/numba/stdlib "
+                           f"(yaml: config.py only): {offenders}")
 
 
 def test_importing_the_core_loads_no_ros_module():
