@@ -1,0 +1,244 @@
+"""How the core compiles its per-tick mathematics: numba, nopython mode, cached on disk.
+
+Every kernel of ``core/`` is declared with :func:`kernel` (``numba.njit(nogil=True)`` with an
+on-disk cache: nopython mode only, float64 arrays in and out, the machine code written to the
+cache on first use and loaded from it by every later process). The Python classes of the core
+(``Arm``, the laws, the observer, the plant) validate their arguments at the boundary and
+call these kernels; nothing above ``core/`` calls a kernel directly.
+
+Where the cache lives (:data:`CACHE_SOURCE`, :func:`cache_root`), first match wins:
+
+1. ``NUMBA_CACHE_DIR`` when it is set (numba's own variable: share one cache between users,
+   put it on a tmpfs, or point a service at a directory it owns);
+2. next to the sources (numba's ``__pycache__`` per package directory) when every directory
+   of ``core/`` is writable: a source checkout, a ``pip install -e``;
+3. ``$XDG_CACHE_HOME/soft_dosmc_ros/numba`` (default ``~/.cache/soft_dosmc_ros/numba``)
+   otherwise: a system install (``/opt/ros/jazzy``) or a colcon install owned by another
+   user is read-only;
+4. ``<tmp>/soft_dosmc_ros-<uid>/numba`` (mode 0700, owned by this user, else refused) when
+   there is no writable home either (a service account whose home is ``/nonexistent``);
+5. none: the kernels compile in every process (a warning says so once).
+
+Cases 3 and 4 export ``NUMBA_CACHE_DIR``, so child processes use the same directory.
+
+Invalidation. numba keys a kernel's cache on the contents of its own source file only: a
+kernel that calls a kernel of another file, or reads a constant of another module, would
+keep loading the machine code built from the *old* callee after that file changed (numba
+freezes callees and globals at compile time). So every kernel's cache stamp here also holds
+a digest of all of ``core/``'s sources (:func:`core_digest`): any change to the core
+recompiles every kernel once, and stale entries are overwritten in place (no growth).
+
+:data:`KERNELS` lists every kernel by qualified name, for the warm-up (``soft-dosmc
+warmup``) and for the test that each one really compiled in nopython mode;
+:func:`kernel_states` says, per kernel, whether this process compiled it, loaded it from the
+cache, or finds it only on disk (a kernel called from other kernels alone is linked into
+their machine code, so a process that loads them from the cache never touches it).
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import stat
+import sys
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]
+_CORE_DIR = _PACKAGE_DIR / "core"
+
+
+def default_cache_dir() -> Path:
+    """The per-user cache directory used when the package directory is read-only."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "soft_dosmc_ros" / "numba"
+
+
+def private_tmp_cache_dir() -> Path:
+    """The last resort: a directory of this user's own under the system temp directory."""
+    return Path(tempfile.gettempdir()) / f"soft_dosmc_ros-{os.getuid()}" / "numba"
+
+
+def _core_dirs() -> list[Path]:
+    return sorted({p.parent for p in _CORE_DIR.rglob("*.py")})
+
+
+def _in_tree_writable() -> bool:
+    """True when numba can write ``__pycache__`` beside every source directory of the core."""
+    for d in _core_dirs():
+        pycache = d / "__pycache__"
+        target = pycache if pycache.is_dir() else d
+        if not os.access(target, os.W_OK | os.X_OK):
+            return False
+    return True
+
+
+def _usable(path: Path) -> bool:
+    """Create ``path`` (mode 0700) if needed and prove a file can be written in it."""
+    try:
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+        return True
+    except OSError:
+        return False
+
+
+def _private(path: Path) -> bool:
+    """``path``'s parent under a shared temp dir is ours alone: a directory (not a link) owned
+    by this user and writable by nobody else (anyone who can write a cache can run code in
+    the processes that load it)."""
+    parent = path.parent
+    try:
+        parent.mkdir(mode=0o700, exist_ok=True)
+        st = os.lstat(parent)
+    except OSError:
+        return False
+    return (stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid()
+            and not st.st_mode & (stat.S_IWGRP | stat.S_IWOTH))
+
+
+def _choose_cache_dir() -> tuple[str, str | None]:
+    """``(source, directory)``: where the cache goes (see the module doc); ``directory`` is
+    ``None`` for in-tree and for disabled."""
+    explicit = os.environ.get("NUMBA_CACHE_DIR")
+    if explicit:
+        return "NUMBA_CACHE_DIR", explicit
+    if _in_tree_writable():
+        return "in-tree", None
+    home = default_cache_dir()
+    if _usable(home):
+        os.environ["NUMBA_CACHE_DIR"] = str(home)
+        return "XDG_CACHE_HOME", str(home)
+    tmp = private_tmp_cache_dir()
+    if _private(tmp) and _usable(tmp):
+        os.environ["NUMBA_CACHE_DIR"] = str(tmp)
+        return "tmp", str(tmp)
+    return "disabled", None
+
+
+CACHE_SOURCE, _CACHE_DIR = _choose_cache_dir()
+"""Why the cache is where it is: ``NUMBA_CACHE_DIR``, ``in-tree``, ``XDG_CACHE_HOME``,
+``tmp`` or ``disabled``."""
+
+import numba  # noqa: E402  (after the cache directory is settled)
+from numba.core import config as _numba_config  # noqa: E402
+from numba.core.caching import FunctionCache as _FunctionCache  # noqa: E402
+
+if _CACHE_DIR is not None:
+    # numba reads NUMBA_CACHE_DIR when it is first imported; if something imported it before
+    # this module, the environment alone would come too late.
+    _numba_config.CACHE_DIR = _CACHE_DIR
+
+
+def cache_root() -> Path | None:
+    """The directory the kernels' cache goes to, ``None`` when it is in-tree or disabled."""
+    return Path(_CACHE_DIR) if _CACHE_DIR is not None else None
+
+
+@functools.lru_cache(maxsize=1)
+def core_digest() -> str:
+    """SHA-256 over the path and contents of every ``.py`` file of ``core/`` (read once)."""
+    digest = hashlib.sha256()
+    for path in sorted(_CORE_DIR.rglob("*.py")):
+        digest.update(path.relative_to(_CORE_DIR).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+class _CoreFunctionCache(_FunctionCache):
+    """numba's function cache with the core's digest in the source stamp (module doc)."""
+
+    def __init__(self, py_func):
+        super().__init__(py_func)
+        cache_file = self._cache_file
+        cache_file._source_stamp = (cache_file._source_stamp, core_digest())
+
+    def fresh_entries(self) -> int:
+        """Number of signatures of this kernel in its on-disk index that match the sources."""
+        return len(self._cache_file._load_index())
+
+
+_warned_no_cache = False
+
+
+def _attach_cache(dispatcher, py_func) -> None:
+    global _warned_no_cache
+    if CACHE_SOURCE == "disabled":
+        reason = "no writable cache directory (in-tree, XDG_CACHE_HOME, ~/.cache or tmp)"
+    else:
+        try:
+            dispatcher._cache = _CoreFunctionCache(py_func)
+            return
+        except (RuntimeError, OSError) as err:    # numba: "no locator available"
+            reason = str(err)
+    if not _warned_no_cache:
+        _warned_no_cache = True
+        warnings.warn(f"soft_dosmc_ros: numba kernels are not cached ({reason}); every "
+                      f"process compiles them again. Set NUMBA_CACHE_DIR to a writable "
+                      f"directory.", RuntimeWarning, stacklevel=3)
+
+
+#: qualified name -> dispatcher of every kernel declared with :func:`kernel`.
+KERNELS: dict[str, object] = {}
+
+
+def kernel(fn=None, *, parallel: bool = False):
+    """Compile ``fn`` with numba in nopython mode, cached on disk (see the module doc).
+
+    ``parallel=True`` allows ``numba.prange`` loops (the batch entry points)."""
+    def wrap(f):
+        dispatcher = numba.njit(nogil=True, parallel=parallel)(f)
+        _attach_cache(dispatcher, f)
+        KERNELS[f"{f.__module__}.{f.__qualname__}"] = dispatcher
+        return dispatcher
+    return wrap(fn) if fn is not None else wrap
+
+
+prange = numba.prange
+
+
+@dataclass(frozen=True)
+class KernelState:
+    """What one kernel looks like in this process (:func:`kernel_states`)."""
+
+    name: str
+    signatures: int        #: compiled or loaded in this process
+    nopython: int          #: of which nopython-mode (all of them, with njit)
+    cache_hits: int        #: signatures loaded from the on-disk cache by this process
+    cache_misses: int      #: signatures this process compiled (and wrote to the cache)
+    on_disk: int           #: fresh signatures in the on-disk cache (-1: no cache)
+    cache_path: str | None
+
+    @property
+    def status(self) -> str:
+        """``compiled``, ``loaded``, ``cached`` (only on disk) or ``unused``."""
+        if self.signatures:
+            return "compiled" if self.cache_misses else "loaded"
+        return "cached" if self.on_disk > 0 else "unused"
+
+
+def kernel_states() -> list[KernelState]:
+    """One :class:`KernelState` per kernel in :data:`KERNELS`, sorted by name."""
+    states = []
+    for name, disp in sorted(KERNELS.items()):
+        stats = disp.stats
+        cache = disp._cache
+        on_disk = cache.fresh_entries() if isinstance(cache, _CoreFunctionCache) else -1
+        states.append(KernelState(
+            name=name, signatures=len(disp.signatures),
+            nopython=len(disp.nopython_signatures),
+            cache_hits=sum(stats.cache_hits.values()),
+            cache_misses=sum(stats.cache_misses.values()),
+            on_disk=on_disk, cache_path=stats.cache_path))
+    return states
+
+
+def describe_cache() -> str:
+    """One line: where the cache is and why (for the warm-up and the logs)."""
+    where = {"in-tree": f"beside the sources ({_CORE_DIR}/**/__pycache__)",
+             "disabled": "nowhere (no writable directory: every process compiles)"}
+    text = where.get(CACHE_SOURCE, str(_CACHE_DIR))
+    return f"numba {numba.__version__} cache: {text} [{CACHE_SOURCE}], python {sys.version.split()[0]}"
