@@ -86,6 +86,8 @@ from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 from ..errors import ConfigError, DimensionError
 from ..params import ParamSpec, parse_params
+from . import velocity_kernels as _vk
+from .velocity_kernels import kalman_gap_gain, kalman_update, savgol_update, savgol_weights_into
 
 __all__ = [
     "PARAMS",
@@ -127,14 +129,16 @@ _PER_KIND = {
 def savgol_weights(ages: np.ndarray, degree: int) -> np.ndarray:
     """Weights ``w`` such that ``sum(w * y)`` is the derivative at age 0 of the least-squares
     polynomial of ``degree`` through samples ``y`` taken at times ``-ages`` (ages >= 0, any
-    order, in any unit of time; the derivative is per that unit)."""
-    ages = np.asarray(ages, dtype=float)
-    scale = float(np.max(ages)) or 1.0
-    tau = -ages / scale                               # in [-1, 0]: well conditioned
-    vander = tau[:, None] ** np.arange(degree + 1)    # (N, degree + 1)
-    gram = vander.T @ vander
-    coefficients = np.linalg.solve(gram, vander.T)   # rows: coefficient of tau^j per sample
-    return coefficients[1] / scale
+    order, in any unit of time; the derivative is per that unit). The kernel
+    :func:`~.velocity_kernels.savgol_weights_into` does the fit."""
+    ages = np.ascontiguousarray(ages, dtype=float)
+    if ages.ndim != 1:
+        raise DimensionError(f"ages: expected shape (N,), got {ages.shape}")
+    w = np.empty(ages.shape[0])
+    if not savgol_weights_into(ages, int(degree), w):
+        raise np.linalg.LinAlgError(f"savgol_weights: fewer than degree + 1 = {degree + 1} "
+                                    f"distinct sample times in {ages.tolist()}")
+    return w
 
 
 def _check_dt(dt) -> float:
@@ -147,15 +151,15 @@ def _check_dt(dt) -> float:
     return dt
 
 
+_FLOAT = np.dtype(float)
+
+
 def _as_q(q, shape: tuple) -> np.ndarray:
-    q = np.asarray(q, dtype=float)
+    if type(q) is not np.ndarray or q.dtype is not _FLOAT:   # the float-array fast path
+        q = np.asarray(q, dtype=float)
     if q.shape != shape:
         raise DimensionError(f"q: expected shape {shape}, got {q.shape}")
     return q
-
-
-def _all_finite(q: np.ndarray) -> bool:
-    return bool(np.isfinite(q).all())
 
 
 class VelocityEstimator:
@@ -252,26 +256,20 @@ class SavitzkyGolayVelocity(VelocityEstimator):
     def update(self, state: SavGolState, q, dt) -> tuple[np.ndarray, SavGolState]:
         q = _as_q(q, state.qd.shape)
         dt = _check_dt(dt)
-        if not _all_finite(q):
-            return state.qd, state._replace(pending=state.pending + dt, valid=False,
-                                            rejected=state.rejected + 1)
-        dt += state.pending
+        total = dt + state.pending
         samples = np.empty_like(state.samples)
-        samples[:-1] = state.samples[1:]
-        samples[-1] = q
         times = np.empty_like(state.times)
-        times[:-1] = state.times[1:]
-        times[-1] = state.times[-1] + dt
-        irregular = abs(dt - state.last_dt) > self.dt_tolerance * state.last_dt
-        if irregular or state.exact_left > 0:
-            weights = savgol_weights(times[-1] - times, self.degree)
-            exact_left = self.window - 2 if irregular else state.exact_left - 1
-        else:
-            spacing = (times[-1] - times[0]) / (self.window - 1)
-            weights = self._unit_weights / spacing
-            exact_left = 0
-        qd = weights @ samples
-        return qd, SavGolState(samples, times, qd, exact_left, dt, 0.0, True, state.rejected)
+        qd = np.empty_like(state.qd)
+        left = savgol_update(state.samples, state.times, q, total, state.last_dt,
+                             state.exact_left, self.dt_tolerance, self._unit_weights,
+                             self.degree, samples, times, qd)
+        if left < 0:
+            if left == -1:                     # a non-finite sample: rejected as a whole
+                return state.qd, state._replace(pending=state.pending + dt, valid=False,
+                                                rejected=state.rejected + 1)
+            raise np.linalg.LinAlgError(f"savgol: singular fit on the sample times "
+                                        f"{times.tolist()}")
+        return qd, SavGolState(samples, times, qd, left, total, 0.0, True, state.rejected)
 
     def _response(self, z_inv: complex) -> complex:
         powers = z_inv ** self._unit_ages
@@ -289,7 +287,6 @@ class SavitzkyGolayVelocity(VelocityEstimator):
 _JERK_Q = np.array([[1 / 20, 1 / 8, 1 / 6],
                     [1 / 8, 1 / 3, 1 / 2],
                     [1 / 6, 1 / 2, 1.0]])
-_JERK_POWERS = np.array([[5, 4, 3], [4, 3, 2], [3, 2, 1]])
 
 
 def _transition(ratio: float) -> np.ndarray:
@@ -348,10 +345,20 @@ class KalmanVelocity(VelocityEstimator):
         self._scaled_gain = gains
         self._scaled_posterior = posterior
         self._closed_loop = closed_loop
-        self.gain = (gains * self._unscale).T                           # (3, m) physical units
+        self.gain = np.ascontiguousarray((gains * self._unscale).T)     # (3, m) physical units
         # band of dt values that use the steady gain
         self._lo = h * (1.0 - self.dt_tolerance)
         self._hi = h * (1.0 + self.dt_tolerance)
+        # everything the update kernel needs, one row per tuning (velocity_kernels columns)
+        tuning = np.empty((m, _vk.TUNING_COLUMNS))
+        tuning[:, _vk.GAIN:_vk.GAIN + 3] = self.gain.T
+        tuning[:, _vk.LAMBDA2] = self._lambda2
+        tuning[:, _vk.POSTERIOR:_vk.POSTERIOR + 9] = posterior.reshape(m, 9)
+        tuning[:, _vk.UNSCALE:_vk.UNSCALE + 3] = self._unscale
+        tuning[:, _vk.NOMINAL_DT] = h
+        tuning[:, _vk.DT_LO] = self._lo
+        tuning[:, _vk.DT_HI] = self._hi
+        self._tuning = tuning
 
     def initial_state(self, q0, qd0=None) -> KalmanState:
         """Start at ``q0`` with velocity ``qd0`` (default 0) and zero acceleration."""
@@ -376,26 +383,20 @@ class KalmanVelocity(VelocityEstimator):
 
     def gap_gain(self, dt: float) -> np.ndarray:
         """One-step gain (3, m) after ``dt`` from the steady-state posterior covariance."""
-        ratio = dt / self.nominal_dt
-        f = _transition(ratio)
-        q = _JERK_Q * ratio ** _JERK_POWERS
-        prior = f @ self._scaled_posterior @ f.T + self._lambda2[:, None, None] * q
-        k = prior[:, :, 0] / (prior[:, 0, 0] + 1.0)[:, None]
-        return (k * self._unscale).T
+        out = np.empty(self.gain.shape)
+        kalman_gap_gain(float(dt) / self.nominal_dt, self._tuning, out)
+        return out
 
     def update(self, state: KalmanState, q, dt) -> tuple[np.ndarray, KalmanState]:
         x = state.x
-        q = _as_q(q, x[0].shape)
+        shape = x.shape
+        q = _as_q(q, shape[1:])
         dt = _check_dt(dt)
-        if not _all_finite(q):
+        x_new = np.empty(shape)
+        if not kalman_update(x, q, dt + state.pending, self._tuning, x_new):
             return x[1], state._replace(pending=state.pending + dt, valid=False,
                                         rejected=state.rejected + 1)
-        dt += state.pending
-        f = np.array(((1.0, dt, 0.5 * dt * dt), (0.0, 1.0, dt), (0.0, 0.0, 1.0)))
-        predicted = f @ x
-        gain = self.gain if self._lo <= dt <= self._hi else self.gap_gain(dt)
-        x = predicted + gain * (q - predicted[0])
-        return x[1], KalmanState(x, 0.0, True, state.rejected)
+        return x_new[1], KalmanState(x_new, 0.0, True, state.rejected)
 
     def _response(self, z_inv: complex, index: int = 0) -> complex:
         # posterior recursion x_k = A x_{k-1} + K y_k in scaled units; velocity = x[1] / h
