@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import ConfigError, DimensionError
 from ..params import ParamSpec, parse_params
+from .regulator_kernels import regulator_step
 
 __all__ = ["PARAMS", "RegulatorParams", "RegulatorState", "RegulatorOutput",
            "PressureRegulator"]
@@ -152,17 +153,27 @@ class PressureRegulator:
         self._limits_cache = None
 
     def _limits(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(p_min, p_max)``, each of shape (m,): the rows of :meth:`bounds`."""
+        bounds = self._bounds(m)
+        return bounds[0], bounds[1]
+
+    def _bounds(self, m: int) -> np.ndarray:
+        """The limits of ``m`` channels as one (2, m) array ``[p_min; p_max]``, the kernels'
+        form, cached per ``m`` (the plant asks every control period). Not to be written: it
+        stays writable because numba types a read-only array separately, and slower."""
         cached = self._limits_cache
-        if cached is not None and cached[0] == m:   # the plant asks 1000 times a second
+        if cached is not None and cached[0] == m:
             return cached[1]
         prm = self.params
         for name, arr in (("p_min_pa", prm.p_min_pa), ("p_max_pa", prm.p_max_pa)):
             if arr.ndim == 1 and arr.shape[0] != m:
                 raise DimensionError(f"{name}: has shape {arr.shape}, but the regulator has "
                                      f"{m} channels")
-        limits = (np.broadcast_to(prm.p_min_pa, (m,)), np.broadcast_to(prm.p_max_pa, (m,)))
-        self._limits_cache = (m, limits)
-        return limits
+        bounds = np.empty((2, m))
+        bounds[0] = prm.p_min_pa
+        bounds[1] = prm.p_max_pa
+        self._limits_cache = (m, bounds)
+        return bounds
 
     def initial_state(self, m: int, p0=0.0) -> RegulatorState:
         """``m`` channels at rest at pressure ``p0`` (scalar or (m,), clamped to the limits);
@@ -191,39 +202,31 @@ class PressureRegulator:
         ``noise_std_pa > 0``; with zero noise it is ignored and ``p_measured == p_actual``.
         """
         prm = self.params
-        m = state.p.shape[0]
+        p = state.p
+        m = p.shape[0]
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt: expected a positive finite time step, got {dt!r}")
         cmd = np.asarray(p_cmd, dtype=float)
         if cmd.shape != (m,):
             raise DimensionError(f"p_cmd: expected shape ({m},), got shape {cmd.shape}")
-        vented = not bool(np.isfinite(cmd).all())
-        if vented:
-            cmd = np.zeros(m)
-        lo, hi = self._limits(m)
-        cmd = np.minimum(np.maximum(cmd, lo), hi)
-        if prm.delay_steps:
-            applied = state.pending[0]
-            pending = np.vstack([state.pending[1:], cmd[None, :]])
-        else:
-            applied = cmd
-            pending = state.pending
-        if prm.time_constant_s > 0.0:
-            gain = -math.expm1(-dt / prm.time_constant_s)      # 1 - exp(-dt/T), accurate
-        else:
-            gain = 1.0
-        change = (applied - state.p) * gain
-        if math.isfinite(prm.rate_limit_pa_per_s):
-            step_max = prm.rate_limit_pa_per_s * dt
-            change = np.clip(change, -step_max, step_max)
-        p = np.minimum(np.maximum(state.p + change, lo), hi)
+        bounds = self._bounds(m)
         if prm.noise_std_pa > 0.0:
             if rng is None:
                 raise ValueError("rng: expected a numpy.random.Generator because noise_std_pa "
                                  f"is {prm.noise_std_pa}, got None")
-            measured = p + rng.normal(0.0, prm.noise_std_pa, size=m)
+            noise = rng.normal(0.0, prm.noise_std_pa, size=m)
         else:
-            measured = p.copy()
-        return (RegulatorOutput(p_actual=p, p_measured=measured, vented=vented),
-                RegulatorState(p=p, pending=pending))
+            noise = _NO_NOISE
+        pending = state.pending
+        if prm.delay_steps:
+            pending = np.empty(pending.shape)
+        p_new = np.empty(m)
+        measured = np.empty(m)
+        vented = regulator_step(p, state.pending, cmd, bounds, dt, prm.time_constant_s,
+                                prm.rate_limit_pa_per_s, noise, p_new, measured, pending)
+        return (RegulatorOutput(p_actual=p_new, p_measured=measured, vented=vented),
+                RegulatorState(p=p_new, pending=pending))
+
+
+_NO_NOISE = np.empty(0)
