@@ -25,8 +25,9 @@ Invalidation. numba keys a kernel's cache on the contents of its own source file
 kernel that calls a kernel of another file, or reads a constant of another module, would
 keep loading the machine code built from the *old* callee after that file changed (numba
 freezes callees and globals at compile time). So every kernel's cache stamp here also holds
-a digest of all of ``core/``'s sources (:func:`core_digest`): any change to the core
-recompiles every kernel once, and stale entries are overwritten in place (no growth).
+a digest of its file and of every ``core/`` file that file imports, transitively
+(:func:`source_digest`, from the import statements): a change recompiles the kernels that
+can reach it, and no others; stale entries are overwritten in place (no growth).
 
 :data:`KERNELS` lists every kernel by qualified name, for the warm-up (``soft-dosmc
 warmup``) and for the test that each one really compiled in nopython mode;
@@ -36,8 +37,10 @@ their machine code, so a process that loads them from the cache never touches it
 """
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
+import inspect
 import os
 import stat
 import sys
@@ -138,23 +141,79 @@ def cache_root() -> Path | None:
     return Path(_CACHE_DIR) if _CACHE_DIR is not None else None
 
 
-@functools.lru_cache(maxsize=1)
-def core_digest() -> str:
-    """SHA-256 over the path and contents of every ``.py`` file of ``core/`` (read once)."""
+def _resolve(package: list[str], module: str | None, level: int, names) -> list[Path]:
+    """Files of ``core/`` that one import statement of a module in ``package`` names."""
+    if level:
+        base = package[:len(package) - level + 1]
+        parts = base + (module.split(".") if module else [])
+    elif module and (module + ".").startswith("soft_dosmc_ros.core."):
+        parts = module.split(".")[2:]
+    elif module == "soft_dosmc_ros.core":
+        parts = []
+    else:
+        return []
+    found = []
+    stems = [parts] + [parts + [name] for name in names]   # `from .pkg import submodule`
+    for stem in stems:
+        for candidate in (_CORE_DIR.joinpath(*stem).with_suffix(".py") if stem else None,
+                          _CORE_DIR.joinpath(*stem, "__init__.py")):
+            if candidate is not None and candidate.is_file():
+                found.append(candidate.resolve())
+    return found
+
+
+@functools.lru_cache(maxsize=None)
+def _imports_of(path: Path) -> tuple[Path, ...]:
+    """The ``core/`` files that ``path`` imports (anywhere in it, lazily or not)."""
+    rel = path.relative_to(_CORE_DIR)
+    package = list(rel.parent.parts)        # a module's package; an __init__ is its own
+    tree = ast.parse(path.read_bytes(), filename=str(path))
+    found: list[Path] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            found += _resolve(package, node.module, node.level, [a.name for a in node.names])
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                found += _resolve(package, alias.name, 0, [])
+    return tuple(dict.fromkeys(found))
+
+
+@functools.lru_cache(maxsize=None)
+def source_digest(py_file: str) -> str:
+    """SHA-256 over the contents of ``py_file`` and of every ``core/`` file it imports,
+    transitively (statically, from the import statements): everything the kernels of that
+    file can reach, hence freeze into their machine code."""
+    start = Path(py_file).resolve()
+    seen: dict[Path, None] = {}
+    todo = [start]
+    while todo:
+        path = todo.pop()
+        if path in seen:
+            continue
+        seen[path] = None
+        try:
+            if path.is_relative_to(_CORE_DIR):
+                todo.extend(_imports_of(path))
+        except (OSError, SyntaxError, ValueError):
+            pass
     digest = hashlib.sha256()
-    for path in sorted(_CORE_DIR.rglob("*.py")):
-        digest.update(path.relative_to(_CORE_DIR).as_posix().encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
+    for path in sorted(seen):
+        try:
+            name, data = path.relative_to(_CORE_DIR).as_posix(), path.read_bytes()
+        except (OSError, ValueError):
+            name, data = str(path), b""
+        digest.update(name.encode() + b"\0" + data + b"\0")
     return digest.hexdigest()
 
 
 class _CoreFunctionCache(_FunctionCache):
-    """numba's function cache with the core's digest in the source stamp (module doc)."""
+    """numba's function cache with :func:`source_digest` in the source stamp (module doc)."""
 
     def __init__(self, py_func):
         super().__init__(py_func)
         cache_file = self._cache_file
-        cache_file._source_stamp = (cache_file._source_stamp, core_digest())
+        cache_file._source_stamp = (cache_file._source_stamp,
+                                    source_digest(inspect.getfile(py_func)))
 
     def fresh_entries(self) -> int:
         """Number of signatures of this kernel in its on-disk index that match the sources."""
@@ -185,12 +244,15 @@ def _attach_cache(dispatcher, py_func) -> None:
 KERNELS: dict[str, object] = {}
 
 
-def kernel(fn=None, *, parallel: bool = False):
+def kernel(fn=None, *, parallel: bool = False, inline: bool = False):
     """Compile ``fn`` with numba in nopython mode, cached on disk (see the module doc).
 
-    ``parallel=True`` allows ``numba.prange`` loops (the batch entry points)."""
+    ``parallel=True`` allows ``numba.prange`` loops (the batch entry points). ``inline=True``
+    inlines a small helper into every kernel that calls it (numba IR inlining: no call and no
+    reference counting of the arrays passed, which otherwise costs more than a 3x4 product)."""
     def wrap(f):
-        dispatcher = numba.njit(nogil=True, parallel=parallel)(f)
+        dispatcher = numba.njit(nogil=True, parallel=parallel,
+                                inline="always" if inline else "never")(f)
         _attach_cache(dispatcher, f)
         KERNELS[f"{f.__module__}.{f.__qualname__}"] = dispatcher
         return dispatcher

@@ -59,8 +59,8 @@ class ConfigurationEstimator:
         complete = (valid is None or bool(np.all(valid))) and bool(np.isfinite(poses_world).all())
         if not complete or (state.stamp is not None and not stamp > state.stamp):
             return None, EstimatorState(state.velocity, state.stamp, state.rejected + 1, state.q)
-        tips = self.arm.tip_frames_from_mocap(poses_world)
-        ik = self.arm.inverse_kinematics(tips, iterations=self.ik_iterations, q_prev=state.q)
+        ik = self.arm.inverse_kinematics_from_mocap(poses_world, iterations=self.ik_iterations,
+                                                    q_prev=state.q)
         if state.velocity is None:
             vstate = self.velocity.initial_state(ik.q)
             qd = np.zeros(self.arm.n)

@@ -17,7 +17,11 @@ second moment). With ``J_k`` the Jacobian of a tracked vector,
 
 which is exactly the Christoffel-symbol ``C`` (so ``dB/dt - 2C`` is skew-symmetric). The
 Jacobians and second derivatives are analytic (see :mod:`.pcc`) and propagated along the chain
-by the product rule; nothing is differentiated numerically.
+by the product rule (:mod:`.kernels`); nothing is differentiated numerically.
+
+This class is the validated API; the mathematics runs in numba kernels (:mod:`.pcc`,
+:mod:`.kernels`, :mod:`.ik`), which it calls with :attr:`Arm.kernel_params`, the constant
+arrays that describe the arm.
 """
 from __future__ import annotations
 
@@ -28,8 +32,9 @@ import numpy as np
 from numpy.polynomial.legendre import leggauss
 
 from ..errors import DimensionError
-from .pcc import _scale13, local_jets_first, local_jets_rates, local_transform
-from .terms import ModelTerms, solve_square
+from . import ik as _ik
+from . import kernels as _k
+from .terms import ModelTerms
 
 _TRACKED_ALL = [0, 1, 3]   # columns of the 4x4 transform: R e_x, R e_y, position
 
@@ -148,51 +153,29 @@ class Arm:
         self._setup_quadrature(quadrature_points)
         self._actuation = None
         self._mocap_const = None
-        self._accel_memo = (None, None)      # see accelerations()
 
     # ------------------------------------------------------------------ setup
     def _setup_quadrature(self, n_points: int) -> None:
         x, w = leggauss(n_points)
-        self._sigma = np.concatenate([(x + 1.0) / 2.0, [1.0]])   # last node = segment tip
+        self._sigma = (x + 1.0) / 2.0
         self._nq = n_points
         gw = w / 2.0
-        tracked = _TRACKED_ALL if any(s.cross_section_radius_m > 0 for s in self.segments) else [3]
-        self._cols = tracked
-        # the position column alone (line masses) is a slice: views instead of gathered copies
-        self._col_index = slice(3, 4) if tracked == [3] else tracked
-        weights = []
-        for seg in self.segments:
-            rot = seg.mass_kg * seg.cross_section_radius_m ** 2 / 4.0
-            per_col = {0: rot, 1: rot, 3: seg.mass_kg}
-            weights.append(np.outer(gw, [per_col[c] for c in tracked]))
-        self._w = np.concatenate(weights)                           # (N_total, n_cols)
-        self._sqrt_w = np.sqrt(self._w)[:, None, :]                # for (..., N, 3, cols)
-        pos = tracked.index(3)
-        self._pos_col = pos
-        mass_w = self._w[:, pos]
-        self._grav_w = mass_w[:, None] * self.gravity_base[None, :]  # (N_total, 3)
-        # -sqrt(w) g on the position column, zero on the rotation columns: (N*3*c,)
-        grav = np.zeros((len(mass_w), 3, len(tracked)))
-        grav[:, :, pos] = -np.sqrt(mass_w)[:, None] * self.gravity_base[None, :]
-        self._grav_rhs = grav.reshape(-1)
-        # Segments sharing extensibility are evaluated in one vectorised call.
-        self._groups = []
-        self._group_index = {}
-        self._scale13 = {}
-        self._tip_scale13 = {}
-        for ext in (False, True):
-            idx = [i for i, s in enumerate(self.segments) if s.extensible == ext]
-            if idx:
-                d_nodes = np.array([self.segments[i].reference_radius_m for i in idx])
-                self._scale13[ext] = _scale13(np.broadcast_to(d_nodes[:, None],
-                                                              (len(idx), n_points + 1)))
-                self._group_index[ext] = np.concatenate(
-                    [np.arange(self.slices[i].start, self.slices[i].stop) for i in idx])
-                self._groups.append((ext, idx,
-                                     np.array([self.segments[i].length_m for i in idx]),
-                                     np.array([self.segments[i].reference_radius_m for i in idx])))
-                # the same factors for the tips only (sigma = 1), for the inverse kinematics
-                self._tip_scale13[ext] = _scale13(d_nodes)
+        rot = any(s.cross_section_radius_m > 0 for s in self.segments)
+        self._cols = _TRACKED_ALL if rot else [3]
+        weights = np.zeros((len(self.segments), n_points, 3))
+        for i, seg in enumerate(self.segments):
+            inertia = seg.mass_kg * seg.cross_section_radius_m ** 2 / 4.0  # disc, in-plane
+            weights[i, :, 0] = weights[i, :, 1] = gw * inertia
+            weights[i, :, 2] = gw * seg.mass_kg
+        seg_int = np.array([[sl.start, seg.k, 0] for sl, seg in zip(self.slices, self.segments)],
+                           dtype=np.int64)
+        seg_f = np.array([[seg.length_m, seg.reference_radius_m] for seg in self.segments])
+        self._seg_int, self._seg_f = seg_int, seg_f
+        # K and D are shared, not copied: a change of arm.K / arm.D in place reaches the kernels
+        self.kernel_params = (seg_int, seg_f, np.ascontiguousarray(self._sigma), weights,
+                              np.ascontiguousarray(self.gravity_base), self.K, self.D,
+                              1 if rot else 0)
+        """The arrays that describe this arm to the kernels (:mod:`.kernels`)."""
 
     @property
     def actuation(self):
@@ -226,45 +209,19 @@ class Arm:
         return arr
 
     # ------------------------------------------------------------------ kinematics
-    def _local_q(self, q: np.ndarray, i: int) -> tuple:
-        seg = self.segments[i]
-        sl = self.slices[i]
-        dx, dy = q[..., sl.start], q[..., sl.start + 1]
-        dl = q[..., sl.start + 2] if seg.extensible else np.zeros_like(dx)
-        return dx, dy, dl, seg.length_m, seg.reference_radius_m
-
     def frames(self, q, sigma) -> np.ndarray:
         """Backbone frames at arc fractions ``sigma`` (m,) of every segment, in the base frame:
         shape ``(..., n_segments, m, 4, 4)``. Use it to draw the arm."""
-        q = np.asarray(q, dtype=float)
-        sigma = np.atleast_1d(np.asarray(sigma, dtype=float))
-        X = np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4))
-        out = []
-        for i in range(len(self.segments)):
-            dx, dy, dl, L0, d = self._local_q(q, i)
-            Lloc = local_transform(dx[..., None], dy[..., None], dl[..., None], sigma, L0, d)
-            out.append(X[..., None, :, :] @ Lloc)
-            Ltip = local_transform(dx, dy, dl, 1.0, L0, d)
-            X = X @ Ltip
-        return np.stack(out, axis=-4)
+        q = self._check("q", q, batch=True)
+        sigma = np.ascontiguousarray(np.atleast_1d(np.asarray(sigma, dtype=float)).reshape(-1))
+        flat = np.ascontiguousarray(q.reshape(-1, self.n))
+        out = np.empty((flat.shape[0], len(self.segments), sigma.size, 4, 4))
+        _k.frames(self.kernel_params, flat, sigma, out)
+        return out.reshape(q.shape[:-1] + out.shape[1:])
 
     def forward_kinematics(self, q) -> np.ndarray:
-        """Tip frame of every segment in the base frame: ``(..., n_segments, 4, 4)``.
-
-        ``frames(q, [1.0])`` evaluates each segment's tip transform twice (once on the
-        sigma axis for the output, once for the next segment's base); this evaluates it once,
-        as the emulated mocap needs every frame. For one configuration the numbers are the
-        same; for a batch they can differ from ``frames`` in the last bit (numpy sums the
-        Taylor series by another kernel for the extra axis)."""
-        q = self._check("q", q, batch=True)
-        X = np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4))
-        out = []
-        for i in range(len(self.segments)):
-            dx, dy, dl, L0, d = self._local_q(q, i)
-            Ltip = local_transform(dx, dy, dl, 1.0, L0, d)
-            out.append((X[..., None, :, :] @ Ltip[..., None, :, :])[..., 0, :, :])
-            X = X @ Ltip
-        return np.stack(out, axis=-3)
+        """Tip frame of every segment in the base frame: ``(..., n_segments, 4, 4)``."""
+        return self.frames(q, _TIP)[..., 0, :, :]
 
     def backbone_points(self, q, points_per_segment: int = 20) -> np.ndarray:
         """Backbone positions from base to tip, shape ``(n_segments * m + 1, 3)``."""
@@ -283,23 +240,40 @@ class Arm:
         Past half a turn (bending angle pi) the same pose is also reached by bending the
         other way by ``2 pi - theta``; without ``q_prev`` the solver returns the branch with
         ``theta <= pi``, with ``q_prev`` (the last estimate, for tracking through pi) the branch
-        closer to it.
+        closer to it (considered for a segment whose previous estimate bent past a quarter
+        turn). See :mod:`.ik`.
         """
         T = np.asarray(tip_frames, dtype=float)
         nseg = len(self.segments)
         if T.shape != (nseg, 4, 4):
             raise DimensionError(f"tip_frames: expected shape ({nseg}, 4, 4), got {T.shape}")
-        prev = np.concatenate([np.eye(4)[None], T[:-1]])
-        rel = rigid_inverse(prev) @ T
-        q = np.zeros(self.n)
-        residual = np.zeros(nseg)
-        prev_q = None if q_prev is None else self._check("q_prev", q_prev)
-        for ext, idx, L0, d in self._groups:
-            hint = None if prev_q is None else prev_q[self._group_index[ext]].reshape(len(idx), -1)
-            qi, ri = _local_ik(rel[idx], L0, d, ext, iterations, hint, self._tip_scale13[ext])
-            for j, i in enumerate(idx):
-                q[self.slices[i]] = qi[j]
-                residual[i] = ri[j]
+        q = np.empty(self.n)
+        residual = np.empty(nseg)
+        if q_prev is None:
+            _ik.inverse_kinematics(self._seg_int, self._seg_f, np.ascontiguousarray(T),
+                                   int(iterations), q, False, q, residual)
+        else:
+            prev = np.ascontiguousarray(self._check("q_prev", q_prev))
+            _ik.inverse_kinematics(self._seg_int, self._seg_f, np.ascontiguousarray(T),
+                                   int(iterations), prev, True, q, residual)
+        return IKResult(q, residual)
+
+    def inverse_kinematics_from_mocap(self, poses_world, *, iterations: int = 1,
+                                      q_prev=None) -> IKResult:
+        """:meth:`tip_frames_from_mocap` then :meth:`inverse_kinematics` in one kernel call
+        (the per-frame path of the motion capture)."""
+        P = np.asarray(poses_world, dtype=float)
+        nseg = len(self.segments)
+        if P.shape != (nseg, 4, 4):
+            raise DimensionError(f"poses_world: expected shape ({nseg}, 4, 4), got {P.shape}")
+        world_to_base, _, marker_inv = self._mocap_constants()
+        q = np.empty(self.n)
+        residual = np.empty(nseg)
+        has_prev = q_prev is not None
+        prev = np.ascontiguousarray(self._check("q_prev", q_prev)) if has_prev else q
+        _ik.mocap_inverse_kinematics(self._seg_int, self._seg_f, world_to_base, marker_inv,
+                                     np.ascontiguousarray(P), int(iterations), prev, has_prev,
+                                     q, residual)
         return IKResult(q, residual)
 
     # --------------------------------------------------------------- mocap frames
@@ -308,8 +282,8 @@ class Arm:
         the marker offsets are fixed, and these conversions run on every mocap frame."""
         if self._mocap_const is None:
             marker = np.stack([s.marker_in_tip for s in self.segments])
-            self._mocap_const = (rigid_inverse(self.base_in_world), marker,
-                                 rigid_inverse(marker))
+            self._mocap_const = (np.ascontiguousarray(rigid_inverse(self.base_in_world)),
+                                 marker, np.ascontiguousarray(rigid_inverse(marker)))
         return self._mocap_const
 
     def tip_frames_from_mocap(self, poses_world) -> np.ndarray:
@@ -324,145 +298,77 @@ class Arm:
         return self.base_in_world @ np.asarray(tip_frames, dtype=float) @ marker
 
     # ------------------------------------------------------------------ dynamics
-    def _chain(self, q: np.ndarray, qd: np.ndarray, jdot: bool = False):
-        """Tracked vectors at the quadrature nodes for a batch ``q, qd`` of shape (M, n).
-
-        Returns ``V (M, N, 3, c)``, ``J (M, N, n, 3, c)``, ``Acc (M, N, 3, c)`` (second time
-        derivative at zero acceleration) and, if ``jdot``, ``Jd (M, N, n, 3, c)``.
-
-        Along the chain the prefix ``X`` (tip of the previous segment), its partials ``dX``,
-        and its first and second time derivatives ``Xd``, ``Xdd`` are composed with the local
-        jets by the product rule. The left factors are stacked so that a segment costs three
-        batched matrix products, and the tracked columns are picked once at the end.
-        """
-        M = q.shape[0]
-        n, nq = self.n, self._nq
-        n_nodes = nq * len(self.segments)
-        T_all = np.empty((M, n_nodes, 4, 4))
-        # Partials are stored coordinate-major, (M, n, N, 4, 4), so that the flattened
-        # Jacobian used for B is a contiguous reshape.
-        dT_all = np.zeros((M, n, n_nodes, 4, 4))
-        Tdd_all = np.empty((M, n_nodes, 4, 4))
-        Jd_all = np.zeros((M, n, n_nodes, 4, 4)) if jdot else None
-        local = [None] * len(self.segments)
-        last = len(self.segments) - 1
-        for ext, idx, L0, d in self._groups:
-            ql = q[:, self._group_index[ext]].reshape(M, len(idx), -1)
-            qdl = qd[:, self._group_index[ext]].reshape(M, len(idx), -1)
-            L, dL, dLd, Ld, Ldd = local_jets_rates(ql, qdl, self._sigma, L0, d, ext,
-                                                   self._scale13[ext])
-            for j, i in enumerate(idx):
-                local[i] = (L[:, j], dL[:, j], dLd[:, j], Ld[:, j], Ldd[:, j])
-        left = None        # stacked [X, dX_0 .. dX_{p-1}, Xdd, Xd] of the previous tip
-        dXd = None         # time derivative of dX (only with jdot)
-        p = 0
-        for i, (L, dL, dLd, Ld, Ldd) in enumerate(local):
-            k = dL.shape[2]
-            nodes = slice(i * nq, (i + 1) * nq)
-            sl = self.slices[i]
-            if left is None:
-                XL, own, Tdd, Td = L, dL, Ldd, Ld[:, nq]
-                prior = None
-            else:
-                T = left[:, None] @ L[:, :, None]                 # (M, N+1, p+3, 4, 4)
-                XL = T[:, :, 0]
-                prior = T[:, :, 1:p + 1]
-                X, Xd = left[:, 0], left[:, p + 2]
-                right = np.concatenate([dL, Ldd[:, :, None], Ld[:, :, None]], axis=2)
-                XR = X[:, None, None] @ right                     # (M, N+1, k+2, 4, 4)
-                own = XR[:, :, :k]
-                Tdd = T[:, :, p + 1] + XR[:, :, k] + 2.0 * (Xd[:, None] @ Ld)
-                Td = None if i == last else T[:, nq, p + 2] + XR[:, nq, k + 1]
-                dT_all[:, :p, nodes] = prior[:, :nq].swapaxes(1, 2)
-            T_all[:, nodes] = XL[:, :nq]
-            Tdd_all[:, nodes] = Tdd[:, :nq]
-            dT_all[:, sl, nodes] = own[:, :nq].swapaxes(1, 2)
-            if jdot:
-                dXd = self._jdot_segment(Jd_all, i, nodes, left, p, L, dL, dLd, Ld, dXd)
-            if i < last:                        # the tip is the prefix of the next segment
-                tip = [XL[:, nq, None]]
-                if prior is not None:
-                    tip.append(prior[:, nq])
-                tip += [own[:, nq], Tdd[:, nq, None], Td[:, None]]
-                left = np.concatenate(tip, axis=1)
-            p += k
-        cols = self._col_index
-        V = T_all[..., :3, cols]
-        J = dT_all[..., :3, cols]                          # (M, n, N, 3, c)
-        Acc = Tdd_all[..., :3, cols]
-        Jd = Jd_all[..., :3, cols] if jdot else None
-        return V, J, Acc, Jd
-
-    def _jdot_segment(self, Jd, i, nodes, left, p, L, dL, dLd, Ld, dXd_prev):
-        """Fill the time derivative of the node partials of segment ``i`` into ``Jd`` (only
-        for :meth:`coriolis_matrix`); returns that of the tip partials for the next segment."""
-        nq = self._nq
-        if left is None:
-            own = dLd
-            Jd[:, self.slices[i], nodes] = own[:, :nq].swapaxes(1, 2)
-            return own[:, nq]
-        X, Xd = left[:, 0], left[:, p + 2]
-        dX_prev = left[:, 1:p + 1]
-        prior = dXd_prev[:, None] @ L[:, :, None] + dX_prev[:, None] @ Ld[:, :, None]
-        own = Xd[:, None, None] @ dL + X[:, None, None] @ dLd
-        Jd[:, :p, nodes] = prior[:, :nq].swapaxes(1, 2)
-        Jd[:, self.slices[i], nodes] = own[:, :nq].swapaxes(1, 2)
-        return np.concatenate([prior[:, nq], own[:, nq]], axis=1)
-
     def node_kinematics(self, q, qd) -> NodeKinematics:
         """Tracked vectors, Jacobians and velocity-product accelerations at the nodes."""
-        q = self._check("q", q)
-        qd = self._check("qd", qd)
-        V, J, A, _ = self._chain(q[None], qd[None])
-        return NodeKinematics(V[0], J[0].swapaxes(0, 1), A[0])
-
-    def _terms_batch(self, q: np.ndarray, qd: np.ndarray):
-        _, J, Acc, _ = self._chain(q, qd)
-        M = q.shape[0]
-        Jf = (J * self._sqrt_w).reshape(M, self.n, -1)              # (M, n, N*3*c)
-        B = Jf @ np.swapaxes(Jf, 1, 2)
-        # C qd = sum w J^T acc and G = -sum m J_t^T g share one product with sqrt(w) J.
-        rhs = np.empty((M, Jf.shape[2], 2))
-        rhs[..., 0] = (Acc * self._sqrt_w).reshape(M, -1)
-        rhs[..., 1] = self._grav_rhs
-        out = Jf @ rhs
-        return B, out[..., 0], out[..., 1]
+        q = np.ascontiguousarray(self._check("q", q))
+        qd = np.ascontiguousarray(self._check("qd", qd))
+        N = len(self.segments) * self._nq
+        T = np.empty((N, 3, 4))
+        dT = np.empty((self.n, N, 3, 4))
+        Tdd = np.empty((N, 3, 4))
+        _k.node_kinematics(self.kernel_params, q, qd, T, dT, Tdd)
+        cols = self._cols
+        return NodeKinematics(T[..., cols], dT[..., cols].swapaxes(0, 1), Tdd[..., cols])
 
     def dynamics_batch(self, q, qd):
-        """``B (M, n, n)``, ``Cqd (M, n)``, ``G (M, n)`` for a batch of states ``(M, n)``."""
-        q = self._check("q", q, batch=True).reshape(-1, self.n)
-        qd = self._check("qd", qd, batch=True).reshape(-1, self.n)
-        return self._terms_batch(q, qd)
+        """``B (M, n, n)``, ``Cqd (M, n)``, ``G (M, n)`` for a batch of states ``(M, n)``
+        (one kernel call, parallel over the states)."""
+        q = np.ascontiguousarray(self._check("q", q, batch=True).reshape(-1, self.n))
+        qd = np.ascontiguousarray(self._check("qd", qd, batch=True).reshape(-1, self.n))
+        if q.shape != qd.shape:
+            raise DimensionError(f"qd: expected shape {q.shape} like q, got {qd.shape}")
+        M = q.shape[0]
+        B = np.empty((M, self.n, self.n))
+        Cqd = np.empty((M, self.n))
+        G = np.empty((M, self.n))
+        _k.dynamics_batch(self.kernel_params, q, qd, B, Cqd, G)
+        return B, Cqd, G
+
+    def terms_batch(self, q, qd) -> tuple:
+        """``B, Cqd, G, Kq, Dqd, F`` for a batch of states ``(M, n)`` in one parallel kernel
+        call. Raises ``numpy.linalg.LinAlgError`` naming the first state whose inertia is not
+        positive definite."""
+        q = np.ascontiguousarray(self._check("q", q, batch=True).reshape(-1, self.n))
+        qd = np.ascontiguousarray(self._check("qd", qd, batch=True).reshape(-1, self.n))
+        if q.shape != qd.shape:
+            raise DimensionError(f"qd: expected shape {q.shape} like q, got {qd.shape}")
+        M, n = q.shape
+        out = (np.empty((M, n, n)),) + tuple(np.empty((M, n)) for _ in range(5))
+        ok = np.empty(M, dtype=np.bool_)
+        _k.terms_batch(self.kernel_params, q, qd, *out, ok)
+        if not ok.all():
+            bad = int(np.flatnonzero(~ok)[0])
+            raise np.linalg.LinAlgError(f"terms_batch: inertia not positive definite at state "
+                                        f"{bad} (q={q[bad].tolist()})")
+        return out
 
     def terms(self, q, qd) -> ModelTerms:
-        """All terms of (1) and the drift ``F`` of (3) at one state (one solve, no inverse)."""
-        q = self._check("q", q)
-        qd = self._check("qd", qd)
-        B, Cqd, G = self._terms_batch(q[None], qd[None])
-        B, Cqd, G = B[0], Cqd[0], G[0]
-        Kq = self.K * q
-        Dqd = self.D * qd
-        F = -solve_square(B, Cqd + G + Kq + Dqd)
+        """All terms of (1) and the drift ``F`` of (3) at one state (one kernel call, one
+        Cholesky solve, no inverse). Raises ``numpy.linalg.LinAlgError`` when the inertia is
+        not positive definite (e.g. a non-finite state)."""
+        q = np.ascontiguousarray(self._check("q", q))
+        qd = np.ascontiguousarray(self._check("qd", qd))
+        n = self.n
+        B = np.empty((n, n))
+        Cqd, G, Kq, Dqd, F = (np.empty(n) for _ in range(5))
+        if not _k.terms(self.kernel_params, q, qd, B, Cqd, G, Kq, Dqd, F):
+            raise np.linalg.LinAlgError(f"inertia not positive definite at q={q.tolist()}")
         return ModelTerms(B=B, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, F=F)
 
     def accelerations(self, q, qd, tau_q) -> np.ndarray:
-        """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)`` with one solve (the plant's hot path).
-
-        The state terms of the last call are kept, keyed by the bytes of ``q`` and ``qd`` (a
-        state changed in place is evaluated afresh): the closed loops evaluate the true
-        acceleration at ``t_k`` for the ground truth and then start integrating from that very
-        state, so one model evaluation of every tick's few is a repeat."""
-        q = np.asarray(q, float)
-        qd = np.asarray(qd, float)
-        key = q.tobytes() + qd.tobytes()
-        memo_key, memo = self._accel_memo
-        if key == memo_key:
-            B, Cqd, G, Kq, Dqd = memo
-        else:
-            Bb, Cb, Gb = self._terms_batch(q[None], qd[None])
-            B, Cqd, G, Kq, Dqd = Bb[0], Cb[0], Gb[0], self.K * q, self.D * qd
-            self._accel_memo = (key, (B, Cqd, G, Kq, Dqd))
-        return solve_square(B, tau_q - Cqd - G - Kq - Dqd)
+        """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)`` with one solve (one kernel call).
+        Raises ``numpy.linalg.LinAlgError`` when the inertia is not positive definite."""
+        q = np.ascontiguousarray(q, dtype=float)
+        qd = np.ascontiguousarray(qd, dtype=float)
+        tau_q = np.ascontiguousarray(tau_q, dtype=float)
+        n = self.n
+        if q.shape != (n,) or qd.shape != (n,) or tau_q.shape != (n,):
+            for name, v in (("q", q), ("qd", qd), ("tau_q", tau_q)):
+                self._check(name, v)
+        qdd = np.empty(n)
+        if not _k.accelerations(self.kernel_params, q, qd, tau_q, qdd):
+            raise np.linalg.LinAlgError(f"inertia not positive definite at q={q.tolist()}")
+        return qdd
 
     def F(self, q, qd) -> np.ndarray:
         """Drift of the state form (3): ``-B^-1 (C qd + G + K q + D qd)``."""
@@ -470,24 +376,24 @@ class Arm:
 
     def forward_dynamics(self, q, qd, tau_q) -> np.ndarray:
         """``qdd`` under generalized forces ``tau_q`` (n,)."""
-        terms = self.terms(q, qd)
-        return terms.F + terms.solve(np.asarray(tau_q, dtype=float))
+        return self.accelerations(self._check("q", q), self._check("qd", qd),
+                                  self._check("tau_q", tau_q))
 
     def mass_matrix(self, q) -> np.ndarray:
         q = self._check("q", q)
-        return self._terms_batch(q[None], np.zeros((1, self.n)))[0][0]
+        return self.dynamics_batch(q[None], np.zeros((1, self.n)))[0][0]
 
     def gravity(self, q) -> np.ndarray:
         q = self._check("q", q)
-        return self._terms_batch(q[None], np.zeros((1, self.n)))[2][0]
+        return self.dynamics_batch(q[None], np.zeros((1, self.n)))[2][0]
 
     def coriolis_matrix(self, q, qd) -> np.ndarray:
         """The Christoffel-symbol ``C(q, qd)`` (n, n); ``C qd`` equals ``terms().Cqd``."""
-        q = self._check("q", q)
-        qd = self._check("qd", qd)
-        _, J, _, Jd = self._chain(q[None], qd[None], jdot=True)
-        w = self._w[None, None, :, None, :]
-        return np.einsum("miNrc,mjNrc->mij", J * w, Jd)[0]
+        q = np.ascontiguousarray(self._check("q", q))
+        qd = np.ascontiguousarray(self._check("qd", qd))
+        C = np.empty((self.n, self.n))
+        _k.coriolis(self.kernel_params, q, qd, C)
+        return C
 
     def dynamics(self, q, qd) -> dict:
         """``B, C, G, K, D, A`` of equation (1) as a dict (``K``, ``D`` diagonal matrices)."""
@@ -498,9 +404,9 @@ class Arm:
     def gravitational_energy(self, q) -> np.ndarray:
         """Potential of gravity ``-sum m g . p`` (J); batched over leading axes of ``q``."""
         q = np.asarray(q, dtype=float)
-        flat = q.reshape(-1, self.n)
-        V, _, _, _ = self._chain(flat, np.zeros_like(flat))
-        U = -np.einsum("mNr,Nr->m", V[..., self._pos_col], self._grav_w)
+        flat = np.ascontiguousarray(q.reshape(-1, self.n))
+        U = np.empty(flat.shape[0])
+        _k.gravitational_energy(self.kernel_params, flat, U)
         return U.reshape(q.shape[:-1])
 
     def energy(self, q, qd) -> float:
@@ -511,78 +417,4 @@ class Arm:
         return float(0.5 * qd @ B @ qd + self.gravitational_energy(q) + 0.5 * q @ (self.K * q))
 
 
-# ----------------------------------------------------------------------- local IK
-#: Weight of the rotation entries in the IK misfit (each off-manifold rotation error counts
-#: twice in the 9 entries of R).
-_ROTATION_WEIGHT = 1.0 / np.sqrt(2.0)
-
-def _solve_small_spd(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve a batch of 2x2 (closed form) or larger (LAPACK) SPD systems ``A x = b``."""
-    if A.shape[-1] == 2:
-        a, c, e = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
-        det = a * e - c * c
-        x = np.empty_like(b)
-        x[:, 0] = (e[:, None] * b[:, 0] - c[:, None] * b[:, 1]) / det[:, None]
-        x[:, 1] = (a[:, None] * b[:, 1] - c[:, None] * b[:, 0]) / det[:, None]
-        return x
-    return np.linalg.solve(A, b)
-
-
-def _local_ik(rel: np.ndarray, L0: np.ndarray, d: np.ndarray, extensible: bool, iterations: int,
-              hint: np.ndarray | None = None, scale13: np.ndarray | None = None):
-    """Segment-local IK for a group ``rel (g, 4, 4)``; returns ``q (g, k)``, residual (g,).
-    ``scale13``: :func:`.pcc._scale13` of ``d``, precomputed by the arm (else computed here).
-
-    The residual after Gauss-Newton steps is that of the last linearisation, which equals the
-    true misfit to second order in the step (exactly at convergence)."""
-    R = rel[:, :3, :3]
-    t = rel[:, :3, 3]
-    # Bending direction and angle from the rotation (averaging the two antisymmetric pairs
-    # keeps the estimate consistent when the measured rotation is slightly off the manifold).
-    v = 0.5 * (R[:, 0:2, 2] - R[:, 2, 0:2])               # (Dx, Dy)/D sin(theta)
-    s = np.hypot(v[:, 0], v[:, 1])
-    c = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
-    theta = np.arctan2(s, c)
-    safe = s > 1e-9
-    ratio = np.where(safe, theta / np.where(safe, s, 1.0), 1.0 + theta * theta / 6.0)
-    k = 3 if extensible else 2
-    q = np.empty((len(rel), k))
-    q[:, :2] = (d * ratio)[:, None] * v
-    if hint is not None and np.any(np.einsum("gi,gi->g", hint[:, :2], hint[:, :2])
-                                   > (0.5 * np.pi * d) ** 2):
-        # The mirror branch: bend the other way by 2 pi - theta. Keep whichever is closer to
-        # the previous estimate (continuity through theta = pi); only relevant when the
-        # previous estimate was bent more than a quarter turn.
-        D = np.hypot(q[:, 0], q[:, 1])
-        unit = np.where(D[:, None] > 1e-12, q[:, :2] / np.where(D > 1e-12, D, 1.0)[:, None], 0.0)
-        mirror = -unit * (2.0 * np.pi * d - D)[:, None]
-        closer = (np.sum((mirror - hint[:, :2]) ** 2, axis=1)
-                  < np.sum((q[:, :2] - hint[:, :2]) ** 2, axis=1)) & (D > 1e-12)
-        q[:, :2] = np.where(closer[:, None], mirror, q[:, :2])
-        theta = np.where(closer, 2.0 * np.pi - theta, theta)
-    if extensible:
-        # Arc length from the chord: |t| = 2 (l / theta) |sin(theta / 2)|.
-        half = 0.5 * theta
-        sin_half = np.abs(np.sin(half))
-        chord_ratio = np.where(half > 1e-8, half / np.where(half > 1e-8, sin_half, 1.0),
-                               1.0 + half * half / 6.0)
-        q[:, 2] = np.sqrt(np.einsum("gi,gi->g", t, t)) * chord_ratio - L0
-    wp = (1.0 / L0)[:, None]
-    wr = _ROTATION_WEIGHT
-    r = None
-    for step in range(max(iterations, 0) + 1):
-        L, dL = local_jets_first(q, L0, d, extensible, scale13)
-        r = np.concatenate([(L[:, :3, 3] - t) * wp, (L[:, :3, :3] - R).reshape(-1, 9) * wr],
-                           axis=1)
-        if step == iterations:
-            break
-        Jr = np.concatenate([dL[:, :, :3, 3] * wp[:, None], dL[:, :, :3, :3].reshape(-1, k, 9) * wr],
-                            axis=2)                                 # (g, k, 12)
-        JJ = Jr @ np.swapaxes(Jr, 1, 2)
-        Jtr = Jr @ r[:, :, None]
-        delta = _solve_small_spd(JJ, Jtr)
-        q = q - delta[:, :, 0]
-        if step == iterations - 1:
-            r = r - (np.swapaxes(Jr, 1, 2) @ delta)[:, :, 0]
-            break
-    return q, np.sqrt(np.einsum("ge,ge->g", r, r))
+_TIP = np.ones(1)

@@ -4,25 +4,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import lapack
 
-_GESV = lapack.dgesv
+from ..linalg import lu_solve, lu_solve_vector
 
 
 def solve_square(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``A^-1 b`` for one square ``A`` (n, n) and ``b`` (n,) or (n, k), by LAPACK ``dgesv``.
-
-    The same LU with partial pivoting that ``numpy.linalg.solve`` runs, called through
-    scipy's thin LAPACK wrapper: about 1 us for n = 6 against 4 us for numpy's
-    general-purpose (batched, type-dispatching) entry point, on the per-tick path where three
-    of these run. Raises ``numpy.linalg.LinAlgError`` for an exactly singular ``A``, as
-    numpy does.
-    """
-    _, _, x, info = _GESV(A, b)
-    if info != 0:
-        if info > 0:
-            raise np.linalg.LinAlgError("Singular matrix")
-        raise ValueError(f"dgesv: argument {-info} is invalid")
+    """``A^-1 b`` for one square ``A`` (n, n) and ``b`` (n,) or (n, k), by LU with partial
+    pivoting in a kernel (:func:`~soft_dosmc_ros.core.linalg.lu_solve`), never an inverse.
+    Raises ``numpy.linalg.LinAlgError`` for an exactly singular ``A``, as numpy does."""
+    A = np.ascontiguousarray(A, dtype=float)
+    b = np.ascontiguousarray(b, dtype=float)
+    x = np.empty_like(b)
+    ok = lu_solve_vector(A, b, x) if b.ndim == 1 else lu_solve(A, b, x)
+    if not ok:
+        raise np.linalg.LinAlgError("Singular matrix")
     return x
 
 
@@ -37,9 +32,7 @@ class ModelTerms:
     (``B = sum w J^T J`` with positive weights is positive semi-definite by construction, and
     a singular one already fails the solve for ``F``).
 
-    Solves go to LAPACK directly (:func:`solve_square`): for ``n <= 9`` that is several times
-    faster than ``numpy.linalg.solve`` or scipy's ``cho_solve`` (measured), and no inverse is
-    ever formed.
+    Solves run in a kernel (:func:`solve_square`); no inverse is ever formed.
     """
 
     B: np.ndarray

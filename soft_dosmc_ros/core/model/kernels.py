@@ -1,0 +1,354 @@
+"""Kernels of the whole chain: node kinematics, the dynamic terms, forward kinematics.
+
+The arm is described to the kernels by ``params``, a tuple built once by
+:attr:`~soft_dosmc_ros.core.model.arm.Arm.kernel_params`::
+
+    (seg_int (S, 3) int64   [first coordinate, k (2 or 3), 0],
+     seg_f   (S, 2) float   [rest length L0, reference radius d],
+     sigma   (Q,)   float   Gauss-Legendre nodes on [0, 1],
+     w       (S, Q, 3) float weights of the tracked vectors R e_x, R e_y, t at each node,
+     gravity (3,)   float   in the base frame,
+     K, D    (n,)   float   diagonal stiffness and damping,
+     rot     int            1 if any segment has rotational inertia (else only t is tracked))
+
+Dynamics from the distributed mass (see :mod:`.arm`): with ``J`` the Jacobian of a tracked
+vector at a node and ``acc`` its second time derivative at zero acceleration,
+
+    B = sum w J^T J,    C qd = sum w J^T acc,    G = -sum w_t J_t^T g.
+
+Along the chain the prefix ``X`` (tip of the previous segment), its partials ``dX_j``, its
+rates ``Xd = sum dX_j qd_j`` and ``Xdd`` are composed with a segment's local jets by the
+product rule: ``T = X L``, ``dT_j = dX_j L`` (earlier coordinates) or ``X dL_j`` (own),
+``Tdd = Xdd L + 2 Xd Ld + X Ldd``. Matrices are the top three rows of homogeneous transforms
+(see :mod:`.pcc`). Everything is exact and analytic; nothing is differentiated numerically.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..jit import kernel, prange
+from ..linalg import cholesky_solve
+from .pcc import local_jets
+
+
+@kernel(inline=True)
+def _compose(A, B, hom, out, c0):
+    """``out = A B`` for (3, 4) tops of 4x4 matrices, columns ``c0..3`` only; ``hom`` is B's
+    bottom-right entry (1 for a transform, 0 for a derivative). ``out`` must not alias ``A``
+    or ``B``."""
+    for r in range(3):
+        for c in range(c0, 4):
+            acc = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
+            if c == 3 and hom != 0.0:
+                acc += A[r, 3] * hom
+            out[r, c] = acc
+
+
+@kernel(inline=True)
+def _compose_add(A, B, hom, scale, out, c0):
+    """``out += scale * A B`` (see :func:`_compose`)."""
+    for r in range(3):
+        for c in range(c0, 4):
+            acc = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
+            if c == 3 and hom != 0.0:
+                acc += A[r, 3] * hom
+            out[r, c] += scale * acc
+
+
+@kernel(inline=True)
+def _axpy(a, X, out, c0):
+    """``out += a X`` for (3, 4) matrices, columns ``c0..3``, without a temporary."""
+    for r in range(3):
+        for c in range(c0, 4):
+            out[r, c] += a * X[r, c]
+
+
+@kernel
+def node_jets(params, q, qd, want_jd, T, dT, Tdd, dTd):
+    """Kinematics at every quadrature node of every segment for one state.
+
+    Writes ``T (N, 3, 4)`` the node frames, ``dT (n, N, 3, 4)`` their partials, ``Tdd (N, 3, 4)``
+    their second time derivative at zero acceleration and, if ``want_jd``, ``dTd (n, N, 3, 4)``
+    the time derivative of the partials (for the Christoffel matrix ``C``). ``N = S Q``.
+    Partials with respect to coordinates of later segments are zero. Without rotational
+    inertia (``rot == 0``) and without ``want_jd`` only the position column of the node
+    arrays is written."""
+    seg_int, seg_f, sigma, w, gravity, K, D, rot = params
+    S = seg_int.shape[0]
+    Q = sigma.shape[0]
+    n = q.shape[0]
+    # the prefix: the previous tip X, its partials, rates and the rates of its partials
+    # one allocation for all the scratch (a dozen small ones cost more than the arithmetic)
+    m12 = 12 * n
+    ws = np.zeros(8 * 12 + 4 * m12 + 36 + 108 + 36 + 6)
+    X = ws[0:12].reshape((3, 4))
+    Xd = ws[12:24].reshape((3, 4))
+    Xdd = ws[24:36].reshape((3, 4))
+    L = ws[36:48].reshape((3, 4))
+    Ld = ws[48:60].reshape((3, 4))
+    Ldd = ws[60:72].reshape((3, 4))
+    Tn = ws[72:84].reshape((3, 4))
+    Tddn = ws[84:96].reshape((3, 4))
+    o = 96
+    dX = ws[o:o + m12].reshape((n, 3, 4))
+    dXd = ws[o + m12:o + 2 * m12].reshape((n, 3, 4))
+    dTn = ws[o + 2 * m12:o + 3 * m12].reshape((n, 3, 4))
+    dTdn = ws[o + 3 * m12:o + 4 * m12].reshape((n, 3, 4))
+    o += 4 * m12
+    dL = ws[o:o + 36].reshape((3, 3, 4))
+    H = ws[o + 36:o + 144].reshape((3, 3, 3, 4))
+    Hq = ws[o + 144:o + 180].reshape((3, 3, 4))
+    fx = ws[o + 180:o + 186]
+    X[0, 0] = X[1, 1] = X[2, 2] = 1.0
+    dT[:] = 0.0
+    if want_jd:
+        dTd[:] = 0.0
+    for i in range(S):
+        start = seg_int[i, 0]
+        k = seg_int[i, 1]
+        L0 = seg_f[i, 0]
+        d = seg_f[i, 1]
+        dx = q[start]
+        dy = q[start + 1]
+        dl = q[start + 2] if k == 3 else 0.0
+        p = start                     # coordinates of the earlier segments: 0 .. p-1
+        top = p + k
+        last = i == S - 1
+        for node in range(Q if last else Q + 1):   # the extra pass: the tip (sigma = 1)
+            tip = node == Q
+            s = 1.0 if tip else sigma[node]
+            # a node needs only its tracked columns (the position alone for line masses); the
+            # tip, which becomes the next prefix, needs the whole transform
+            c0 = 0 if (tip or rot != 0 or want_jd) else 3
+            local_jets(dx, dy, dl, s, L0, d, k, L, dL, H, fx, c0)
+            # rates of the local transform along qd (own coordinates)
+            Ld[:] = 0.0
+            Ldd[:] = 0.0
+            for j in range(k):
+                v = qd[start + j]
+                Hq[j] = 0.0
+                for m in range(k):
+                    _axpy(qd[start + m], H[j, m], Hq[j], c0)
+                _axpy(v, dL[j], Ld, c0)
+                _axpy(v, Hq[j], Ldd, c0)
+            _compose(X, L, 1.0, Tn, c0)
+            for j in range(p):
+                _compose(dX[j], L, 1.0, dTn[j], c0)
+            for j in range(k):
+                _compose(X, dL[j], 0.0, dTn[start + j], c0)
+            _compose(Xdd, L, 1.0, Tddn, c0)
+            _compose_add(Xd, Ld, 0.0, 2.0, Tddn, c0)
+            _compose_add(X, Ldd, 0.0, 1.0, Tddn, c0)
+            if want_jd or tip:
+                for j in range(p):
+                    _compose(dXd[j], L, 1.0, dTdn[j], c0)
+                    _compose_add(dX[j], Ld, 0.0, 1.0, dTdn[j], c0)
+                for j in range(k):
+                    _compose(Xd, dL[j], 0.0, dTdn[start + j], c0)
+                    _compose_add(X, Hq[j], 0.0, 1.0, dTdn[start + j], c0)
+            if not tip:
+                g = i * Q + node
+                for r in range(3):
+                    for c in range(c0, 4):
+                        T[g, r, c] = Tn[r, c]
+                        Tdd[g, r, c] = Tddn[r, c]
+                        for j in range(top):
+                            dT[j, g, r, c] = dTn[j, r, c]
+                        if want_jd:
+                            for j in range(top):
+                                dTd[j, g, r, c] = dTdn[j, r, c]
+        if not last:                  # the tip becomes the next segment's prefix
+            # Xd = d/dt (X L) = Xd L + X Ld, from the old prefix before it changes; Ldd is
+            # free now and takes the new Xd
+            _compose(Xd, L, 1.0, Ldd, 0)
+            _compose_add(X, Ld, 0.0, 1.0, Ldd, 0)
+            for r in range(3):
+                for c in range(4):
+                    Xd[r, c] = Ldd[r, c]
+                    X[r, c] = Tn[r, c]
+                    Xdd[r, c] = Tddn[r, c]
+                    for j in range(top):
+                        dX[j, r, c] = dTn[j, r, c]
+                        dXd[j, r, c] = dTdn[j, r, c]
+
+
+@kernel
+def _assemble(params, dT, Tdd, B, Cqd, G):
+    """``B, C qd, G`` from the node kinematics (only the tracked columns, weighted)."""
+    seg_int, seg_f, sigma, w, gravity, K, D, rot = params
+    S = seg_int.shape[0]
+    Q = sigma.shape[0]
+    n = B.shape[0]
+    B[:] = 0.0
+    Cqd[:] = 0.0
+    G[:] = 0.0
+    for i in range(S):
+        top = seg_int[i, 0] + seg_int[i, 1]      # later coordinates do not move this segment
+        for node in range(Q):
+            g = i * Q + node
+            for ci in range(3):
+                if ci < 2 and rot == 0:
+                    continue
+                c = 3 if ci == 2 else ci
+                wt = w[i, node, ci]
+                if wt == 0.0:
+                    continue
+                for j in range(top):
+                    Jj0 = dT[j, g, 0, c]
+                    Jj1 = dT[j, g, 1, c]
+                    Jj2 = dT[j, g, 2, c]
+                    Cqd[j] += wt * (Jj0 * Tdd[g, 0, c] + Jj1 * Tdd[g, 1, c] + Jj2 * Tdd[g, 2, c])
+                    if ci == 2:
+                        G[j] -= wt * (Jj0 * gravity[0] + Jj1 * gravity[1] + Jj2 * gravity[2])
+                    for m in range(j, top):
+                        B[j, m] += wt * (Jj0 * dT[m, g, 0, c] + Jj1 * dT[m, g, 1, c]
+                                         + Jj2 * dT[m, g, 2, c])
+    for j in range(n):
+        for m in range(j + 1, n):
+            B[m, j] = B[j, m]
+
+
+@kernel
+def _scratch(params, n):
+    N = params[0].shape[0] * params[2].shape[0]
+    return (np.empty((N, 3, 4)), np.empty((n, N, 3, 4)), np.empty((N, 3, 4)),
+            np.empty((n, N, 3, 4)))
+
+
+@kernel
+def dynamics(params, q, qd, B, Cqd, G):
+    """``B (n, n)``, ``C qd (n,)`` and ``G (n,)`` at one state."""
+    T, dT, Tdd, dTd = _scratch(params, q.shape[0])
+    node_jets(params, q, qd, False, T, dT, Tdd, dTd)
+    _assemble(params, dT, Tdd, B, Cqd, G)
+
+
+@kernel
+def terms(params, q, qd, B, Cqd, G, Kq, Dqd, F):
+    """All terms of (1) and the drift ``F = -B^-1 (C qd + G + K q + D qd)`` of (3) at one
+    state, by a Cholesky solve. Returns ``False`` when ``B`` is not positive definite (then
+    ``F`` is undefined)."""
+    K = params[5]
+    D = params[6]
+    dynamics(params, q, qd, B, Cqd, G)
+    n = q.shape[0]
+    h = np.empty(n)
+    for j in range(n):
+        Kq[j] = K[j] * q[j]
+        Dqd[j] = D[j] * qd[j]
+        h[j] = -(Cqd[j] + G[j] + Kq[j] + Dqd[j])
+    return cholesky_solve(B, h, F, np.empty((n, n)))
+
+
+@kernel
+def accelerations(params, q, qd, tau_q, qdd):
+    """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)``; ``False`` if ``B`` is not positive
+    definite. The plant's hot path: callable from other kernels."""
+    K = params[5]
+    D = params[6]
+    n = q.shape[0]
+    B = np.empty((n, n))
+    Cqd = np.empty(n)
+    G = np.empty(n)
+    dynamics(params, q, qd, B, Cqd, G)
+    rhs = np.empty(n)
+    for j in range(n):
+        rhs[j] = tau_q[j] - Cqd[j] - G[j] - K[j] * q[j] - D[j] * qd[j]
+    return cholesky_solve(B, rhs, qdd, np.empty((n, n)))
+
+
+@kernel(parallel=True)
+def dynamics_batch(params, q, qd, B, Cqd, G):
+    """:func:`dynamics` for states ``q, qd (M, n)``, in parallel over the states."""
+    for s in prange(q.shape[0]):
+        dynamics(params, q[s], qd[s], B[s], Cqd[s], G[s])
+
+
+@kernel(parallel=True)
+def terms_batch(params, q, qd, B, Cqd, G, Kq, Dqd, F, ok):
+    """:func:`terms` for states ``(M, n)`` in parallel; ``ok (M,)`` flags a definite ``B``."""
+    for s in prange(q.shape[0]):
+        ok[s] = terms(params, q[s], qd[s], B[s], Cqd[s], G[s], Kq[s], Dqd[s], F[s])
+
+
+@kernel
+def coriolis(params, q, qd, C):
+    """The Christoffel-symbol matrix ``C(q, qd) = sum w J^T dJ/dt`` (n, n)."""
+    seg_int, seg_f, sigma, w, gravity, K, D, rot = params
+    n = q.shape[0]
+    T, dT, Tdd, dTd = _scratch(params, n)
+    node_jets(params, q, qd, True, T, dT, Tdd, dTd)
+    Q = sigma.shape[0]
+    C[:] = 0.0
+    for i in range(seg_int.shape[0]):
+        for node in range(Q):
+            g = i * Q + node
+            for ci in range(3):
+                if ci < 2 and rot == 0:
+                    continue
+                c = 3 if ci == 2 else ci
+                wt = w[i, node, ci]
+                for j in range(n):
+                    for m in range(n):
+                        C[j, m] += wt * (dT[j, g, 0, c] * dTd[m, g, 0, c]
+                                         + dT[j, g, 1, c] * dTd[m, g, 1, c]
+                                         + dT[j, g, 2, c] * dTd[m, g, 2, c])
+
+
+@kernel
+def node_kinematics(params, q, qd, T, dT, Tdd):
+    """Node frames, their partials and accelerations (see :func:`node_jets`)."""
+    node_jets(params, q, qd, False, T, dT, Tdd, dT[:0])
+
+
+@kernel(parallel=True)
+def gravitational_energy(params, q, U):
+    """``U[s] = -sum m_k g . p_k`` over the nodes, for states ``q (M, n)``."""
+    seg_int, seg_f, sigma, w, gravity, K, D, rot = params
+    n = q.shape[1]
+    Q = sigma.shape[0]
+    for s in prange(q.shape[0]):
+        T, dT, Tdd, dTd = _scratch(params, n)
+        node_jets(params, q[s], np.zeros(n), False, T, dT, Tdd, dTd)
+        acc = 0.0
+        for i in range(seg_int.shape[0]):
+            for node in range(Q):
+                g = i * Q + node
+                acc -= w[i, node, 2] * (gravity[0] * T[g, 0, 3] + gravity[1] * T[g, 1, 3]
+                                        + gravity[2] * T[g, 2, 3])
+        U[s] = acc
+
+
+@kernel
+def frames(params, q, sigma_out, out):
+    """Backbone frames at arc fractions ``sigma_out (m,)`` of every segment for states
+    ``q (M, n)``: ``out (M, S, m, 4, 4)`` in the base frame. ``sigma_out[-1] == 1`` gives the
+    tip frames (forward kinematics)."""
+    seg_int, seg_f = params[0], params[1]
+    S = seg_int.shape[0]
+    L = np.empty((3, 4))
+    dL = np.empty((3, 3, 4))
+    H = np.empty((3, 3, 3, 4))
+    fx = np.empty(6)
+    X = np.empty((3, 4))
+    Xn = np.empty((3, 4))
+    Tn = np.empty((3, 4))
+    for s in range(q.shape[0]):
+        X[:] = 0.0
+        X[0, 0] = X[1, 1] = X[2, 2] = 1.0
+        for i in range(S):
+            start = seg_int[i, 0]
+            k = seg_int[i, 1]
+            dl = q[s, start + 2] if k == 3 else 0.0
+            for m in range(sigma_out.shape[0]):
+                local_jets(q[s, start], q[s, start + 1], dl, sigma_out[m], seg_f[i, 0],
+                           seg_f[i, 1], k, L, dL, H, fx, 0)
+                _compose(X, L, 1.0, Tn, 0)
+                out[s, i, m, :3, :] = Tn
+                out[s, i, m, 3, :3] = 0.0
+                out[s, i, m, 3, 3] = 1.0
+            if i < S - 1:
+                local_jets(q[s, start], q[s, start + 1], dl, 1.0, seg_f[i, 0], seg_f[i, 1], k,
+                           L, dL, H, fx, 0)
+                _compose(X, L, 1.0, Xn, 0)
+                X[:] = Xn
