@@ -14,7 +14,8 @@ it (``stats.cache_hits`` > 0, ``stats.cache_misses`` == 0); the same with an exp
 ``NUMBA_CACHE_DIR``; without any writable home a private directory under ``$TMPDIR``, which
 is refused (no cache, a warning, still correct answers) when someone else owns it. And a
 change to a kernel's callee in *another* file recompiles the caller (numba alone would keep
-loading the caller built with the old callee).
+loading the caller built with the old callee), while a change to a core file the kernel's
+module does not import recompiles nothing.
 """
 from __future__ import annotations
 
@@ -142,6 +143,13 @@ def _set_callee(top: Path, factor: str) -> None:
     callee.chmod(0o444)
 
 
+def _append_comment(path: Path) -> None:
+    path.chmod(0o644)
+    with open(path, "a", encoding="utf-8") as handle:
+        handle.write("\n# changed by test_core_jit_cache\n")
+    path.chmod(0o444)
+
+
 def run_child(top: Path, *what: str, **env_extra: str) -> dict:
     env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "PYTHONPATH": str(top / "pkg"),
            "HOME": "/nonexistent", "PYTHONDONTWRITEBYTECODE": "1", "LANG": "C.UTF-8"}
@@ -209,6 +217,10 @@ def test_a_changed_callee_in_another_file_recompiles_its_caller(sandbox):
     assert first["kernels"]["_jit_probe.caller"][1] > 0
     warm = run_child(sandbox, "probe", XDG_CACHE_HOME=str(xdg))
     _assert_loaded(warm, ("_jit_probe.caller",))
+    # a core file the probe does not import changes: nothing of the probe recompiles
+    _append_comment(sandbox / "pkg" / "soft_dosmc_ros" / "core" / "simulation" / "metrics.py")
+    unrelated = run_child(sandbox, "probe", XDG_CACHE_HOME=str(xdg))
+    _assert_loaded(unrelated, ("_jit_probe.caller",))
     # the callee changes, the caller's file does not: numba's own stamp would load the old
     # machine code (3.0 again); the core's digest in the stamp makes it recompile
     _set_callee(sandbox, "3.0")

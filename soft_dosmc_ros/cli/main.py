@@ -3,8 +3,12 @@
     soft-dosmc simulate --scenario FILE --controller NAME --out DIR [--overwrite]
     soft-dosmc compare  --scenario FILE --out DIR [--controllers a,b,...] [--overwrite]
     soft-dosmc bag-info BAG
+    soft-dosmc warmup [SCENARIO ...] [--duration S] [--strict]
 
 Each subcommand is a function ``command(...) -> int``; errors are one line on stderr.
+Building the parser imports no model code: ``bag-info`` and the other bag readers never load
+numba (about 100 MB of resident memory per process); the controller names are checked when
+an option that takes one is parsed.
 """
 from __future__ import annotations
 
@@ -13,9 +17,21 @@ import sys
 import time
 
 from ..core.errors import ConfigError
-from ..core.simulation.scenario import CONTROLLERS
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+
+
+def _controllers() -> tuple[str, ...]:
+    from ..core.simulation.scenario import CONTROLLERS
+    return CONTROLLERS
+
+
+def _controller_name(value: str) -> str:
+    """argparse type of ``--controller``: one of the scenario module's CONTROLLERS."""
+    if value not in _controllers():
+        raise argparse.ArgumentTypeError(f"invalid choice: {value!r} (choose from "
+                                         f"{', '.join(map(repr, _controllers()))})")
+    return value
 
 
 class Progress:
@@ -84,7 +100,7 @@ def compare_command(scenario_path: str, out: str, *, controllers=None, overwrite
     from ..core.simulation.scenario import load_scenario
     from .report import plot_comparison, plot_run, prepare_out_dir, write_json
     scenario = load_scenario(scenario_path)
-    controllers = list(controllers or CONTROLLERS)
+    controllers = list(controllers or _controllers())
     out_dir = prepare_out_dir(out, overwrite)
     all_metrics, series = {}, {}
     is_pressure = any(s.actuation == "chambers" for s in scenario.arm.segments)
@@ -114,21 +130,24 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="run one controller on a scenario offline")
     sim.add_argument("--scenario", required=True, help="scenario parameter file (config/*.yaml)")
-    sim.add_argument("--controller", choices=CONTROLLERS, default=None,
-                     help="law to run (default: the scenario's controller_node.controller)")
+    sim.add_argument("--controller", type=_controller_name, default=None,
+                     help="law to run: dosmc, dosmc_nosat, gc_pid or ismc (default: the "
+                          "scenario's controller_node.controller)")
     sim.add_argument("--out", required=True, help="output directory")
     sim.add_argument("--overwrite", action="store_true", help="write into a non-empty --out")
     sim.add_argument("--no-progress", action="store_true")
     cmp_ = sub.add_parser("compare", help="run every controller on the same plant")
     cmp_.add_argument("--scenario", required=True)
     cmp_.add_argument("--out", required=True)
-    cmp_.add_argument("--controllers", default=",".join(CONTROLLERS),
-                      help="comma-separated subset of " + ",".join(CONTROLLERS))
+    cmp_.add_argument("--controllers", default=None,
+                      help="comma-separated subset of the controllers (default: all)")
     cmp_.add_argument("--overwrite", action="store_true")
     cmp_.add_argument("--no-progress", action="store_true")
     info = sub.add_parser("bag-info", help="topics, rates and gaps of a rosbag2 bag")
     info.add_argument("bag")
     _add_bag_commands(sub)
+    from .warmup import add_parser as add_warmup
+    add_warmup(sub)
     return parser
 
 
@@ -150,10 +169,10 @@ def main(argv=None) -> int:
                                     overwrite=args.overwrite,
                                     progress=False if args.no_progress else None)
         if args.command == "compare":
-            controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-            bad = [c for c in controllers if c not in CONTROLLERS]
+            controllers = [c.strip() for c in (args.controllers or "").split(",") if c.strip()]
+            bad = [c for c in controllers if c not in _controllers()]
             if bad:
-                parser.error(f"--controllers: unknown {bad}; expected some of {list(CONTROLLERS)}")
+                parser.error(f"--controllers: unknown {bad}; expected some of {list(_controllers())}")
             return compare_command(args.scenario, args.out, controllers=controllers,
                                    overwrite=args.overwrite,
                                    progress=False if args.no_progress else None)

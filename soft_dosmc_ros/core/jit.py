@@ -26,8 +26,9 @@ kernel that calls a kernel of another file, or reads a constant of another modul
 keep loading the machine code built from the *old* callee after that file changed (numba
 freezes callees and globals at compile time). So every kernel's cache stamp here also holds
 a digest of its file and of every ``core/`` file that file imports, transitively
-(:func:`source_digest`, from the import statements): a change recompiles the kernels that
-can reach it, and no others; stale entries are overwritten in place (no growth).
+(:func:`source_digest`, from the import statements), and the options given to numba: a
+change recompiles the kernels that can reach it, and no others; stale entries are
+overwritten in place (no growth).
 
 :data:`KERNELS` lists every kernel by qualified name, for the warm-up (``soft-dosmc
 warmup``) and for the test that each one really compiled in nopython mode;
@@ -49,7 +50,8 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-_PACKAGE_DIR = Path(__file__).resolve().parents[1]
+_THIS_FILE = Path(__file__).resolve()
+_PACKAGE_DIR = _THIS_FILE.parents[1]
 _CORE_DIR = _PACKAGE_DIR / "core"
 
 
@@ -182,7 +184,9 @@ def _imports_of(path: Path) -> tuple[Path, ...]:
 def source_digest(py_file: str) -> str:
     """SHA-256 over the contents of ``py_file`` and of every ``core/`` file it imports,
     transitively (statically, from the import statements): everything the kernels of that
-    file can reach, hence freeze into their machine code."""
+    file can reach, hence freeze into their machine code. This module is left out: what of
+    it shapes the machine code is the options passed to numba, which are in the stamp
+    themselves (:class:`_CoreFunctionCache`)."""
     start = Path(py_file).resolve()
     seen: dict[Path, None] = {}
     todo = [start]
@@ -193,7 +197,7 @@ def source_digest(py_file: str) -> str:
         seen[path] = None
         try:
             if path.is_relative_to(_CORE_DIR):
-                todo.extend(_imports_of(path))
+                todo.extend(p for p in _imports_of(path) if p != _THIS_FILE)
         except (OSError, SyntaxError, ValueError):
             pass
     digest = hashlib.sha256()
@@ -207,13 +211,15 @@ def source_digest(py_file: str) -> str:
 
 
 class _CoreFunctionCache(_FunctionCache):
-    """numba's function cache with :func:`source_digest` in the source stamp (module doc)."""
+    """numba's function cache with :func:`source_digest` and the compile options in the
+    source stamp (module doc): numba's own index key has neither."""
 
-    def __init__(self, py_func):
+    def __init__(self, py_func, options: dict):
         super().__init__(py_func)
         cache_file = self._cache_file
         cache_file._source_stamp = (cache_file._source_stamp,
-                                    source_digest(inspect.getfile(py_func)))
+                                    source_digest(inspect.getfile(py_func)),
+                                    tuple(sorted((k, repr(v)) for k, v in options.items())))
 
     def fresh_entries(self) -> int:
         """Number of signatures of this kernel in its on-disk index that match the sources."""
@@ -223,13 +229,13 @@ class _CoreFunctionCache(_FunctionCache):
 _warned_no_cache = False
 
 
-def _attach_cache(dispatcher, py_func) -> None:
+def _attach_cache(dispatcher, py_func, options: dict) -> None:
     global _warned_no_cache
     if CACHE_SOURCE == "disabled":
         reason = "no writable cache directory (in-tree, XDG_CACHE_HOME, ~/.cache or tmp)"
     else:
         try:
-            dispatcher._cache = _CoreFunctionCache(py_func)
+            dispatcher._cache = _CoreFunctionCache(py_func, options)
             return
         except (RuntimeError, OSError) as err:    # numba: "no locator available"
             reason = str(err)
@@ -251,9 +257,10 @@ def kernel(fn=None, *, parallel: bool = False, inline: bool = False):
     inlines a small helper into every kernel that calls it (numba IR inlining: no call and no
     reference counting of the arrays passed, which otherwise costs more than a 3x4 product)."""
     def wrap(f):
-        dispatcher = numba.njit(nogil=True, parallel=parallel,
-                                inline="always" if inline else "never")(f)
-        _attach_cache(dispatcher, f)
+        options = {"nogil": True, "parallel": parallel,
+                   "inline": "always" if inline else "never"}
+        dispatcher = numba.njit(**options)(f)
+        _attach_cache(dispatcher, f, options)
         KERNELS[f"{f.__module__}.{f.__qualname__}"] = dispatcher
         return dispatcher
     return wrap(fn) if fn is not None else wrap
@@ -273,13 +280,17 @@ class KernelState:
     cache_misses: int      #: signatures this process compiled (and wrote to the cache)
     on_disk: int           #: fresh signatures in the on-disk cache (-1: no cache)
     cache_path: str | None
+    inline: bool = False   #: declared ``inline=True``: compiled inside each caller only
 
     @property
     def status(self) -> str:
-        """``compiled``, ``loaded``, ``cached`` (only on disk) or ``unused``."""
+        """``compiled``, ``loaded``, ``cached`` (only on disk, linked into callers),
+        ``inlined`` (an ``inline=True`` helper never called from Python) or ``unused``."""
         if self.signatures:
             return "compiled" if self.cache_misses else "loaded"
-        return "cached" if self.on_disk > 0 else "unused"
+        if self.on_disk > 0:
+            return "cached"
+        return "inlined" if self.inline else "unused"
 
 
 def kernel_states() -> list[KernelState]:
@@ -294,7 +305,8 @@ def kernel_states() -> list[KernelState]:
             nopython=len(disp.nopython_signatures),
             cache_hits=sum(stats.cache_hits.values()),
             cache_misses=sum(stats.cache_misses.values()),
-            on_disk=on_disk, cache_path=stats.cache_path))
+            on_disk=on_disk, cache_path=stats.cache_path,
+            inline=disp.targetoptions.get("inline") == "always"))
     return states
 
 

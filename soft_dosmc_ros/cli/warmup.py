@@ -1,0 +1,275 @@
+"""``soft-dosmc warmup``: compile (or load from the cache) every numba kernel of the core.
+
+    soft-dosmc warmup [SCENARIO ...] [--duration S] [--strict] [--quiet]
+
+Runs a short representative workload in this process: every scenario (default: every
+``config/*.yaml`` of the package) with every controller through ``run_closed_loop`` for
+``--duration`` simulated seconds (0.05 s), the ``Arm`` API (terms, batch dynamics,
+kinematics, IK, Coriolis matrix, frames, energy) on each scenario's full, true and controlled
+arm, and every kind of velocity estimator. The kernels compile on first use and land in the on-disk cache
+(``soft_dosmc_ros.core.jit``), so that processes started afterwards only load them. Then it
+prints what every kernel in ``jit.KERNELS`` did: compiled here, loaded from the cache, cached
+only through its callers (linked into their machine code), inlined into its callers (an
+``inline=True`` helper has no machine code of its own), or never called at all, which names
+the kernels the workload misses. Exit status 1 when a workload step failed, or with
+``--strict`` when a kernel was never called; 0 otherwise.
+
+Run it after installing or changing the core, before starting many processes at once
+(``scripts/test.sh`` and ``scripts/main_job.sh`` do): otherwise each process compiles the
+kernels it meets for itself, at the same time as the others.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import pkgutil
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Callable, Sequence
+
+EXIT_OK, EXIT_ERROR = 0, 1
+PACKAGE = "soft_dosmc_ros"
+DEFAULT_DURATION_S = 0.05
+
+
+def default_scenarios() -> list[Path]:
+    """``config/*.yaml`` of this package: beside the sources (a checkout, ``pip install -e``),
+    else ``share/soft_dosmc_ros/config`` of an ament prefix or of this Python's prefix."""
+    here = Path(__file__).resolve().parents[2] / "config"
+    prefixes = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    candidates = [here] + [Path(p) / "share" / PACKAGE / "config" for p in (*prefixes, sys.prefix)]
+    for folder in candidates:
+        files = sorted(folder.glob("*.yaml"))
+        if files:
+            return files
+    return []
+
+
+def import_core() -> list[tuple[str, str]]:
+    """Import every module of ``soft_dosmc_ros.core`` (each registers its kernels); returns
+    ``(module, error)`` of those that failed to import."""
+    import soft_dosmc_ros.core as core
+    failures = []
+    for info in pkgutil.walk_packages(core.__path__, prefix=core.__name__ + ".",
+                                      onerror=lambda name: None):
+        failures += _run_step(f"import {info.name}", lambda: importlib.import_module(info.name))
+    return failures
+
+
+def _arm_steps(label: str, arm) -> list[tuple[str, Callable[[], object]]]:
+    """Calls of the Arm API at a few states (whatever of it this version has)."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    n = arm.n
+    q = 0.1 * rng.standard_normal(n)
+    qd = 0.2 * rng.standard_normal(n)
+    qb = 0.1 * rng.standard_normal((8, n))
+    qdb = 0.2 * rng.standard_normal((8, n))
+    tau = 0.01 * rng.standard_normal(n)
+    steps: list[tuple[str, Callable[[], object]]] = []
+
+    def add(name: str, call: Callable[[], object]) -> None:
+        if hasattr(arm, name.split("(")[0]):
+            steps.append((f"{label}.{name}", call))
+
+    add("terms", lambda: arm.terms(q, qd).solve(tau))
+    add("F", lambda: arm.F(q, qd))
+    add("accelerations", lambda: arm.accelerations(q, qd, tau))
+    add("forward_dynamics", lambda: arm.forward_dynamics(q, qd, tau))
+    add("dynamics_batch", lambda: arm.dynamics_batch(qb, qdb))
+    add("mass_matrix", lambda: arm.mass_matrix(q))
+    add("gravity", lambda: arm.gravity(q))
+    add("coriolis_matrix", lambda: arm.coriolis_matrix(q, qd))
+    add("dynamics", lambda: arm.dynamics(q, qd))
+    add("node_kinematics", lambda: arm.node_kinematics(q, qd))
+    add("energy", lambda: arm.energy(q, qd))
+    add("gravitational_energy", lambda: arm.gravitational_energy(qb))
+    add("forward_kinematics", lambda: arm.forward_kinematics(q))
+    add("forward_kinematics(batch)", lambda: arm.forward_kinematics(qb))
+    add("frames", lambda: arm.frames(q, np.linspace(0.0, 1.0, 5)))
+    add("backbone_points", lambda: arm.backbone_points(q))
+
+    def ik(iterations: int, with_prev: bool):
+        T = arm.forward_kinematics(q)
+        return arm.inverse_kinematics(T, iterations=iterations, q_prev=q if with_prev else None)
+
+    add("inverse_kinematics", lambda: ik(1, False))
+    add("inverse_kinematics(q_prev, 3 iterations)", lambda: ik(3, True))
+
+    def mocap_round_trip():
+        T = arm.forward_kinematics(q)
+        return arm.tip_frames_from_mocap(arm.mocap_from_tip_frames(T))
+
+    add("tip_frames_from_mocap", mocap_round_trip)
+    if hasattr(arm, "actuation"):
+        steps.append((f"{label}.actuation.saturate", lambda: arm.actuation.saturate(tau)))
+    return steps
+
+
+def workload(scenario_files: Sequence[Path], duration_s: float):
+    """``(label, call)`` of every warm-up step, in order."""
+    from ..core.simulation.closed_loop import run_closed_loop
+    from ..core.simulation.scenario import CONTROLLERS, load_scenario
+
+    steps: list[tuple[str, Callable[[], object]]] = []
+    for path in scenario_files:
+        name = Path(path).stem
+        holder: dict = {}
+
+        def load(path=path, holder=holder):
+            holder["scenario"] = load_scenario(path)
+
+        steps.append((f"{name}: load", load))
+        for i, controller in enumerate(CONTROLLERS):
+            def run(controller=controller, holder=holder, record=(i == 0)):
+                return run_closed_loop(holder["scenario"], controller, duration_s=duration_s,
+                                       record_frames=record)
+            steps.append((f"{name}: run_closed_loop {controller}", run))
+
+        def arm_api(name=name, holder=holder):
+            sc = holder["scenario"]
+            arms = [("arm", sc.arm), ("controlled", sc.controlled)]
+            true_arm = getattr(sc, "true_arm", None)
+            if callable(true_arm):
+                arms.append(("true_arm", true_arm()))
+            failures = []
+            for label, arm in arms:
+                for step, call in _arm_steps(f"{name}: {label}", arm):
+                    failures += _run_step(step, call)
+            if failures:
+                raise _StepFailures(failures)
+
+        steps.append((f"{name}: Arm API", arm_api))
+    steps.append(("velocity estimators", _velocity_estimators))
+    return steps
+
+
+def _velocity_estimators() -> None:
+    """Every kind of velocity estimator, on regular ticks and across a gap (a lost frame)."""
+    import numpy as np
+
+    from ..core.estimation.velocity import make_velocity_estimator
+
+    failures = []
+    for kind in ("savgol", "kalman"):
+        def run(kind=kind):
+            est = make_velocity_estimator(kind)
+            q = np.zeros(4)
+            state = est.initial_state(q)
+            for k, dt in enumerate((0.01, 0.01, 0.02, 0.01) * 4):
+                q = q + 0.001 * (k + 1)
+                _qd, state = est.update(state, q, dt)
+        failures += _run_step(f"velocity {kind}", run)
+    if failures:
+        raise _StepFailures(failures)
+
+
+class _StepFailures(Exception):
+    def __init__(self, failures):
+        super().__init__(f"{len(failures)} steps failed")
+        self.failures = failures
+
+
+def _run_step(label: str, call: Callable[[], object]) -> list[tuple[str, str]]:
+    try:
+        call()
+    except _StepFailures as many:
+        return many.failures
+    except Exception as err:  # noqa: BLE001 - reported, the warm-up goes on
+        where = traceback.extract_tb(err.__traceback__)[-1]
+        return [(label, f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''} "
+                        f"({Path(where.filename).name}:{where.lineno})")]
+    return []
+
+
+def warmup_command(scenarios: Sequence[str] | None = None, *,
+                   duration_s: float = DEFAULT_DURATION_S, strict: bool = False,
+                   quiet: bool = False) -> int:
+    t0 = time.perf_counter()
+    import_failures = import_core()
+    from ..core import jit
+    t_import = time.perf_counter() - t0
+    files = [Path(s) for s in scenarios] if scenarios else default_scenarios()
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        print(f"error: no such scenario file: {', '.join(missing)}", file=sys.stderr)
+        return EXIT_ERROR
+    if not files:
+        print("warning: no scenario files found (config/*.yaml); warming the kernels that "
+              "importing the core reaches only", file=sys.stderr)
+    print(f"warmup: {jit.describe_cache()}")
+    failures: list[tuple[str, str]] = list(import_failures)
+    steps: list = []
+    failures += _run_step("building the workload",
+                          lambda: steps.extend(workload(files, duration_s)))
+    for label, call in steps:
+        t_step = time.perf_counter()
+        failed = _run_step(label, call)
+        failures += failed
+        if not quiet:
+            print(f"  {label}: {time.perf_counter() - t_step:.2f} s"
+                  + (f" ({len(failed)} failed)" if failed else ""), flush=True)
+    wall = time.perf_counter() - t0
+
+    states = jit.kernel_states()
+    by_status: dict[str, list] = {"compiled": [], "loaded": [], "cached": [], "inlined": [],
+                                  "unused": []}
+    for state in states:
+        by_status[state.status].append(state)
+    not_nopython = [s.name for s in states if s.signatures != s.nopython]
+    ready = len(states) - len(by_status["unused"])
+    print(f"kernels: {ready} of {len(states)} ready: {len(by_status['compiled'])} compiled now, "
+          f"{len(by_status['loaded'])} loaded from the cache, {len(by_status['cached'])} cached "
+          f"only inside their callers, {len(by_status['inlined'])} inlined into their callers")
+    if by_status["unused"]:
+        print(f"never called by the warm-up ({len(by_status['unused'])}): "
+              + ", ".join(s.name for s in by_status["unused"]))
+    if not_nopython:
+        print(f"not in nopython mode: {', '.join(not_nopython)}")
+    for label, message in failures:
+        print(f"failed: {label}: {message}", file=sys.stderr)
+    print(f"warmup took {wall:.1f} s ({t_import:.1f} s importing the core; "
+          f"{len(files)} scenarios x {_n_controllers()} controllers, {duration_s:g} s each"
+          f"{'; ' + str(len(failures)) + ' steps failed' if failures else ''})")
+    if failures or not_nopython:
+        return EXIT_ERROR
+    if strict and by_status["unused"]:
+        return EXIT_ERROR
+    return EXIT_OK
+
+
+def _n_controllers() -> str:
+    try:
+        from ..core.simulation.scenario import CONTROLLERS
+    except Exception:  # noqa: BLE001 - already reported as a failed step
+        return "?"
+    return str(len(CONTROLLERS))
+
+
+def add_parser(sub) -> None:
+    wp = sub.add_parser("warmup", help="compile (or load from the cache) every numba kernel of "
+                                       "the core")
+    wp.add_argument("scenarios", nargs="*", help="scenario files (default: config/*.yaml)")
+    wp.add_argument("--duration", type=float, default=DEFAULT_DURATION_S,
+                    help=f"simulated seconds per scenario and controller ({DEFAULT_DURATION_S})")
+    wp.add_argument("--strict", action="store_true",
+                    help="exit 1 when a kernel was never called by the workload")
+    wp.add_argument("--quiet", action="store_true", help="no line per step")
+    wp.set_defaults(handler=lambda a: warmup_command(a.scenarios, duration_s=a.duration,
+                                                     strict=a.strict, quiet=a.quiet))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="soft-dosmc warmup", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    args = parser.parse_args(["warmup", *(sys.argv[1:] if argv is None else argv)])
+    return args.handler(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
