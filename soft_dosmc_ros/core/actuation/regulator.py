@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
@@ -123,17 +123,16 @@ class RegulatorParams:
                    noise_std_pa=v["noise_std_pa"], delay_steps=v["delay_steps"])
 
 
-@dataclass(frozen=True, eq=False)
-class RegulatorState:
+class RegulatorState(NamedTuple):
     """``p`` (m,) delivered pressure, Pa; ``pending`` (delay_steps, m) commands not yet
-    applied, oldest first."""
+    applied, oldest first. (A NamedTuple: made at every plant step, it costs a third of a
+    frozen dataclass.)"""
 
     p: np.ndarray
     pending: np.ndarray
 
 
-@dataclass(frozen=True, eq=False)
-class RegulatorOutput:
+class RegulatorOutput(NamedTuple):
     """``p_actual`` (m,) delivered pressure at ``t + dt``; ``p_measured`` (m,) the sensor
     reading (with noise); ``vented`` True when this step's command was not finite and was
     replaced by 0 Pa."""
@@ -154,10 +153,10 @@ class PressureRegulator:
 
     def _limits(self, m: int) -> tuple[np.ndarray, np.ndarray]:
         """``(p_min, p_max)``, each of shape (m,): the rows of :meth:`bounds`."""
-        bounds = self._bounds(m)
+        bounds = self.bounds(m)
         return bounds[0], bounds[1]
 
-    def _bounds(self, m: int) -> np.ndarray:
+    def bounds(self, m: int) -> np.ndarray:
         """The limits of ``m`` channels as one (2, m) array ``[p_min; p_max]``, the kernels'
         form, cached per ``m`` (the plant asks every control period). Not to be written: it
         stays writable because numba types a read-only array separately, and slower."""
@@ -210,7 +209,7 @@ class PressureRegulator:
         cmd = np.asarray(p_cmd, dtype=float)
         if cmd.shape != (m,):
             raise DimensionError(f"p_cmd: expected shape ({m},), got shape {cmd.shape}")
-        bounds = self._bounds(m)
+        bounds = self.bounds(m)
         if prm.noise_std_pa > 0.0:
             if rng is None:
                 raise ValueError("rng: expected a numpy.random.Generator because noise_std_pa "
