@@ -10,7 +10,15 @@ Integration is fixed-step with ``internal_dt`` substeps: semi-implicit (symplect
 default, one model evaluation per substep, which keeps the energy error bounded for the
 lightly damped arm; classical RK4 is available for accuracy checks. The command is held
 between calls of :meth:`SimulatedPlant.advance`, which may end at any time (so a command
-that arrives with a latency splits a control interval exactly).
+that arrives with a latency splits a control interval exactly). One call of
+:meth:`~SimulatedPlant.advance` is one kernel call (``plant_kernels.advance``): regulator,
+true accelerations (the arm's model kernel) and integrator for every substep. The
+disturbances of this module (:func:`paper_disturbance`, :func:`constant_disturbance`) are
+:class:`KernelDisturbance` objects that the kernel evaluates itself; any other callable
+``d(t)`` works too, evaluated in Python at the substep times before the kernel call. The
+regulator's measurement noise of all substeps is drawn before the call as one block
+``rng.normal(0, std, (substeps, m))``: the same numbers, in the same order, as one
+``rng.normal(0, std, m)`` per substep.
 
 The PCC model only holds while every segment has a positive length. Inputs within the
 limits can still leave that range (the paper's simulation: stiffness 1 N/m against
@@ -21,23 +29,25 @@ saying when and how the arm left the range, instead of integrating NaN.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from ..actuation import PressureRegulator, RegulatorParams, RegulatorState
 from ..control.common import all_finite
-from ..errors import SimulationError
+from ..errors import DimensionError, SimulationError
 from ..model import Arm
+from . import plant_kernels as _pk
 
 Disturbance = Callable[[float], np.ndarray]
 
+_NO_NOISE = np.empty((0, 0))
 
-@dataclass(frozen=True)
-class PlantState:
+
+class PlantState(NamedTuple):
     """Time ``t`` (s), configuration ``q`` and rate ``qd`` (n,), regulator state, and the
-    actuator inputs currently delivered ``p_actual`` (m,)."""
+    actuator inputs currently delivered ``p_actual`` (m,). (A NamedTuple: one is made per
+    :meth:`SimulatedPlant.advance`, and it costs a third of a frozen dataclass.)"""
 
     t: float
     q: np.ndarray
@@ -75,13 +85,27 @@ class SimulatedPlant:
         self.disturbance = disturbance
         self.internal_dt = float(internal_dt)
         self.integrator = integrator
-        self._A = self.actuation.A
+        self._A = np.ascontiguousarray(self.actuation.A, dtype=float)
         # coordinate index and rest length of every extensible segment's dL
         ext = [(arm.slices[i].start + 2, seg.length_m, seg.name)
                for i, seg in enumerate(arm.segments) if seg.extensible]
-        self._dl_index = np.array([e[0] for e in ext], dtype=int)
-        self._rest_length = np.array([e[1] for e in ext])
+        self._dl_index = np.array([e[0] for e in ext], dtype=np.int64)
+        self._rest_length = np.array([e[1] for e in ext], dtype=float)
         self._dl_names = [e[2] for e in ext]
+        # what the kernel needs, built once
+        self._model = arm.kernel_params
+        self._rk4 = 1 if integrator == "rk4" else 0      # an int: numba types a bool slowly
+        self._bounds = self.regulator.bounds(self.m)
+        self._lag = self.regulator.params.time_constant_s
+        self._rate = self.regulator.params.rate_limit_pa_per_s
+        self._noise_std = self.regulator.params.noise_std_pa
+        form = disturbance.kernel_form(arm.n) if isinstance(disturbance, KernelDisturbance) \
+            else None
+        if disturbance is None:
+            form = (_pk.DIST_NONE, np.zeros(0))
+        self._dist_kind, self._dist_params = form if form is not None \
+            else (_pk.DIST_TABLE, np.zeros(0))
+        self._no_table = np.zeros((0, 1, arm.n))
 
     @property
     def m(self) -> int:
@@ -104,6 +128,19 @@ class SimulatedPlant:
             qdd = qdd + self.disturbance(t)
         return qdd
 
+    def substep_times(self, t: float, until: float) -> list[tuple[float, float]]:
+        """``(t_s, h_s)`` of every substep from ``t`` to ``until``, with exactly the floating
+        point arithmetic of the kernel's loop (so its count and times are the kernel's)."""
+        steps = []
+        h_max = self.internal_dt
+        remaining = until - t
+        while remaining > 1e-12:
+            h = min(h_max, remaining)
+            steps.append((t, h))
+            t += h
+            remaining = until - t
+        return steps
+
     def advance(self, state: PlantState, command: np.ndarray, until: float,
                 rng: np.random.Generator | None = None):
         """Integrate from ``state.t`` to ``until`` with the actuator command held.
@@ -111,30 +148,58 @@ class SimulatedPlant:
         Returns ``(p_measured, new_state)``: the regulator's measured inputs at ``until``.
         A non-finite command vents (the regulator model replaces it by zeros).
         """
-        t, q, qd = state.t, state.q, state.qd
-        reg, p = state.regulator, state.p_actual
+        t0 = state.t
+        if not until - t0 > 1e-12:                  # nothing to integrate: the same arrays
+            if not _pk.in_range(state.q, state.qd, self._dl_index, self._rest_length):
+                self._check_range(until, state.q, state.qd)
+            return state.p_actual, PlantState(until, state.q, state.qd, state.regulator,
+                                              state.p_actual)
+        m = self._A.shape[1]
         command = np.asarray(command, dtype=float)
-        remaining = until - t
-        p_measured = p
-        try:
-            while remaining > 1e-12:
-                h = min(self.internal_dt, remaining)
-                out, reg = self.regulator.step(reg, command, h, rng=rng)
-                p_next, p_measured = out.p_actual, out.p_measured
-                if self.integrator == "rk4":
-                    q, qd = self._rk4(t, q, qd, p_next, h)
-                else:
-                    qdd = self.accelerations(t, q, qd, p_next)
-                    qd = qd + h * qdd
-                    q = q + h * qd
-                p = p_next
-                t += h
-                remaining = until - t
-        except np.linalg.LinAlgError as err:
-            raise SimulationError(f"simulated arm: singular inertia at t={t:.4f} s "
-                                  f"(q={np.array2string(q, precision=4)})") from err
-        self._check_range(until, q, qd)
-        return p_measured, PlantState(until, q, qd, reg, p)
+        if command.shape != (m,):
+            raise DimensionError(f"p_cmd: expected shape ({m},), got shape {command.shape}")
+        std = self._noise_std
+        kind = self._dist_kind
+        table = self._no_table
+        noise = _NO_NOISE
+        if std > 0.0 or kind == _pk.DIST_TABLE:
+            steps = self.substep_times(t0, until)
+            if steps:
+                if std > 0.0:
+                    if rng is None:
+                        raise ValueError("rng: expected a numpy.random.Generator because "
+                                         f"noise_std_pa is {std}, got None")
+                    noise = rng.normal(0.0, std, size=(len(steps), m))
+                if kind == _pk.DIST_TABLE:
+                    table = self._tabulate(steps)
+        reg = state.regulator
+        q = state.q.copy()
+        qd = state.qd.copy()
+        p = reg.p.copy()
+        pending = reg.pending.copy() if reg.pending.shape[0] else reg.pending
+        p_measured = np.empty(m)
+        info = np.empty(2)
+        status = _pk.advance(self._model, self._A, float(t0), float(until), self.internal_dt,
+                             self._rk4, q, qd, p, pending, command, self._bounds, self._lag,
+                             self._rate, noise, kind, self._dist_params, table,
+                             self._dl_index, self._rest_length, p_measured, info)
+        if status == _pk.SINGULAR:
+            raise SimulationError(f"simulated arm: singular inertia at t={info[_pk.INFO_T]:.4f} "
+                                  f"s (q={np.array2string(q, precision=4)})")
+        if status == _pk.OUT_OF_RANGE:
+            self._check_range(until, q, qd)       # raises: q, qd are outside the range
+        return p_measured, PlantState(until, q, qd, RegulatorState(p=p, pending=pending), p)
+
+    def _tabulate(self, steps) -> np.ndarray:
+        """A Python disturbance at every time the kernel evaluates it: ``(substeps, stages,
+        n)`` with stages ``t`` (Euler), or ``t, t + h/2, t + h`` (RK4)."""
+        d, n = self.disturbance, self.arm.n
+        if self._rk4:
+            rows = [(d(t), d(t + 0.5 * h), d(t + h)) for t, h in steps]
+        else:
+            rows = [(d(t),) for t, _ in steps]
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(rows, dtype=float),
+                                                    (len(steps), len(rows[0]), n)))
 
     def _check_range(self, t: float, q: np.ndarray, qd: np.ndarray) -> None:
         """Raise SimulationError unless the state is finite and every segment is longer than
@@ -150,36 +215,54 @@ class SimulatedPlant:
         raise SimulationError(f"simulated arm left the model's range by t={t:.4f} s: {what}; "
                               f"q={np.array2string(q, precision=4)}")
 
-    def _rk4(self, t, q, qd, p, h):
-        f = self.accelerations
-        k1q, k1v = qd, f(t, q, qd, p)
-        k2q, k2v = qd + 0.5 * h * k1v, f(t + 0.5 * h, q + 0.5 * h * k1q, qd + 0.5 * h * k1v, p)
-        k3q, k3v = qd + 0.5 * h * k2v, f(t + 0.5 * h, q + 0.5 * h * k2q, qd + 0.5 * h * k2v, p)
-        k4q, k4v = qd + h * k3v, f(t + h, q + h * k3q, qd + h * k3v, p)
-        q = q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
-        qd = qd + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        return q, qd
-
-
 # ----------------------------------------------------------------------------- disturbances
-def paper_disturbance(n_segments: int) -> Disturbance:
+class KernelDisturbance:
+    """A disturbance ``d(t)`` in closed form that the plant's kernel evaluates itself: a kind
+    code of :mod:`.plant_kernels` and its float parameters. Calling it gives ``d(t)`` (n,)
+    through the same kernel code."""
+
+    def __init__(self, kind: int, params, n: int | None) -> None:
+        self.kind = int(kind)
+        self.params = np.ascontiguousarray(params, dtype=float).ravel()
+        self.n = n
+
+    def kernel_form(self, n: int):
+        """``(kind, params)`` for an arm of ``n`` coordinates, or None when this disturbance
+        does not have ``n`` entries (the plant then calls it, and fails as numpy would)."""
+        return (self.kind, self.params) if self.n == n else None
+
+    def __call__(self, t: float) -> np.ndarray:
+        out = np.empty(self.n)
+        _pk.disturbance_value(self.kind, self.params, float(t), out)
+        return out
+
+
+class _ConstantDisturbance(KernelDisturbance):
+    def __init__(self, value) -> None:
+        self.value = np.asarray(value, dtype=float)
+        super().__init__(_pk.DIST_CONSTANT, self.value,
+                         self.value.shape[0] if self.value.ndim == 1 else None)
+
+    def kernel_form(self, n: int):
+        if self.value.ndim == 0:             # a scalar: the same value on every coordinate
+            return self.kind, np.full(n, float(self.value))
+        return super().kernel_form(n)
+
+    def __call__(self, t: float) -> np.ndarray:
+        return self.value
+
+
+def paper_disturbance(n_segments: int) -> KernelDisturbance:
     """The lumped uncertainty ``d(t)`` of the paper's simulation (section IV), for one or two
     extensible segments: ``[sin t, cos t, sin t/2]`` per segment, plus the offsets
     ``[4, 4, 3 | 3, 5, 3]`` on ``t in [14, 20)`` s."""
     if n_segments not in (1, 2):
         raise ValueError(f"paper disturbance: defined for 1 or 2 segments, got {n_segments}")
     offsets = np.array([4.0, 4.0, 3.0, 3.0, 5.0, 3.0])[: 3 * n_segments]
-
-    def d(t: float) -> np.ndarray:
-        base = np.array([np.sin(t), np.cos(t), np.sin(0.5 * t)])
-        out = np.tile(base, n_segments)
-        if 14.0 <= t < 20.0:
-            out = out + offsets
-        return out
-
-    return d
+    return KernelDisturbance(_pk.DIST_PAPER, np.concatenate([[14.0, 20.0], offsets]),
+                             3 * n_segments)
 
 
-def constant_disturbance(value) -> Disturbance:
-    value = np.asarray(value, dtype=float)
-    return lambda t: value
+def constant_disturbance(value) -> KernelDisturbance:
+    """``d(t) = value`` (a scalar or (n,))."""
+    return _ConstantDisturbance(value)
