@@ -1,6 +1,7 @@
-"""The regulator and plant kernels: compiled in nopython mode, the regulator's lag, rate limit
-and delay against closed forms, the noise drawn as the per-step calls draw it, and the plant's
-integrator against energy conservation, disturbance offsets and its own step-by-step path."""
+"""The regulator, plant and mocap kernels: compiled in nopython mode, the regulator's lag, rate
+limit and delay against closed forms, the noise drawn as the per-step calls draw it, the
+plant's integrator against energy conservation, disturbance offsets and its own step-by-step
+path, and the mocap noise against scipy's rotations."""
 from __future__ import annotations
 
 import copy
@@ -17,8 +18,10 @@ from soft_dosmc_ros.core.actuation import PressureRegulator, RegulatorParams
 from soft_dosmc_ros.core.actuation import regulator_kernels as rk
 from soft_dosmc_ros.core.errors import SimulationError
 from soft_dosmc_ros.core.model import load_arm
+from soft_dosmc_ros.core.simulation import mocap_kernels as mk
 from soft_dosmc_ros.core.simulation import plant_kernels as pk
 from soft_dosmc_ros.core.simulation.closed_loop import make_plant
+from soft_dosmc_ros.core.simulation.mocap import MocapEmulator
 from soft_dosmc_ros.core.simulation.plant import (SimulatedPlant, constant_disturbance,
                                                   paper_disturbance)
 from soft_dosmc_ros.core.simulation.scenario import load_scenario
@@ -266,3 +269,42 @@ def test_zero_length_advance_returns_the_same_arrays_and_checks_the_range(sim2):
     bad = plant.initial_state(np.array([0.0, 0.0, -1.5, 0.0, 0.0, 0.0]))
     with pytest.raises(SimulationError, match=r"seg1 length -0\.5 m"):
         plant.advance(bad, np.zeros(plant.m), 0.0)
+
+
+# --------------------------------------------------------------------------------- mocap
+@settings(max_examples=50, deadline=None)
+@given(w=st.tuples(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0)),
+       tiny=st.booleans())
+def test_rotation_from_vector_is_scipys_rotation(w, tiny):
+    from scipy.spatial.transform import Rotation
+
+    w = np.array(w) * (1e-13 if tiny else 1.0)
+    R = np.empty((3, 3))
+    mk.rotation_from_vector(w, R)
+    # below 1e-12 rad the axis is not normalised: the identity to within the angle
+    assert np.allclose(R, Rotation.from_rotvec(w).as_matrix(), rtol=0,
+                       atol=1e-12 if tiny else 1e-14)
+    assert np.allclose(R @ R.T, np.eye(3), rtol=0, atol=1e-14)
+
+
+def test_mocap_noise_is_composed_in_the_body_frame_from_the_documented_draws():
+    sc = load_scenario(CONFIG / "paper_experiment.yaml")
+    arm = sc.true_arm()
+    params = {"position_noise_m": 1e-3, "rotation_noise_rad": 0.05, "drop_probability": 0.3}
+    mocap = MocapEmulator(arm, params)
+    q = np.array([0.1, -0.2, 0.25, 0.05])
+    clean = mocap.capture(0.0, q, None).poses
+    frame = mocap.capture(0.0, q, np.random.default_rng(12))
+    draws = np.random.default_rng(12)
+    dp = draws.normal(scale=1e-3, size=(2, 3))
+    w = draws.normal(scale=0.05, size=(2, 3))
+    valid = draws.random(2) >= 0.3
+    from scipy.spatial.transform import Rotation
+
+    for i in range(2):
+        assert np.allclose(frame.poses[i, :3, 3], clean[i, :3, 3] + dp[i], rtol=0, atol=1e-15)
+        R = clean[i, :3, :3] @ Rotation.from_rotvec(w[i]).as_matrix()
+        assert np.allclose(frame.poses[i, :3, :3], R, rtol=0, atol=1e-14)
+    assert np.array_equal(frame.poses[:, 3], clean[:, 3])
+    assert np.array_equal(frame.valid, valid)
+    assert mk.perturb_poses.nopython_signatures

@@ -3,8 +3,11 @@
 A frame is captured at time ``t`` from the true configuration; it reaches the estimator
 ``latency_s`` later, each rigid body may be dropped independently with
 ``drop_probability``, positions get isotropic Gaussian noise (m) and orientations a small
-random rotation (rotation vector with Gaussian components, rad). All randomness comes from
-the generator passed in, so a seeded run is reproducible.
+random rotation (rotation vector with Gaussian components, rad), applied on the right (in the
+body frame). All randomness comes from the generator passed in, so a seeded run is
+reproducible: per frame, position noise ``(n_segments, 3)``, then rotation vectors
+``(n_segments, 3)``, then one uniform per body for the drops, each only when enabled. The
+noise is composed onto the poses by one kernel call (``mocap_kernels.perturb_poses``).
 """
 from __future__ import annotations
 
@@ -14,6 +17,9 @@ import numpy as np
 
 from ..model import Arm
 from ..params import ParamSpec, parse_params
+from .mocap_kernels import perturb_poses
+
+_NONE = np.empty((0, 3))
 
 PARAMS = (
     ParamSpec("rate_hz", "float", 100.0, "mocap frame rate, Hz", low=1.0, high=2000.0),
@@ -37,20 +43,6 @@ class MocapFrame:
     valid: np.ndarray
 
 
-def _rotation_from_vector(w: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula for rotation vectors ``(..., 3)``."""
-    theta = np.linalg.norm(w, axis=-1, keepdims=True)
-    safe = np.where(theta > 1e-12, theta, 1.0)
-    k = w / safe
-    K = np.zeros(w.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2] = -k[..., 2], k[..., 1]
-    K[..., 1, 0], K[..., 1, 2] = k[..., 2], -k[..., 0]
-    K[..., 2, 0], K[..., 2, 1] = -k[..., 1], k[..., 0]
-    s = np.sin(theta)[..., None]
-    c = np.cos(theta)[..., None]
-    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
-
-
 class MocapEmulator:
     """Noisy, lossy motion capture of an :class:`Arm` (the true one)."""
 
@@ -64,15 +56,20 @@ class MocapEmulator:
         self.drop_probability = p["drop_probability"]
 
     def capture(self, t: float, q: np.ndarray, rng: np.random.Generator | None) -> MocapFrame:
-        poses = self.arm.mocap_from_tip_frames(self.arm.forward_kinematics(q))
+        arm = self.arm
+        poses = arm.mocap_from_tip_frames(arm.forward_kinematics(q))
         nseg = poses.shape[0]
-        valid = np.ones(nseg, dtype=bool)
-        if rng is not None:
-            if self.position_noise > 0.0:
-                poses[:, :3, 3] += rng.normal(scale=self.position_noise, size=(nseg, 3))
-            if self.rotation_noise > 0.0:
-                w = rng.normal(scale=self.rotation_noise, size=(nseg, 3))
-                poses[:, :3, :3] = poses[:, :3, :3] @ _rotation_from_vector(w)
-            if self.drop_probability > 0.0:
-                valid = rng.random(nseg) >= self.drop_probability
+        if rng is None:
+            return MocapFrame(float(t), poses, np.ones(nseg, dtype=bool))
+        dp = w = _NONE
+        if self.position_noise > 0.0:
+            dp = rng.normal(scale=self.position_noise, size=(nseg, 3))
+        if self.rotation_noise > 0.0:
+            w = rng.normal(scale=self.rotation_noise, size=(nseg, 3))
+        if dp is not w:                          # some noise to compose
+            perturb_poses(poses, dp, w)
+        if self.drop_probability > 0.0:
+            valid = rng.random(nseg) >= self.drop_probability
+        else:
+            valid = np.ones(nseg, dtype=bool)
         return MocapFrame(float(t), poses, valid)
