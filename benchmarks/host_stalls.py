@@ -15,11 +15,11 @@ one core busy, so run it on a quiet machine, never beside the graph.
 ``wakeup``: for running *beside* a measurement (``node_latency.py --host-stalls``). One
 thread per CPU, pinned to it and, where allowed, in ``SCHED_FIFO`` (priority 1: above every
 ordinary process, so the graph cannot delay it), sleeps ``PERIOD_S`` (1 ms) and records every
-wake-up later than the threshold. It costs about 1 % of a core per CPU. An ordinary process
-cannot hold up a real-time thread, so a late wake-up is time that CPU did not run at all
-(the host took the virtual CPU, or the kernel ran with preemption off); without
-``SCHED_FIFO`` (not permitted) it also counts waits behind local processes, and the header
-says so. A stall is known to lie between two wake-ups, so its interval is that span, 1 ms
+wake-up later than the threshold. It costs about 2 % of a core per CPU (measured on this
+2-core VM). An ordinary process cannot hold up a real-time thread, so a late wake-up is time
+that CPU did not run at all (the host took the virtual CPU, or the kernel ran with
+preemption off); without ``SCHED_FIFO`` (not permitted) it also counts waits behind local
+processes, and the header says so. A stall is known to lie between two wake-ups, so its interval is that span, 1 ms
 wider than the stall at most. ``--log`` writes one line ``start end cpu`` per stall (wall
 clock, ``time.time()`` seconds) as it is found, after a ``#`` header line; SIGTERM or SIGINT
 end the measurement early and still print the figures.

@@ -143,7 +143,8 @@ def _payload(label: str, kind: str, section: Mapping):
     if kind == "float_array":
         size = section.get("size")
         if not isinstance(size, int) or isinstance(size, bool) or not 1 <= size <= 10_000:
-            raise ConfigError(f"relay.{label}.size: expected an integer in [1, 10000], got {size!r}")
+            raise ConfigError(f"relay.{label}.size: expected an integer in [1, 10000], "
+                              f"got {size!r}")
         msg = Float64MultiArray()
         msg.data = [0.0] * size
         return msg
