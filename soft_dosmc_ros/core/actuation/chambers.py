@@ -17,6 +17,12 @@ The arm-level :class:`ActuatorMap` stacks per-segment blocks (chambers, passive 
 generalized-force inputs) into one constant ``(n, m)`` matrix ``A`` with input limits, and
 offers the two maps a controller needs at every tick: :meth:`ActuatorMap.saturate` (closest
 feasible generalized force) and :meth:`ActuatorMap.inputs_for` (the inputs that produce it).
+
+Per-tick paths are numba kernels (:func:`clip_box`, :func:`structured_inputs`): the clip of a
+box map (also called from inside the control laws' kernels, see :func:`saturation_box`) and
+the closed-form inputs of single inputs and antagonistic pairs. Blocks without that structure
+(polytope feasible sets, box blocks that are not pairs) are solved by bounded least squares
+(scipy's BVLS, ``lsq_linear``) between kernel calls: not the common path.
 """
 from __future__ import annotations
 
@@ -28,6 +34,7 @@ import numpy as np
 from scipy.optimize import lsq_linear
 
 from ..errors import ConfigError, DimensionError
+from ..jit import kernel
 
 __all__ = [
     "ChamberLayout",
@@ -39,6 +46,9 @@ __all__ = [
     "segment_pressure_matrix",
     "chamber_lengths",
     "bounded_inputs",
+    "saturation_box",
+    "clip_box",
+    "structured_inputs",
 ]
 
 # Trigonometric values below this magnitude are snapped to exactly zero, so that chambers on
@@ -89,6 +99,12 @@ def _runtime_vector(name: str, value, size: int) -> np.ndarray:
         raise DimensionError(f"{name}: expected shape ({size},), got shape {arr.shape}")
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: expected finite values, got {arr.tolist()}")
+    return arr
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    """``arr`` marked read-only (the constant tables the kernels read)."""
+    arr.setflags(write=False)
     return arr
 
 
@@ -379,6 +395,77 @@ def bounded_inputs(A, lower, upper, tau, base=0.0, regularization: float = 1e-5)
 
 
 # --------------------------------------------------------------------------------------------
+# kernels of the per-tick paths
+# --------------------------------------------------------------------------------------------
+
+@kernel
+def clip_box(x, lo, hi, out):
+    """``out = min(max(x, lo), hi)`` element-wise (``out`` may be ``x``); ``False`` and nothing
+    written when ``x`` has a non-finite entry."""
+    n = x.shape[0]
+    for i in range(n):
+        if not math.isfinite(x[i]):
+            return False
+    for i in range(n):
+        v = x[i]
+        if v < lo[i]:
+            v = lo[i]
+        if v > hi[i]:
+            v = hi[i]
+        out[i] = v
+    return True
+
+
+@kernel
+def structured_inputs(tau, base, tau_bounds, s_idx, s_coef, p_idx, p_val, zero_act,
+                      in_bounds, clip_inputs, t, p):
+    """The closed-form part of :meth:`ActuatorMap.inputs_for`: ``t`` (n,) the clipped
+    ``tau``, and into ``p`` (m,) the inputs of single inputs (``p = t / coef``), antagonistic
+    pairs (difference fixed by the force, common mode the mean of the base clipped to what
+    the limits allow) and inputs acting on nothing (the base). With ``clip_inputs`` the whole
+    ``p`` is clipped to ``in_bounds`` (rows lower, upper) at the end (every input is then
+    written here). ``s_idx`` rows (coordinate, input), ``p_idx`` rows (coordinate, negative,
+    positive input), ``p_val`` rows (c, lower/upper of the negative, of the positive input).
+
+    Returns 0, or -1 when ``tau`` and -2 when ``base`` has a non-finite entry (then nothing
+    is written)."""
+    for i in range(base.shape[0]):
+        if not math.isfinite(base[i]):
+            return -2 if all_finite_1d(tau) else -1
+    if not clip_box(tau, tau_bounds[0], tau_bounds[1], t):
+        return -1
+    for k in range(s_coef.shape[0]):
+        p[s_idx[1, k]] = t[s_idx[0, k]] / s_coef[k]
+    for k in range(p_idx.shape[1]):
+        half = 0.5 * t[p_idx[0, k]] / p_val[0, k]           # (p_pos - p_neg) / 2
+        neg = p_idx[1, k]
+        pos = p_idx[2, k]
+        mid = 0.5 * (base[neg] + base[pos])
+        m_lo = max(p_val[1, k] + half, p_val[3, k] - half)
+        m_hi = min(p_val[2, k] + half, p_val[4, k] - half)
+        if mid < m_lo:
+            mid = m_lo
+        if mid > m_hi:
+            mid = m_hi
+        p[neg] = mid - half
+        p[pos] = mid + half
+    for k in range(zero_act.shape[0]):
+        p[zero_act[k]] = base[zero_act[k]]
+    if clip_inputs:
+        clip_box(p, in_bounds[0], in_bounds[1], p)
+    return 0
+
+
+@kernel
+def all_finite_1d(x):
+    """Every entry of the vector ``x`` finite."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return False
+    return True
+
+
+# --------------------------------------------------------------------------------------------
 # the arm-level map
 # --------------------------------------------------------------------------------------------
 
@@ -607,22 +694,27 @@ class ActuatorMap:
             singles += [(coords[i], acts[j], a) for i, j, a in s]
             pairs += [(coords[i], acts[jn], acts[jp], c) for i, jn, jp, c in p]
             zeros += [acts[j] for j in z]
-        self._tau_lo = tau_lo
-        self._tau_hi = tau_hi
+        # Everything the kernels read, packed into few read-only arrays (a numba call costs
+        # per argument): bounds as rows (lower, upper), index and value tables as rows.
+        self._tau_bounds = _frozen(np.vstack([tau_lo, tau_hi]))
+        self._tau_lo, self._tau_hi = self._tau_bounds[0], self._tau_bounds[1]
         self.is_box = not poly_coords
         self._poly = [g for g in general if not g[3]]
         self._general_box = [g for g in general if g[3]]
-        ints = lambda xs: np.asarray(xs, dtype=int)  # noqa: E731
-        self._s_coord = ints([s[0] for s in singles])
-        self._s_act = ints([s[1] for s in singles])
-        self._s_coef = np.asarray([s[2] for s in singles], dtype=float)
-        self._p_coord = ints([p[0] for p in pairs])
-        self._p_neg = ints([p[1] for p in pairs])
-        self._p_pos = ints([p[2] for p in pairs])
-        self._p_c = np.asarray([p[3] for p in pairs], dtype=float)
-        self._p_lo_n, self._p_hi_n = lo_in[self._p_neg], hi_in[self._p_neg]
-        self._p_lo_p, self._p_hi_p = lo_in[self._p_pos], hi_in[self._p_pos]
-        self._zero_act = ints(zeros)
+        self._structured_only = not general
+
+        def table(rows, width, dtype):
+            return _frozen(np.asarray(rows, dtype=dtype).reshape(width, -1))
+
+        self._s_idx = table([[s[0] for s in singles], [s[1] for s in singles]], 2, np.int64)
+        self._s_coef = table([s[2] for s in singles], 1, float)[0]
+        p_neg = [p[1] for p in pairs]
+        p_pos = [p[2] for p in pairs]
+        self._p_idx = table([[p[0] for p in pairs], p_neg, p_pos], 3, np.int64)
+        self._p_val = table([[p[3] for p in pairs], lo_in[p_neg], hi_in[p_neg], lo_in[p_pos],
+                             hi_in[p_pos]], 5, float)
+        self._zero_act = table(zeros, 1, np.int64)[0]
+        self._in_bounds = _frozen(np.vstack([lo_in, hi_in]).reshape(2, self.m))
 
     # ---- public API ----------------------------------------------------------------------
 
@@ -652,8 +744,12 @@ class ActuatorMap:
         Box blocks: a clip with precomputed bounds (passive coordinates give 0). Polytope
         blocks: ``A p*`` with ``p*`` from the bounded least-squares solver.
         """
-        tau = _runtime_vector("tau_q", tau_q, self.n)
-        out = np.minimum(np.maximum(tau, self._tau_lo), self._tau_hi)
+        tau = np.asarray(tau_q, dtype=float)
+        if tau.shape != (self.n,):
+            raise DimensionError(f"tau_q: expected shape ({self.n},), got shape {tau.shape}")
+        out = np.empty(self.n)
+        if not clip_box(tau, self._tau_lo, self._tau_hi, out):
+            raise ValueError(f"tau_q: expected finite values, got {tau.tolist()}")
         if self._poly:
             zero = np.zeros(self.m)
             for coords, acts, solver, _ in self._poly:
@@ -671,35 +767,60 @@ class ActuatorMap:
         bounded least-squares problem with a small regularisation toward the base. Direct
         inputs are the (clipped) forces themselves; the base is ignored there.
         """
-        tau = _runtime_vector("tau_q", tau_q, self.n)
+        tau = np.asarray(tau_q, dtype=float)
+        if tau.shape != (self.n,):
+            raise DimensionError(f"tau_q: expected shape ({self.n},), got shape {tau.shape}")
         if np.ndim(base_pressure_pa) == 0:
             b = float(base_pressure_pa)
             if not math.isfinite(b):
+                if not np.isfinite(tau).all():
+                    raise ValueError(f"tau_q: expected finite values, got {tau.tolist()}")
                 raise ValueError(f"base_pressure_pa: expected a finite value, got {b!r}")
             base = np.full(self.m, b)
         else:
-            base = _runtime_vector("base_pressure_pa", base_pressure_pa, self.m)
+            base = np.asarray(base_pressure_pa, dtype=float)
+            if base.shape != (self.m,):
+                raise DimensionError(f"base_pressure_pa: expected shape ({self.m},), got "
+                                     f"shape {base.shape}")
+        p = self._inputs(tau, base)
+        if p is None:
+            raise ValueError(f"tau_q: expected finite values, got {tau.tolist()}")
+        return p
+
+    def _inputs(self, tau: np.ndarray, base: np.ndarray) -> np.ndarray | None:
+        """:meth:`inputs_for` on float arrays ``tau`` (n,) and ``base`` (m,) of checked
+        shapes; ``None`` when ``tau`` is not finite (ValueError for a non-finite ``base``)."""
+        t = np.empty(self.n)
         p = np.empty(self.m)
-        t = np.minimum(np.maximum(tau, self._tau_lo), self._tau_hi)
-        if self._s_act.size:
-            p[self._s_act] = t[self._s_coord] / self._s_coef
-        if self._p_c.size:
-            half = 0.5 * t[self._p_coord] / self._p_c       # (p_pos - p_neg) / 2
-            mid = 0.5 * (base[self._p_neg] + base[self._p_pos])
-            m_lo = np.maximum(self._p_lo_n + half, self._p_lo_p - half)
-            m_hi = np.minimum(self._p_hi_n + half, self._p_hi_p - half)
-            mid = np.minimum(np.maximum(mid, m_lo), m_hi)
-            p[self._p_neg] = mid - half
-            p[self._p_pos] = mid + half
-        if self._zero_act.size:
-            p[self._zero_act] = base[self._zero_act]
+        code = structured_inputs(tau, base, self._tau_bounds, self._s_idx, self._s_coef,
+                                 self._p_idx, self._p_val, self._zero_act, self._in_bounds,
+                                 self._structured_only, t, p)
+        if code == -1:
+            return None
+        if code < 0:
+            raise ValueError(f"base_pressure_pa: expected finite values, got {base.tolist()}")
+        if self._structured_only:
+            return p
         for coords, acts, solver, _ in self._general_box:
             p[acts] = solver.solve(t[coords], base[acts])
         for coords, acts, solver, _ in self._poly:
             p[acts] = solver.solve(tau[coords], base[acts])
-        return np.minimum(np.maximum(p, self.input_lower), self.input_upper)
+        clip_box(p, self.input_lower, self.input_upper, p)
+        return p
 
     def __repr__(self) -> str:
         kinds = ", ".join(f"{type(pl.spec).__name__}{list(pl.coordinates)}"
                           for pl in self.placements)
         return f"ActuatorMap(n={self.n}, m={self.m}, is_box={self.is_box}, blocks=[{kinds}])"
+
+
+def saturation_box(saturate) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(lower, upper)`` (n,) read-only bounds when ``saturate`` is the :meth:`ActuatorMap.saturate`
+    of a box map (it is then exactly :func:`clip_box` with these bounds, so a control law's
+    kernel can clip inside its own call), else ``None`` (a polytope map or any other
+    callable: the law calls it between two kernels)."""
+    if getattr(saturate, "__func__", None) is ActuatorMap.saturate:
+        owner = saturate.__self__
+        if owner.is_box:
+            return owner._tau_lo, owner._tau_hi
+    return None

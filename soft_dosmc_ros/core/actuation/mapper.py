@@ -24,13 +24,20 @@ class PressureMapper:
         self.idle = np.where(pressure, np.clip(base_pressure_pa, lower, upper), 0.0)
         self.base = float(base_pressure_pa)
         self.m = self.full.m
+        self._shape = (len(self.index),)
+        self._base_sub = np.full(self.sub.m, self.base)
+        self._base_sub.setflags(write=False)
 
     def inputs(self, tau_sub) -> tuple[np.ndarray, bool]:
         tau_sub = np.asarray(tau_sub, dtype=float)
-        out = self.idle.copy()
-        if tau_sub.shape != (len(self.index),) or not np.isfinite(tau_sub).all():
+        if tau_sub.shape != self._shape:
             return np.zeros(self.m), True
-        out[self.parent] = self.sub.inputs_for(tau_sub, base_pressure_pa=self.base)
+        # one kernel call (ActuatorMap._inputs) checks finiteness and maps the pairs
+        p = self.sub._inputs(tau_sub, self._base_sub)
+        if p is None:
+            return np.zeros(self.m), True
+        out = self.idle.copy()
+        out[self.parent] = p
         return out, False
 
     def vent(self) -> np.ndarray:
