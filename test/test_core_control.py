@@ -92,6 +92,7 @@ def dosmc(limit=1e3, use_saturation_law=True, **gains):
 finite = st.floats(-1e6, 1e6)
 
 
+@settings(deadline=None)           # the first call loads or compiles a kernel
 @given(finite, st.floats(0.05, 3.0))
 def test_sig_identities(x, p):
     x_arr = np.array(x)
@@ -103,6 +104,7 @@ def test_sig_identities(x, p):
         assert float(sig(sig(x_arr, p), 1.0 / p)) == pytest.approx(x, rel=1e-9)
 
 
+@settings(deadline=None)           # the first call loads or compiles a kernel
 @given(finite, st.floats(1e-6, 10.0))
 def test_boundary_layer_sign(x, phi):
     value = float(sgn(np.array(x), phi))
@@ -118,6 +120,7 @@ def test_boundary_layer_sign(x, phi):
     assert both[0] == value and both[1] == float(np.sign(x))
 
 
+@settings(deadline=None)           # the first call loads or compiles a kernel
 @given(finite, st.floats(0.1, 1.0), st.floats(1e-6, 10.0))
 def test_sig_with_boundary_layer_matches_outside_and_is_bounded_inside(x, p, phi):
     layered = float(sig(np.array(x), p, phi))
@@ -132,6 +135,7 @@ GAINS_SURF = dict(alpha=np.array([2.6]), beta=np.array([1.9]))
 C1_RTOL = 1e-6
 
 
+@settings(deadline=None)           # the first call loads or compiles a kernel
 @given(st.floats(0.51, 0.99), st.floats(1e-4, 0.5), st.sampled_from([-1.0, 1.0]))
 def test_s_nu_is_c1_across_delta(nu, delta, side):
     """Values and slopes of s_nu match from both sides of |e| = delta (ed chosen so that
@@ -147,6 +151,7 @@ def test_s_nu_is_c1_across_delta(nu, delta, side):
     assert s_out[0] == pytest.approx(side * delta ** nu, rel=C1_RTOL)
 
 
+@settings(deadline=None)           # the first call loads or compiles a kernel
 @given(st.floats(-1.0, 1.0), st.floats(-50.0, 50.0), st.floats(0.51, 0.99),
        st.floats(1e-4, 0.5))
 def test_s_nu_is_odd_finite_and_its_rate_is_bounded(e, ed, nu, delta):
@@ -161,6 +166,7 @@ def test_s_nu_is_odd_finite_and_its_rate_is_bounded(e, ed, nu, delta):
     assert abs(sdot[0]) <= iota1 * abs(ed) * (1 + 1e-12) + 1e-300
 
 
+@settings(deadline=None)           # the first call loads or compiles a kernel
 @given(st.floats(-0.3, 0.3), st.floats(0.51, 0.99), st.floats(1e-3, 0.1))
 def test_s_nu_rate_is_its_derivative_along_ed(e, nu, delta):
     ed = np.array([0.7])

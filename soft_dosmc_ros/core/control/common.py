@@ -7,6 +7,12 @@ configuration space; the actuators can only produce a feasible set of generalize
 ``saturate`` callable for the nearest feasible ``tau``, and maps back ``u = B^-1 tau`` (a
 Cholesky solve, never an inverse). The paper's saturation error is ``Delta_u = sat(u_c) - u_c
 = u - u_c``; it is exactly zero whenever ``saturate`` left the command unchanged.
+
+The arithmetic is in the kernels of :mod:`.kernels`; this module holds the Python side every
+law shares: input checks, the error a kernel's status code stands for
+(:func:`raise_status`), the call of an arbitrary ``saturate`` between two kernels
+(:func:`apply_saturate`), and whether a ``saturate`` is the clip of a box actuator map that
+the law's kernel can do itself (:func:`saturation_box`).
 """
 from __future__ import annotations
 
@@ -16,35 +22,33 @@ from typing import Callable, NoReturn
 
 import numpy as np
 
+from ..actuation.chambers import saturation_box
 from ..errors import DimensionError
+from . import kernels as K
+from .kernels import PHI_MIN, SAT_ATOL, SAT_RTOL  # noqa: F401  (defined beside the kernels)
 
 Saturator = Callable[[np.ndarray], np.ndarray]
 
-#: A coordinate counts as saturated when ``saturate`` moved it by more than
-#: ``SAT_ATOL + SAT_RTOL * |tau_c|`` (a projection may perturb feasible values at round-off).
-SAT_ATOL = 1e-12
-SAT_RTOL = 1e-9
-
-#: Boundary layers narrower than this are treated as the exact sign (avoids overflow in x/phi).
-PHI_MIN = 1e-12
+__all__ = ["PHI_MIN", "SAT_ATOL", "SAT_RTOL", "saturation_box"]
 
 
 # --------------------------------------------------------------------------- elementary maps
+def _flat(*arrays):
+    """Broadcast ``arrays`` to one shape: (contiguous flat float copies, shape)."""
+    parts = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in arrays))
+    return [np.ascontiguousarray(a).ravel() for a in parts], parts[0].shape
+
+
 def sgn(x: np.ndarray, phi: float | np.ndarray = 0.0) -> np.ndarray:
     """Sign function, or its boundary-layer version ``clip(x / phi, -1, 1)`` when ``phi > 0``.
 
     ``sgn(0) = 0`` as in the paper. ``phi`` may be a scalar or per-coordinate; elements with
-    ``phi <= PHI_MIN`` use the exact sign.
+    ``phi <= PHI_MIN`` use the exact sign. (:func:`.kernels.layer_sign` element-wise.)
     """
-    x = np.asarray(x, dtype=float)
-    phi_arr = np.asarray(phi, dtype=float)
-    if phi_arr.ndim == 0:
-        if phi_arr <= PHI_MIN:
-            return np.sign(x)
-        return np.clip(x / phi_arr, -1.0, 1.0)
-    layer = phi_arr > PHI_MIN
-    safe = np.where(layer, phi_arr, 1.0)
-    return np.where(layer, np.clip(x / safe, -1.0, 1.0), np.sign(x))
+    (xf, pf), shape = _flat(x, phi)
+    out = np.empty(xf.shape[0])
+    K.sgn_into(xf, pf, out)
+    return out.reshape(shape)
 
 
 def sig(x: np.ndarray, power: float | np.ndarray, phi: float | np.ndarray = 0.0) -> np.ndarray:
@@ -53,8 +57,10 @@ def sig(x: np.ndarray, power: float | np.ndarray, phi: float | np.ndarray = 0.0)
     With ``phi > 0`` the sign factor is the boundary-layer sign, ``|x|^p clip(x/phi, -1, 1)``:
     equal to ``sig`` for ``|x| >= phi`` and of finite slope at 0 (``|x|^(p+1)/phi`` inside).
     """
-    x = np.asarray(x, dtype=float)
-    return np.abs(x) ** power * sgn(x, phi)
+    (xf, pw, pf), shape = _flat(x, power, phi)
+    out = np.empty(xf.shape[0])
+    K.sig_into(xf, pw, pf, out)
+    return out.reshape(shape)
 
 
 # --------------------------------------------------------------------------- input checks
@@ -81,15 +87,23 @@ def check_vector(name: str, value, n: int) -> np.ndarray:
     return arr
 
 
+_F64 = np.dtype(np.float64)
+_ndarray = np.ndarray
+
+
 def as_vector(name: str, value, n: int) -> np.ndarray:
     """A float vector of shape (n,), else DimensionError naming ``name``.
 
     The per-tick steps check only shapes on the way in: every input flows into the command,
     so one finiteness check of the result catches a non-finite input, and only then
     :func:`blame_nonfinite` looks for the input to name (a dozen checks fewer per tick).
+    A float64 array passes as it is (no ``np.asarray`` call), and the shape is checked by
+    ``ndim`` and ``len`` (``.shape`` builds a tuple): a third of the cost each, about 7 times
+    per tick.
     """
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != (n,):
+    arr = value if type(value) is _ndarray and value.dtype is _F64 else \
+        np.asarray(value, dtype=float)
+    if arr.ndim != 1 or len(arr) != n:
         raise DimensionError(f"{name}: expected shape ({n},), got {arr.shape}")
     return arr
 
@@ -114,26 +128,43 @@ def check_dt(dt) -> float:
     return value
 
 
-def check_terms(terms, n: int, *, need_B: bool = True) -> None:
-    """Check the parts of ``ModelTerms`` a law reads: the shape of ``F``, and shape and
-    finiteness of ``B`` when ``need_B``. ``F`` enters the command additively, so its
-    finiteness is checked through the command (name it in ``saturate_command``'s ``inputs``);
-    ``B`` only multiplies, and a saturating actuator could clip what it does to ``tau_c``."""
+def check_terms(terms, n: int, *, need_B: bool = True, finite_B: bool = True):
+    """Check the parts of ``ModelTerms`` a law reads and return ``(F, B)``: the shape of
+    ``F``, and shape and (``finite_B``) finiteness of ``B`` when ``need_B``. ``F`` enters the
+    command additively, so its finiteness is checked through the command (name it in
+    ``saturate_command``'s ``inputs``); ``B`` only multiplies, and a saturating actuator could
+    clip what it does to ``tau_c``. The laws' kernels check ``B`` first themselves
+    (``finite_B=False`` here, :data:`.kernels.B_NONFINITE`)."""
     F = terms.F
-    if F.shape != (n,):
+    if F.ndim != 1 or len(F) != n:
         raise DimensionError(f"terms.F: expected shape ({n},), got {F.shape}")
+    B = None
     if need_B:
         B = terms.B
         if B.shape != (n, n):
             raise DimensionError(f"terms.B: expected shape ({n}, {n}), got {B.shape}")
-        if not all_finite(B):
+        if finite_B and not all_finite(B):
             raise ValueError("terms.B: expected finite values")
+    return F, B
 
 
 def frozen(arr: np.ndarray) -> np.ndarray:
     """Mark an array read-only (state arrays are shared, never updated in place)."""
-    arr.flags.writeable = False
+    arr.setflags(write=False)          # half the cost of ``arr.flags.writeable = False``
     return arr
+
+
+_new_object = object.__new__
+
+
+def record(cls, **fields):
+    """An instance of the frozen dataclass ``cls`` with ``fields`` (all of them), built
+    without the generated ``__init__``'s ``object.__setattr__`` per field: the same object
+    (equal, same repr) for a third of the cost, on the per-tick paths. Only for dataclasses
+    without ``__post_init__`` or slots, and with every field given."""
+    obj = _new_object(cls)
+    obj.__dict__.update(fields)
+    return obj
 
 
 # --------------------------------------------------------------------------- reference
@@ -145,15 +176,23 @@ class Reference:
     qd_d: np.ndarray | None = None
     qdd_d: np.ndarray | None = None
 
-    def resolve(self, n: int, *, finite: bool = True
+    def resolve(self, n: int, *, finite: bool = True, zeros: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(q_d, qd_d, qdd_d)`` arrays of shape (n,), zeros for missing entries; checked
-        finite unless ``finite=False`` (a law that guards its command instead, see
-        :func:`as_vector`)."""
+        """``(q_d, qd_d, qdd_d)`` arrays of shape (n,), zeros for missing entries (the array
+        ``zeros`` when given, shared: a law passes a read-only one); checked finite unless
+        ``finite=False`` (a law that guards its command instead, see :func:`as_vector`)."""
         conv = check_vector if finite else as_vector
         q_d = conv("reference.q_d", self.q_d, n)
-        qd_d = np.zeros(n) if self.qd_d is None else conv("reference.qd_d", self.qd_d, n)
-        qdd_d = np.zeros(n) if self.qdd_d is None else conv("reference.qdd_d", self.qdd_d, n)
+        qd_d = self.qd_d
+        if qd_d is None:
+            qd_d = np.zeros(n) if zeros is None else zeros
+        else:
+            qd_d = conv("reference.qd_d", qd_d, n)
+        qdd_d = self.qdd_d
+        if qdd_d is None:
+            qdd_d = np.zeros(n) if zeros is None else zeros
+        else:
+            qdd_d = conv("reference.qdd_d", qdd_d, n)
         return q_d, qd_d, qdd_d
 
     @staticmethod
@@ -205,44 +244,107 @@ def saturate_command(terms, saturate: Saturator, *, u_c: np.ndarray | None = Non
     that nothing non-finite ever leaves a law; the message names the first non-finite of
     ``inputs()`` (``(name, array)`` pairs: what the law computed the command from), if any.
     ``inputs`` is called only then, so a law builds no list of its inputs on a normal tick.
+
+    The laws run the same kernels inside their own step (:mod:`.kernels`: ``command_from_u``
+    / ``command_from_tau``, then ``round_trip``); this function is their stand-alone form.
     """
     if (u_c is None) == (tau_c is None):
         raise ValueError("saturate_command: give exactly one of u_c or tau_c")
+    B = np.asarray(terms.B, dtype=float)
+    n = B.shape[0]
+    out = np.empty((K.OUT_ROWS, n))
     if u_c is not None:
-        if not all_finite(u_c):
-            blame_nonfinite(inputs() if inputs else (),
-                            f"u_c: the law produced a non-finite command {u_c}")
-        tau_c = terms.B @ u_c
+        out[K.OUT_U_C] = u_c
+        code = K.command_from_u(B, out)
+        command = "u_c"
     else:
-        if not all_finite(tau_c):
-            blame_nonfinite(inputs() if inputs else (),
-                            f"tau_c: the law produced a non-finite command {tau_c}")
-        u_c = terms.solve(tau_c)
-        if not all_finite(u_c):
-            raise ValueError(f"u_c: B^-1 tau_c is not finite ({u_c}); terms.B is singular")
+        out[K.OUT_TAU_C] = tau_c
+        code = K.command_from_tau(B, out)
+        command = "tau_c"
+    if code < 0:
+        raise_status(code, out, inputs, command=command)
+    out[K.OUT_TAU] = apply_saturate(saturate, out[K.OUT_TAU_C])
+    saturated = np.empty(n, dtype=bool)
+    code = K.round_trip(B, out, saturated)
+    if code < 0:
+        raise_status(code, out, inputs, command=command)
+    u_c = out[K.OUT_U_C]
+    return SaturationResult(tau_c=out[K.OUT_TAU_C], tau=out[K.OUT_TAU], u_c=u_c,
+                            u=out[K.OUT_U] if code & K.SATURATED else u_c,
+                            delta_u=out[K.OUT_DELTA_U], saturated=saturated)
+
+
+def apply_saturate(saturate: Saturator, tau_c: np.ndarray) -> np.ndarray:
+    """``saturate(tau_c)`` checked: a finite float vector of the shape of ``tau_c``."""
     n = tau_c.shape[0]
     tau = np.asarray(saturate(tau_c), dtype=float)
     if tau.shape != (n,):
         raise DimensionError(f"saturate: expected a result of shape ({n},), got {tau.shape}")
     if not all_finite(tau):
         raise ValueError(f"saturate: returned non-finite generalized forces {tau}")
-    saturated = np.abs(tau - tau_c) > SAT_ATOL + SAT_RTOL * np.abs(tau_c)
-    if any_true(saturated):
-        u = terms.solve(tau)
-        if not all_finite(u):
-            raise ValueError(f"u: B^-1 tau is not finite ({u}); terms.B is singular")
-        delta_u = u - u_c
-    else:
-        u = u_c
-        delta_u = np.zeros(n)
-    return SaturationResult(tau_c=tau_c, tau=tau, u_c=u_c, u=u, delta_u=delta_u,
-                            saturated=saturated)
+    return tau
+
+
+def raise_status(code: int, out: np.ndarray, inputs: Callable[[], tuple] | None, *,
+                 command: str = "u_c", law: str = "") -> NoReturn:
+    """Raise the error that the negative status ``code`` of a law kernel stands for (see
+    :mod:`.kernels`); ``out`` is the kernel's output array, ``inputs`` as in
+    :func:`saturate_command`, ``command`` the name of the law's command (``u_c`` or
+    ``tau_c``), ``law`` the law's name for the messages about its own state."""
+    if code == K.B_NONFINITE:
+        raise ValueError("terms.B: expected finite values")
+    if code == K.COMMAND_NONFINITE:
+        value = out[K.OUT_U_C if command == "u_c" else K.OUT_TAU_C]
+        blame_nonfinite(inputs() if inputs else (),
+                        f"{command}: the law produced a non-finite command {value}")
+    if code == K.TAU_Q_NONFINITE:           # what ActuatorMap.saturate says of B u_c = inf
+        raise ValueError(f"tau_q: expected finite values, got {out[K.OUT_TAU_C].tolist()}")
+    if code == K.U_C_SINGULAR:
+        raise ValueError(f"u_c: B^-1 tau_c is not finite ({out[K.OUT_U_C]}); terms.B is "
+                         f"singular")
+    if code == K.U_SINGULAR:
+        raise ValueError(f"u: B^-1 tau is not finite ({out[K.OUT_U]}); terms.B is singular")
+    if code == K.ZETA_NONFINITE:
+        raise ValueError(f"{law}: non-finite saturation-law state")
+    if code == K.STATE_SHAPE:
+        raise DimensionError(f"{law}: the state does not have shape ({out.shape[1]},)")
+    raise AssertionError(f"unknown kernel status {code}")
+
+
+def control_output(tau, u, u_c, delta_u, saturated, extras) -> ControlOutput:
+    """``ControlOutput(tau, u, u_c, delta_u, saturated, extras)``, built as by :func:`record`
+    (item by item: the cheapest way, on every law's tick)."""
+    out = _new_object(ControlOutput)
+    d = out.__dict__
+    d["tau"] = tau
+    d["u"] = u
+    d["u_c"] = u_c
+    d["delta_u"] = delta_u
+    d["saturated"] = saturated
+    d["extras"] = extras
+    return out
 
 
 def output_from(result: SaturationResult, extras: dict | None = None) -> ControlOutput:
     """Pack a :class:`SaturationResult` into the public :class:`ControlOutput`."""
     return ControlOutput(tau=result.tau, u=result.u, u_c=result.u_c, delta_u=result.delta_u,
                          saturated=result.saturated, extras=extras or {})
+
+
+def pack_parameters(n: int, vectors, scalars, box) -> np.ndarray:
+    """The read-only parameter array ``P`` of a law's kernels (layout: :mod:`.kernels`):
+    ``vectors`` (each of shape (n,)) as rows, then the box bounds ``box = (lower, upper)``
+    (from :func:`saturation_box`; ``None``: infinite, unused), then ``scalars`` in the last
+    row; width ``max(n, len(scalars))``."""
+    width = max(n, len(scalars))
+    P = np.zeros((len(vectors) + 3, width))
+    for row, value in enumerate(vectors):
+        P[row, :n] = value
+    lower, upper = box if box is not None else (-np.inf, np.inf)
+    P[-3, :n] = lower
+    P[-2, :n] = upper
+    P[-1, :len(scalars)] = scalars
+    return frozen(P)
 
 
 def check_state_dim(name: str, n_requested: int, n_gains: int) -> None:

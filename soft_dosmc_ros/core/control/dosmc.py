@@ -51,6 +51,10 @@ value at the start of the tick; the update uses this tick's ``s`` and ``Delta_u`
 ``use_saturation_law=False`` gives the paper's "DOSMC without (16)": ``zeta`` stays 0 and the
 ``k_zeta zeta`` term is absent.
 
+Computation: :mod:`.kernels` (``dosmc_command``, ``dosmc_finish``, ``zeta_update``; the whole
+tick in one call, ``dosmc_step_box``, when ``saturate`` is the clip of a box
+:class:`~soft_dosmc_ros.core.actuation.ActuatorMap`).
+
 Stability conditions from the paper checked on parsing: ``0.5 < nu < 1``, ``0 < rho < 1``,
 ``hbar1 > 1/2`` (``hbar1_bar = 2 hbar1 - 1 > 0`` in (19)), all other gains positive.
 """
@@ -63,9 +67,13 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..params import ParamSpec, parse_params
-from .common import (PHI_MIN, ControlOutput, Reference, Saturator, all_finite, any_true,
-                     as_vector, check_dt, check_state_dim, check_terms, frozen, output_from,
-                     saturate_command)
+from . import kernels as K
+from .kernels import (OUT_DELTA_U, OUT_E, OUT_ROWS, OUT_S, OUT_STATE, OUT_TAU, OUT_TAU_C, OUT_U,
+                      OUT_U_C, SATURATED, STATE_UPDATED, dosmc_command, dosmc_finish,
+                      dosmc_step_box)
+from .common import (ControlOutput, Reference, Saturator, apply_saturate, as_vector, check_dt,
+                     check_state_dim, check_terms, control_output, frozen, pack_parameters,
+                     raise_status, record, saturation_box)
 
 PREFIX = "dosmc."
 
@@ -115,7 +123,7 @@ PAPER_EXPERIMENT = {
 }
 
 #: Floor on |e| in ``|e|^(nu-1)`` (only reached on the s_bar = 0 branch, where ed ~ 0 too).
-_E_FLOOR = 1e-300
+_E_FLOOR = K.E_FLOOR
 
 
 @dataclass(frozen=True)
@@ -173,28 +181,15 @@ class DosmcState:
 
 def sliding_surface(e: np.ndarray, ed: np.ndarray, alpha, beta, nu: float, delta: float
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(s, s_nu, sdot_nu)`` of (12)-(13) for error ``e`` and error rate ``ed`` (module doc)."""
-    iota1 = (2.0 - nu) * delta ** (nu - 1.0)
-    iota2 = (nu - 1.0) * delta ** (nu - 2.0)
-    ae = np.abs(e)
-    sgn_e = np.sign(e)
-    lin = alpha * e
-    sig_nu = sgn_e * ae ** nu
-    near = ae < delta
-    if not any_true(near):                               # all |e| >= delta: plain sig^nu
-        s_nu = sig_nu
-        slope = nu * ae ** (nu - 1.0)
-    else:
-        blend = near & (ed + lin + beta * sig_nu != 0.0)     # s_bar != 0
-        if blend.all():
-            s_nu = (iota1 + iota2 * ae) * e
-            slope = iota1 + (2.0 * iota2) * ae
-        else:
-            s_nu = np.where(blend, (iota1 + iota2 * ae) * e, sig_nu)
-            ae_sig = np.where(blend, delta, np.maximum(ae, _E_FLOOR))
-            slope = np.where(blend, iota1 + (2.0 * iota2) * ae, nu * ae_sig ** (nu - 1.0))
-    s = ed + lin + beta * s_nu
-    return s, s_nu, slope * ed
+    """``(s, s_nu, sdot_nu)`` of (12)-(13) for error ``e`` and error rate ``ed`` (module doc;
+    :func:`.kernels.surface_point` per coordinate)."""
+    e = np.ascontiguousarray(e, dtype=float)
+    n = e.shape[0]
+    ed, alpha, beta = (np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=float), (n,)))
+                       for v in (ed, alpha, beta))
+    out = np.empty((3, n))
+    K.sliding_surface_into(e, ed, alpha, beta, float(nu), float(delta), out)
+    return out[0], out[1], out[2]
 
 
 class Dosmc:
@@ -211,7 +206,16 @@ class Dosmc:
         self.saturate = saturate
         self.use_saturation_law = bool(use_saturation_law)
         self.n = gains.n
-        self._decay_h = None
+        g = gains
+        box = saturation_box(saturate)
+        self._clips = box is not None      # the kernel clips itself: one call per tick
+        # the kernels' parameters (layout: kernels.D_*, kernels.DC_*)
+        self._P = pack_parameters(
+            self.n, (g.alpha, g.beta, g.kappa1, g.kappa2, g.k_zeta, g.hbar1, g.hbar2),
+            (g.nu, g.delta, g.iota1, g.iota2, g.rho, g.sigma, g.phi,
+             float(self.use_saturation_law), g.zeta_substeps), box)
+        self._zeros = frozen(np.zeros(self.n))
+        self._out_shape = (OUT_ROWS, self.n)
 
     def with_gains(self, gains: DosmcGains) -> "Dosmc":
         """Same law and saturation with other gains; states stay valid."""
@@ -226,68 +230,46 @@ class Dosmc:
     # ----------------------------------------------------------------- saturation law (16)
     def _zeta_update(self, zeta: np.ndarray, delta_u: np.ndarray, s: np.ndarray,
                      dt: float) -> np.ndarray:
-        g = self.gains
-        steps = g.zeta_substeps
-        h = dt / steps
-        if self._decay_h != h:
-            decay = np.exp(-g.hbar1 * h)
-            self._decay = (decay, (1.0 - decay) / g.hbar1)
-            self._decay_h = h
-        decay, gain = self._decay
-        one_m_rho = 1.0 - g.rho
-        shrink = one_m_rho * g.hbar2 * h
-        sigma2 = g.sigma * g.sigma
-        pull = float(s @ delta_u) + 0.5 * float(delta_u @ delta_u)
-        z = zeta
-        for _ in range(steps):
-            z = z * decay + gain * delta_u                               # (a)
-            m = np.abs(z) ** one_m_rho - shrink                          # (b)
-            z = np.sign(z) * np.maximum(m, 0.0) ** (1.0 / one_m_rho)
-            if pull != 0.0:                                              # (c)
-                r2 = float(z @ z)
-                if r2 > sigma2:
-                    r2_new = r2 - 2.0 * pull * h
-                    if pull > 0.0:
-                        r2_new = max(r2_new, sigma2)
-                    z = z * np.sqrt(r2_new / r2)
+        """One tick of (16) from ``zeta`` with ``Delta_u`` and ``s`` held (kernel
+        ``zeta_update``; the step calls it inside its own kernel)."""
+        z = np.empty(self.n)
+        K.zeta_update(self._P, float(dt), np.asarray(zeta, dtype=float),
+                      np.asarray(delta_u, dtype=float), np.asarray(s, dtype=float), z)
         return z
 
     # ----------------------------------------------------------------- one tick
     def step(self, state: DosmcState, *, dt: float, q, qd, reference: Reference, terms,
              d_hat=None) -> tuple[ControlOutput, DosmcState]:
         n = self.n
-        g = self.gains
         dt = check_dt(dt)
         q = as_vector("q", q, n)
         qd = as_vector("qd", qd, n)
-        q_d, qd_d, qdd_d = reference.resolve(n, finite=False)
-        check_terms(terms, n)
-        e = q - q_d
-        ed = qd - qd_d
-        s, _, sdot_nu = sliding_surface(e, ed, g.alpha, g.beta, g.nu, g.delta)
-        if g.phi > PHI_MIN:
-            power = np.abs(s) ** g.rho * np.clip(s / g.phi, -1.0, 1.0)
-        else:
-            power = np.abs(s) ** g.rho * np.sign(s)
-        u_c = qdd_d - terms.F - (g.beta * sdot_nu + g.alpha * ed + g.kappa1 * s
-                                 + g.kappa2 * power)
-        if d_hat is not None:
-            d_hat = as_vector("d_hat", d_hat, n)
-            u_c = u_c - d_hat
+        zeros = self._zeros
+        q_d, qd_d, qdd_d = reference.resolve(n, finite=False, zeros=zeros)
+        F, B = check_terms(terms, n, finite_B=False)
+        d = zeros if d_hat is None else as_vector("d_hat", d_hat, n)
         zeta = state.zeta
-        if self.use_saturation_law:
-            u_c = u_c + g.k_zeta * zeta
-        result = saturate_command(
-            terms, self.saturate, u_c=u_c,
-            inputs=lambda: (("q", q), ("qd", qd), *Reference.named(q_d, qd_d, qdd_d),
-                            ("terms.F", terms.F), ("d_hat", d_hat)))
-        if self.use_saturation_law and (any_true(result.saturated) or any_true(zeta)):
-            zeta_next = self._zeta_update(zeta, result.delta_u, s, dt)
-            if not all_finite(zeta_next):
-                raise ValueError("dosmc: non-finite saturation-law state")
-            new_state = DosmcState(frozen(zeta_next))
+        P = self._P
+        out = np.empty(self._out_shape)
+        saturated = np.empty(n, dtype=bool)
+        if self._clips:
+            code = dosmc_step_box(P, dt, q, qd, q_d, qd_d, qdd_d, F, d, zeta, B, out, saturated)
+        else:
+            code = dosmc_command(P, q, qd, q_d, qd_d, qdd_d, F, d, zeta, B, out)
+            if code >= 0:
+                out[OUT_TAU] = apply_saturate(self.saturate, out[OUT_TAU_C])
+                code = dosmc_finish(P, dt, zeta, B, out, saturated)
+        if code < 0:
+            raise_status(code, out, lambda: (
+                ("q", q), ("qd", qd), *Reference.named(q_d, qd_d, qdd_d), ("terms.F", F),
+                ("d_hat", d_hat if d_hat is None else d)), law="dosmc")
+        u_c = out[OUT_U_C]
+        if code & STATE_UPDATED:
+            zeta_next = frozen(out[OUT_STATE])
+            new_state = record(DosmcState, zeta=zeta_next)
         else:
             zeta_next = zeta
             new_state = state
-        out = output_from(result, {"e": e, "s": s, "zeta": zeta, "zeta_next": zeta_next})
-        return out, new_state
+        extras = {"e": out[OUT_E], "s": out[OUT_S], "zeta": zeta, "zeta_next": zeta_next}
+        return control_output(out[OUT_TAU], out[OUT_U] if code & SATURATED else u_c, u_c,
+                              out[OUT_DELTA_U], saturated, extras), new_state

@@ -18,6 +18,9 @@ The gains act on generalized forces directly (N m, or N, per unit of ``q``)::
 
 The law does not use the observer; ``d_hat`` is accepted only for a uniform interface and
 ignored. ``u = B^-1 tau`` and ``u_c = B^-1 tau_c`` are reported like for the other laws.
+
+Computation: :mod:`.kernels` (``gc_pid_command``, ``pid_finish``; one call,
+``gc_pid_step_box``, for a box actuator map's ``saturate``).
 """
 from __future__ import annotations
 
@@ -28,8 +31,10 @@ import numpy as np
 
 from ..errors import ConfigError, DimensionError
 from ..params import ParamSpec, parse_params
-from .common import (ControlOutput, Reference, Saturator, as_vector, check_dt, check_state_dim,
-                     check_terms, frozen, output_from, saturate_command)
+from . import kernels as K
+from .common import (ControlOutput, Reference, Saturator, apply_saturate, as_vector, check_dt,
+                     check_state_dim, check_terms, control_output, frozen, pack_parameters,
+                     raise_status, record, saturation_box)
 
 PREFIX = "gc_pid."
 
@@ -88,6 +93,12 @@ class GcPid:
         self.gains = gains
         self.saturate = saturate
         self.n = gains.n
+        g = gains
+        box = saturation_box(saturate)
+        self._clips = box is not None      # the kernel clips itself: one call per tick
+        self._P = pack_parameters(self.n, (g.kp, g.kd, g.ki),            # kernels.G_*, GC_*
+                                  (float(g.elastic_compensation), float(g.anti_windup)), box)
+        self._zeros = frozen(np.zeros(self.n))
 
     def with_gains(self, gains: GcPidGains) -> "GcPid":
         if gains.n != self.n:
@@ -105,26 +116,32 @@ class GcPid:
         dt = check_dt(dt)
         q = as_vector("q", q, n)
         qd = as_vector("qd", qd, n)
-        q_d, qd_d, _ = reference.resolve(n, finite=False)
-        check_terms(terms, n)
+        q_d, qd_d, _ = reference.resolve(n, finite=False, zeros=self._zeros)
+        _, B = check_terms(terms, n, finite_B=False)
         G = terms.G
         if G.shape != (n,):
             raise DimensionError(f"terms.G: expected shape ({n},), got {G.shape}")
-        e = q - q_d
-        ed = qd - qd_d
+        Kq = terms.Kq if g.elastic_compensation else self._zeros
+        if Kq.shape != (n,):
+            raise DimensionError(f"terms.Kq: expected shape ({n},), got {Kq.shape}")
         xi = state.integral
-        tau_c = G - g.kp * e - g.kd * ed - g.ki * xi
-        if g.elastic_compensation:
-            tau_c = tau_c + terms.Kq
-        result = saturate_command(
-            terms, self.saturate, tau_c=tau_c,
-            inputs=lambda: (("q", q), ("qd", qd), *Reference.named(q_d, qd_d, None),
-                            ("terms.G", G),
-                            ("terms.Kq", terms.Kq if g.elastic_compensation else None)))
-        if g.anti_windup and result.saturated.any():
-            unwinds = (result.tau_c - result.tau) * e > 0.0
-            increment = np.where(~result.saturated | unwinds, e, 0.0)
+        out = np.empty((K.OUT_ROWS, n))
+        saturated = np.empty(n, dtype=bool)
+        if self._clips:
+            code = K.gc_pid_step_box(self._P, dt, q, qd, q_d, qd_d, G, Kq, xi, B, out,
+                                     saturated)
         else:
-            increment = e
-        new_state = GcPidState(frozen(xi + dt * increment))
-        return output_from(result, {"e": e, "integral": xi}), new_state
+            code = K.gc_pid_command(self._P, q, qd, q_d, qd_d, G, Kq, xi, B, out)
+            if code >= 0:
+                out[K.OUT_TAU] = apply_saturate(self.saturate, out[K.OUT_TAU_C])
+                code = K.pid_finish(g.anti_windup, dt, xi, B, out, saturated)
+        if code < 0:
+            raise_status(code, out, lambda: (
+                ("q", q), ("qd", qd), *Reference.named(q_d, qd_d, None), ("terms.G", G),
+                ("terms.Kq", terms.Kq if g.elastic_compensation else None)),
+                command="tau_c", law="gc_pid")
+        u_c = out[K.OUT_U_C]
+        new_state = record(GcPidState, integral=frozen(out[K.OUT_STATE]))
+        return control_output(out[K.OUT_TAU], out[K.OUT_U] if code & K.SATURATED else u_c, u_c,
+                              out[K.OUT_DELTA_U], saturated,
+                              {"e": out[K.OUT_E], "integral": xi}), new_state

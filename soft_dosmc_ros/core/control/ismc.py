@@ -23,6 +23,9 @@ three-gain law.
 Integral: ``xi_{k+1} = xi_k + dt e_k``. Anti-windup (``anti_windup``, default on): conditional
 integration as in GC-PID (integrate a saturated coordinate only when that unwinds its
 excess, ``(tau_c - tau)_i e_i > 0``); ``false`` is the baseline without saturation handling.
+
+Computation: :mod:`.kernels` (``ismc_command``, ``pid_finish``; one call, ``ismc_step_box``,
+for a box actuator map's ``saturate``).
 """
 from __future__ import annotations
 
@@ -33,8 +36,10 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..params import ParamSpec, parse_params
-from .common import (ControlOutput, Reference, Saturator, as_vector, check_dt, check_state_dim,
-                     check_terms, frozen, output_from, saturate_command, sgn)
+from . import kernels as K
+from .common import (ControlOutput, Reference, Saturator, apply_saturate, as_vector, check_dt,
+                     check_state_dim, check_terms, control_output, frozen, pack_parameters,
+                     raise_status, record, saturation_box)
 
 PREFIX = "ismc."
 
@@ -96,6 +101,12 @@ class Ismc:
         self.gains = gains
         self.saturate = saturate
         self.n = gains.n
+        g = gains
+        box = saturation_box(saturate)
+        self._clips = box is not None      # the kernel clips itself: one call per tick
+        self._P = pack_parameters(self.n, (g.k1, g.k2, g.eta, g.k_s),   # kernels.I_*, IC_*
+                                  (g.phi, float(g.anti_windup)), box)
+        self._zeros = frozen(np.zeros(self.n))
 
     def with_gains(self, gains: IsmcGains) -> "Ismc":
         if gains.n != self.n:
@@ -109,25 +120,28 @@ class Ismc:
     def step(self, state: IsmcState, *, dt: float, q, qd, reference: Reference, terms,
              d_hat=None) -> tuple[ControlOutput, IsmcState]:
         n = self.n
-        g = self.gains
         dt = check_dt(dt)
         q = as_vector("q", q, n)
         qd = as_vector("qd", qd, n)
-        q_d, qd_d, qdd_d = reference.resolve(n, finite=False)
-        check_terms(terms, n)
-        e = q - q_d
-        ed = qd - qd_d
+        q_d, qd_d, qdd_d = reference.resolve(n, finite=False, zeros=self._zeros)
+        F, B = check_terms(terms, n, finite_B=False)
         xi = state.integral
-        s = ed + g.k1 * e + g.k2 * xi
-        u_c = (qdd_d - terms.F - g.k1 * ed - g.k2 * e - g.k_s * s - g.eta * sgn(s, g.phi))
-        result = saturate_command(
-            terms, self.saturate, u_c=u_c,
-            inputs=lambda: (("q", q), ("qd", qd), *Reference.named(q_d, qd_d, qdd_d),
-                            ("terms.F", terms.F)))
-        if g.anti_windup and result.saturated.any():
-            unwinds = (result.tau_c - result.tau) * e > 0.0
-            increment = np.where(~result.saturated | unwinds, e, 0.0)
+        out = np.empty((K.OUT_ROWS, n))
+        saturated = np.empty(n, dtype=bool)
+        if self._clips:
+            code = K.ismc_step_box(self._P, dt, q, qd, q_d, qd_d, qdd_d, F, xi, B, out,
+                                   saturated)
         else:
-            increment = e
-        new_state = IsmcState(frozen(xi + dt * increment))
-        return output_from(result, {"e": e, "s": s, "integral": xi}), new_state
+            code = K.ismc_command(self._P, q, qd, q_d, qd_d, qdd_d, F, xi, B, out)
+            if code >= 0:
+                out[K.OUT_TAU] = apply_saturate(self.saturate, out[K.OUT_TAU_C])
+                code = K.pid_finish(self.gains.anti_windup, dt, xi, B, out, saturated)
+        if code < 0:
+            raise_status(code, out, lambda: (
+                ("q", q), ("qd", qd), *Reference.named(q_d, qd_d, qdd_d), ("terms.F", F)),
+                law="ismc")
+        u_c = out[K.OUT_U_C]
+        new_state = record(IsmcState, integral=frozen(out[K.OUT_STATE]))
+        return control_output(out[K.OUT_TAU], out[K.OUT_U] if code & K.SATURATED else u_c, u_c,
+                              out[K.OUT_DELTA_U], saturated,
+                              {"e": out[K.OUT_E], "s": out[K.OUT_S], "integral": xi}), new_state
