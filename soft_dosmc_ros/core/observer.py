@@ -69,6 +69,10 @@ In discrete time ``d_hat`` estimates the mean of ``d`` over the last interval, s
 varying ``d`` by about ``dt / 2``. Exact tracking of a varying ``d`` needs, as for any
 super-twisting scheme, ``|d'|`` below about ``k2 / 2`` (2.8 with the paper's ``k2 = 5.6``);
 faster disturbances are followed with a lag error.
+
+Computation: one numba kernel per :meth:`SlidingModeObserver.step` (:func:`observer_step`:
+every coordinate, every substep, the Newton root :func:`quartic_root`, and the finiteness of
+the result); the class checks shapes and packs the records.
 """
 from __future__ import annotations
 
@@ -79,9 +83,11 @@ import math
 
 import numpy as np
 
-from .control.common import (PHI_MIN, all_finite, any_true, as_vector, blame_nonfinite, check_dt,
-                             check_state_dim, check_vector, frozen)
-from .errors import ConfigError
+from .control.common import (PHI_MIN, as_vector, blame_nonfinite, check_dt, check_state_dim,
+                             check_vector, frozen, record)
+from .control.kernels import sign
+from .errors import ConfigError, DimensionError
+from .jit import kernel
 from .params import ParamSpec, parse_params
 
 #: Newton iterations of the implicit step: at most ``NEWTON_MAX_ITERATIONS``, stopping once the
@@ -134,7 +140,12 @@ class ObserverGains:
 class ObserverState:
     """``x2_hat`` (velocity estimate), ``d_hat`` (disturbance estimate), the previous velocity
     measurement ``qd_prev`` (substep interpolation) and the previous drift ``F_prev``
-    (trapezoidal average of ``F`` over the interval; ``None`` before the first step)."""
+    (trapezoidal average of ``F`` over the interval; ``None`` before the first step).
+
+    The states that :class:`SlidingModeObserver` makes hold their arrays as the read-only
+    rows of one (4, n) array, kept beside the fields (``_packed``, not a field) and passed to
+    the kernel as it is; a state built otherwise (or by ``dataclasses.replace``) has none and
+    is packed on use."""
 
     x2_hat: np.ndarray
     d_hat: np.ndarray
@@ -176,53 +187,146 @@ def phi2(e: np.ndarray, mu: np.ndarray, phi: float = 0.0) -> np.ndarray:
 _COEFF_FLOOR = 1e-200
 
 
-def _quartic_root(a1, a2, a3, a4, R):
+@kernel(inline=True)
+def quartic_root(a1, a2, a3, a4, R):
     """The root ``r >= 0`` of ``a4 r^4 + a3 r^3 + a2 r^2 + a1 r = R`` (``R >= 0``, ``a2 > 0``,
-    ``a1 >= 0``, ``a3, a4 >= 0``), per coordinate, by Newton's method.
+    ``a1 >= 0``, ``a3, a4 >= 0``) by Newton's method; ``R = 0`` (the dead band) gives exactly
+    0 and a NaN ``R`` is returned as it is (the observer's output check must see it).
 
     Start: the smallest of three upper bounds, the root of the quadratic part
     ``a2 r^2 + a1 r = R`` and ``(R / a3)^(1/3)``, ``(R / a4)^(1/4)`` (the last two only where
     ``R > 1``, where the cubic/quartic terms may dominate). The polynomial is increasing
     and convex on ``r >= 0``, so from an upper bound the iterates decrease monotonically to the
-    root (no overshoot, no divergence). A coordinate stops once the residual of its previous
-    iterate is at ``NEWTON_RTOL`` of its own ``R``.
+    root (no overshoot, no divergence). The iteration stops once the residual of the previous
+    iterate is at ``NEWTON_RTOL`` of ``R``."""
+    if not R > 0.0:
+        return 0.0 if R == 0.0 else R
+    r = 2.0 * R / (a1 + math.sqrt(a1 * a1 + (4.0 * a2) * R))
+    if R > 1.0:
+        f3 = a3 if a3 > _COEFF_FLOOR else _COEFF_FLOOR
+        f4 = a4 if a4 > _COEFF_FLOOR else _COEFF_FLOOR
+        cube = (R / f3) ** (1.0 / 3.0)
+        if cube < r:
+            r = cube
+        fourth = math.sqrt(math.sqrt(R / f4))
+        if fourth < r:
+            r = fourth
+    tol = NEWTON_RTOL * R
+    b2 = 2.0 * a2
+    b3 = 3.0 * a3
+    b4 = 4.0 * a4
+    for k in range(NEWTON_MAX_ITERATIONS):
+        p = r * (a1 + r * (a2 + r * (a3 + r * a4))) - R
+        r -= p / (a1 + r * (b2 + r * (b3 + r * b4)))
+        if k and abs(p) <= tol:
+            break
+    return 0.0 if r < 0.0 else r
 
-    The iteration runs on Python floats, one coordinate at a time: an arm has at most a few
-    dozen coordinates, and a scalar Newton step costs less than one of the ~20 numpy calls
-    of a vectorised step on such short arrays (29 -> 6 us for six coordinates, measured).
-    The observer caches the rows (:func:`_root_rows`) per step size and calls
-    :func:`_quartic_root_rows` directly."""
-    return _quartic_root_rows(_root_rows(a1, a2, a3, a4), np.asarray(R, float).tolist())
+
+@kernel
+def quartic_roots_into(a1, a2, a3, a4, R, out):
+    """:func:`quartic_root` element-wise (all arguments of one shape (n,))."""
+    for i in range(R.shape[0]):
+        out[i] = quartic_root(a1[i], a2[i], a3[i], a4[i], R[i])
 
 
-def _root_rows(a1, a2, a3, a4) -> list[tuple[float, ...]]:
-    """Per coordinate, the floats :func:`_quartic_root_rows` reads: the coefficients, the
-    floored ``a3, a4`` of the starting bounds, and ``4 a2, 2 a2, 3 a3, 4 a4``."""
-    n = max(np.size(c) for c in (a1, a2, a3, a4))
-    a1, a2, a3, a4 = (np.broadcast_to(np.asarray(c, float), (n,)) for c in (a1, a2, a3, a4))
-    cols = (a1, a2, a3, a4, np.maximum(a3, _COEFF_FLOOR), np.maximum(a4, _COEFF_FLOOR),
-            4.0 * a2, 2.0 * a2, 3.0 * a3, 4.0 * a4)
-    return list(zip(*(c.tolist() for c in cols)))
+def _quartic_root(a1, a2, a3, a4, R) -> np.ndarray:
+    """:func:`quartic_root` per coordinate; coefficients broadcast to the shape of ``R``."""
+    R = np.ascontiguousarray(R, dtype=float)
+    n = R.shape[0]
+    cols = [np.ascontiguousarray(np.broadcast_to(np.asarray(c, dtype=float), (n,)))
+            for c in (a1, a2, a3, a4)]
+    out = np.empty(n)
+    quartic_roots_into(*cols, R, out)
+    return out
 
 
-def _quartic_root_rows(rows, R) -> np.ndarray:
-    """:func:`_quartic_root` on ``rows`` from :func:`_root_rows` and ``R`` a list of floats."""
-    out = []
-    for Ri, (c1, c2, c3, c4, f3, f4, c2x4, b2, b3, b4) in zip(R, rows):
-        if not Ri > 0.0:            # R = 0 (dead band) gives r = 0; NaN propagates
-            out.append(0.0 if Ri == 0.0 else Ri)
-            continue
-        r = 2.0 * Ri / (c1 + math.sqrt(c1 * c1 + c2x4 * Ri))
-        if Ri > 1.0:
-            r = min(r, (Ri / f3) ** (1.0 / 3.0), math.sqrt(math.sqrt(Ri / f4)))
-        tol = NEWTON_RTOL * Ri
-        for k in range(NEWTON_MAX_ITERATIONS):
-            p = r * (c1 + r * (c2 + r * (c3 + r * c4))) - Ri
-            r -= p / (c1 + r * (b2 + r * (b3 + r * b4)))
-            if k and abs(p) <= tol:
-                break
-        out.append(0.0 if r < 0.0 else r)        # NaN propagates
-    return np.array(out)
+@kernel
+def observer_step(gains, phi, substeps, dt, qd, F, u, prev, first, out):
+    """One :meth:`SlidingModeObserver.step` over ``dt`` (module docstring) from the state
+    ``prev`` (4, n) (rows ``x2_hat``, ``d_hat``, ``qd_prev``, ``F_prev``; with ``first`` the
+    drift ``F_prev`` is taken as ``F``) into ``out`` (4, n), the next state in the same
+    layout: ``x2_hat+``, ``d_hat+`` and copies of ``qd`` and ``F``. ``gains`` (3, n): rows
+    ``k1``, ``k2``, ``mu``.
+
+    Per coordinate and (sub)step of length ``h``: ``c = x2 - x2_hat - h (a + d_hat)``; in the
+    dead band ``|c| <= threshold`` the root is ``e+ = 0`` (``d_hat`` absorbs ``c / h``),
+    outside it ``r = sqrt(|e+|)`` solves the quartic with ``R = |c| - h^2 k2 / 2``; with a
+    boundary layer ``phi > 0`` the band is the layer ``|e+| < phi``, where the secants make
+    the low-order terms linear (``a1 = 0``, ``a2`` larger) and ``R = |c|``.
+
+    Returns 0; 1 when an estimate is not finite (an input is not, or out of numeric range);
+    2 when the state is not of shape (4, n)."""
+    n = qd.shape[0]
+    if prev.shape[0] != 4 or prev.shape[1] != n:
+        return 2
+    x2_hat = prev[0]
+    d_hat = prev[1]
+    qd_prev = prev[2]
+    F_prev = F if first else prev[3]
+    layer = phi > PHI_MIN
+    rp = math.sqrt(phi) if layer else 1.0
+    h = dt / substeps
+    status = 0
+    for i in range(n):
+        k1 = gains[0, i]
+        k2 = gains[1, i]
+        mu = gains[2, i]
+        hk1 = h * k1
+        h2k2 = h * h * k2
+        a2 = 1.0 + 2.0 * h2k2 * mu
+        a3 = hk1 * mu
+        a4 = 1.5 * h2k2 * mu * mu
+        jump = 0.5 * h2k2                       # contribution of 1/2 sgn outside the layer
+        if layer:
+            # value of the left side at e = phi: inner/outer branch threshold
+            threshold = phi + hk1 * rp * (1.0 + mu * phi) + h2k2 * (
+                0.5 + 2.0 * mu * phi + 1.5 * mu * mu * phi * phi)
+            # inside the layer the two low-order terms are linear in e = r^2
+            a2_inner = a2 + hk1 / rp + h2k2 / (2.0 * phi)
+        else:
+            threshold = jump
+            a2_inner = a2
+        x2 = x2_hat[i]
+        d = d_hat[i]
+        start = qd_prev[i]
+        delta = qd[i] - start
+        dF = F[i] - F_prev[i]
+        for j in range(1, substeps + 1):
+            if substeps == 1:
+                target = qd[i]
+                accel = 0.5 * (F_prev[i] + F[i]) + u[i]
+            else:
+                lam = j / substeps
+                # velocity consistent with F linear over the interval: the measured increment
+                # plus the curvature that the varying drift adds between the samples
+                if j == substeps:
+                    target = qd[i]
+                else:
+                    target = start + lam * delta + (0.5 * dt * (lam * lam - lam)) * dF
+                accel = F_prev[i] + ((j - 0.5) / substeps) * dF + u[i]
+            c = target - x2 - h * (accel + d)
+            ac = abs(c)
+            sc = sign(c)
+            if ac > threshold:
+                r = quartic_root(hk1, a2, a3, a4, ac - jump)
+                phi1_y = sc * (r * (1.0 + mu * (r * r)))               # Phi1(e+)
+            elif layer:
+                r = quartic_root(0.0, a2_inner, a3, a4, ac)
+                phi1_y = sc * (r * (r / rp + mu * (r * r)))
+            else:                                                       # dead band: e+ = 0
+                r = 0.0
+                phi1_y = 0.0
+            y = sc * (r * r)                                            # e+ = x2 - x2_hat+
+            d = d + (c - y - hk1 * phi1_y) / h
+            x2 = target - y
+        out[0, i] = x2
+        out[1, i] = d
+        out[2, i] = qd[i]
+        out[3, i] = F[i]
+        if not (math.isfinite(x2) and math.isfinite(d)):
+            status = 1
+    return status
 
 
 class SlidingModeObserver:
@@ -234,8 +338,9 @@ class SlidingModeObserver:
     def __init__(self, gains: ObserverGains):
         self.gains = gains
         self.n = gains.n
-        self._cache_h = None
-        self._cache = None
+        self._gains = frozen(np.array([gains.k1, gains.k2, gains.mu], dtype=float))
+        self._phi = float(gains.phi)
+        self._substeps = int(gains.substeps)
 
     def with_gains(self, gains: ObserverGains) -> "SlidingModeObserver":
         """A new observer with other gains; existing states stay valid (same n)."""
@@ -246,95 +351,66 @@ class SlidingModeObserver:
     def initial_state(self, n: int, qd=None, d_hat=None) -> ObserverState:
         """Zero disturbance estimate and ``x2_hat = qd`` (zeros when not given)."""
         check_state_dim("observer.initial_state", n, self.n)
-        x2 = np.zeros(self.n) if qd is None else check_vector("qd", qd, self.n).copy()
-        d = np.zeros(self.n) if d_hat is None else check_vector("d_hat", d_hat, self.n).copy()
-        return ObserverState(frozen(x2), frozen(d), frozen(x2.copy()))
+        packed = np.zeros((4, self.n))
+        if qd is not None:
+            packed[0] = packed[2] = check_vector("qd", qd, self.n)
+        if d_hat is not None:
+            packed[1] = check_vector("d_hat", d_hat, self.n)
+        return _state(frozen(packed), first=True)
 
-    def _coefficients(self, h: float):
-        """Polynomial coefficients of the implicit equation for a step ``h`` (cached)."""
-        if self._cache_h == h:
-            return self._cache
-        g = self.gains
-        k1, k2, mu, phi = g.k1, g.k2, g.mu, g.phi
-        hk1 = h * k1
-        h2k2 = h * h * k2
-        a1 = hk1
-        a2 = 1.0 + 2.0 * h2k2 * mu
-        a3 = hk1 * mu
-        a4 = 1.5 * h2k2 * mu * mu
-        jump = 0.5 * h2k2                       # contribution of 1/2 sgn outside the layer
-        if phi > PHI_MIN:
-            # value of the left side at e = phi: inner/outer branch threshold
-            rp = np.sqrt(phi)
-            threshold = phi + hk1 * rp * (1.0 + mu * phi) + h2k2 * (
-                0.5 + 2.0 * mu * phi + 1.5 * mu * mu * phi * phi)
-            # inside the layer the two low-order terms are linear in e = r^2
-            a2_inner = a2 + hk1 / rp + h2k2 / (2.0 * phi)
-        else:
-            threshold = jump
-            a2_inner = None
-        outer_rows = _root_rows(a1, a2, a3, a4)
-        # inside the layer: no sig^(1/2) term (a1 = 0), the secants join a2
-        inner_rows = None if a2_inner is None else _root_rows(0.0, a2_inner, a3, a4)
-        self._cache = (hk1, jump, threshold, outer_rows, inner_rows)
-        self._cache_h = h
-        return self._cache
-
-    def _implicit_step(self, h, x2_target, x2_hat, d_hat, accel):
-        hk1, jump, threshold, outer_rows, inner_rows = self._coefficients(h)
-        mu = self.gains.mu
-        c = x2_target - x2_hat - h * (accel + d_hat)
-        ac = np.abs(c)
-        outer = ac > threshold
-        sc = np.sign(c)
-        if inner_rows is None:
-            if not any_true(outer):
-                # every coordinate in the dead band: e+ = 0, d_hat absorbs the whole residual
-                return x2_target, d_hat + c / h
-            R = np.where(outer, ac - jump, 0.0)
-            r = _quartic_root_rows(outer_rows, R.tolist())
-            phi1_y = sc * (r * (1.0 + mu * (r * r)))               # Phi1(e+)
-        else:
-            R = np.where(outer, ac - jump, ac)
-            rows = [o if is_outer else i
-                    for o, i, is_outer in zip(outer_rows, inner_rows, outer.tolist())]
-            r = _quartic_root_rows(rows, R.tolist())
-            r_lin = np.where(outer, 1.0, r / np.sqrt(self.gains.phi))
-            phi1_y = sc * (r * (r_lin + mu * (r * r)))
-        y = sc * (r * r)                                           # e+ = x2 - x2_hat+
-        d_new = d_hat + (c - y - hk1 * phi1_y) / h
-        return x2_target - y, d_new
+    def _pack(self, state: ObserverState) -> np.ndarray:
+        """The (4, n) kernel layout of a state that was not made by :meth:`step`."""
+        n = self.n
+        packed = np.zeros((4, n))
+        for row, (name, arr) in enumerate((("x2_hat", state.x2_hat), ("d_hat", state.d_hat),
+                                           ("qd_prev", state.qd_prev),
+                                           ("F_prev", state.F_prev))):
+            if arr is not None:
+                packed[row] = as_vector(f"observer state {name}", arr, n)
+        return packed
 
     def step(self, state: ObserverState, *, dt: float, qd, F, u
              ) -> tuple[ObserverOutput, ObserverState]:
         """Advance over the sample interval that just ended (see module docstring)."""
         n = self.n
         dt = check_dt(dt)
-        qd = as_vector("qd", qd, n)       # finiteness: checked on the result (as_vector)
+        qd = as_vector("qd", qd, n)       # finiteness: checked on the result (kernel)
         F = as_vector("F", F, n)
         u = as_vector("u", u, n)
-        F_prev = F if state.F_prev is None else state.F_prev
-        x2_hat, d_hat = state.x2_hat, state.d_hat
-        steps = self.gains.substeps
-        if steps == 1:
-            accel = 0.5 * (F_prev + F) + u
-            x2_hat, d_hat = self._implicit_step(dt, qd, x2_hat, d_hat, accel)
-        else:
-            h = dt / steps
-            start = state.qd_prev
-            delta = qd - start
-            dF = F - F_prev
-            for j in range(1, steps + 1):
-                lam = j / steps
-                # velocity consistent with F linear over the interval: the measured increment
-                # plus the curvature that the varying drift adds between the samples
-                target = qd if j == steps else (
-                    start + lam * delta + (0.5 * dt * (lam * lam - lam)) * dF)
-                accel = F_prev + ((j - 0.5) / steps) * dF + u
-                x2_hat, d_hat = self._implicit_step(h, target, x2_hat, d_hat, accel)
-        if not (all_finite(x2_hat) and all_finite(d_hat)):
+        prev = state.__dict__.get("_packed")
+        if prev is None:
+            prev = self._pack(state)
+        out = np.empty((4, n))
+        status = observer_step(self._gains, self._phi, self._substeps, dt, qd, F, u, prev,
+                               state.F_prev is None, out)
+        if status:
+            if status == 2:
+                raise DimensionError(f"observer state: expected arrays of shape ({n},), got "
+                                     f"{prev.shape[1]} coordinates")
             blame_nonfinite((("qd", qd), ("F", F), ("u", u)),
                             "observer: non-finite estimate (inputs out of numeric range)")
-        new_state = ObserverState(frozen(x2_hat), frozen(d_hat), frozen(qd.copy()),
-                                  frozen(F.copy()))
-        return ObserverOutput(d_hat=d_hat, qd_hat=x2_hat), new_state
+        out.setflags(write=False)                      # its rows: read-only views
+        x2_hat = out[0]
+        d_hat = out[1]
+        new_state = _new_object(ObserverState)        # as common.record, item by item
+        fields = new_state.__dict__
+        fields["x2_hat"] = x2_hat
+        fields["d_hat"] = d_hat
+        fields["qd_prev"] = out[2]
+        fields["F_prev"] = out[3]
+        fields["_packed"] = out
+        output = _new_object(ObserverOutput)
+        fields = output.__dict__
+        fields["d_hat"] = d_hat
+        fields["qd_hat"] = x2_hat
+        return output, new_state
+
+
+_new_object = object.__new__
+
+
+def _state(packed: np.ndarray, *, first: bool) -> ObserverState:
+    """The :class:`ObserverState` whose arrays are the rows of ``packed`` (4, n) (read-only),
+    ``F_prev = None`` when ``first``."""
+    return record(ObserverState, x2_hat=packed[0], d_hat=packed[1], qd_prev=packed[2],
+                  F_prev=None if first else packed[3], _packed=packed)
