@@ -81,6 +81,18 @@ def main(argv=None) -> int:
 
     rows.append(("observer + DOSMC step incl. terms", median_us(control_step, args.repeat),
                  "<= 200 us"))
+    # the two steps alone, on terms evaluated once (the share of the row above that is not
+    # the model's)
+    terms0 = sim2.controlled.terms(q, qd)
+    u0 = np.zeros(n)
+    d_hat0 = observer.step(ostate, dt=0.002, qd=qd, F=terms0.F, u=u0)[0].d_hat
+    rows.append(("observer step alone (6 coords)",
+                 median_us(lambda: observer.step(ostate, dt=0.002, qd=qd, F=terms0.F, u=u0),
+                           args.repeat), "<= 8 us with DOSMC"))
+    rows.append(("DOSMC step alone (6 coords, box clip)",
+                 median_us(lambda: law.step(lstate, dt=0.002, q=q, qd=qd, reference=ref,
+                                            terms=terms0, d_hat=d_hat0), args.repeat),
+                 "<= 8 us with observer"))
     exp = load_scenario(ROOT / "config" / "paper_experiment.yaml")
     mocap = MocapEmulator(exp.arm, {})
     est = ConfigurationEstimator(exp.arm, exp.velocity)
