@@ -4,8 +4,8 @@ the output record, input checks and the saturation round trip ``u -> tau_q -> sa
 Conventions (see ARCHITECTURE.md): the laws compute a virtual input ``u = B^-1 tau_q`` in
 configuration space; the actuators can only produce a feasible set of generalized forces
 ``tau_q``, so a law maps its unsaturated command ``u_c`` to ``tau_c = B u_c``, asks the injected
-``saturate`` callable for the nearest feasible ``tau``, and maps back ``u = B^-1 tau`` (a
-Cholesky solve, never an inverse). The paper's saturation error is ``Delta_u = sat(u_c) - u_c
+``saturate`` callable for the nearest feasible ``tau``, and maps back ``u = B^-1 tau`` (an LU
+solve in the kernel, never an inverse). The paper's saturation error is ``Delta_u = sat(u_c) - u_c
 = u - u_c``; it is exactly zero whenever ``saturate`` left the command unchanged.
 
 The arithmetic is in the kernels of :mod:`.kernels`; this module holds the Python side every
@@ -22,14 +22,12 @@ from typing import Callable, NoReturn
 
 import numpy as np
 
-from ..actuation.chambers import saturation_box
+from ..actuation.chambers import saturation_box  # noqa: F401  (the laws import it from here)
 from ..errors import DimensionError
 from . import kernels as K
 from .kernels import PHI_MIN, SAT_ATOL, SAT_RTOL  # noqa: F401  (defined beside the kernels)
 
 Saturator = Callable[[np.ndarray], np.ndarray]
-
-__all__ = ["PHI_MIN", "SAT_ATOL", "SAT_RTOL", "saturation_box"]
 
 
 # --------------------------------------------------------------------------- elementary maps
@@ -65,12 +63,6 @@ def sig(x: np.ndarray, power: float | np.ndarray, phi: float | np.ndarray = 0.0)
 
 # --------------------------------------------------------------------------- input checks
 _ALL = np.logical_and.reduce
-_ANY = np.logical_or.reduce
-
-
-def any_true(x: np.ndarray) -> bool:
-    """``x.any()`` (any non-zero entry) without the ``ndarray.any`` Python wrapper."""
-    return bool(_ANY(x, axis=None))
 
 
 def all_finite(x: np.ndarray) -> bool:
