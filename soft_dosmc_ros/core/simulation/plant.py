@@ -99,12 +99,11 @@ class SimulatedPlant:
         self._lag = self.regulator.params.time_constant_s
         self._rate = self.regulator.params.rate_limit_pa_per_s
         self._noise_std = self.regulator.params.noise_std_pa
-        form = disturbance.kernel_form(arm.n) if isinstance(disturbance, KernelDisturbance) \
-            else None
-        if disturbance is None:
-            form = (_pk.DIST_NONE, np.zeros(0))
-        self._dist_kind, self._dist_params = form if form is not None \
-            else (_pk.DIST_TABLE, np.zeros(0))
+        # the disturbance: evaluated by the kernel from (kind, params), else tabulated
+        form = (_pk.DIST_NONE, np.zeros(0)) if disturbance is None else None
+        if isinstance(disturbance, KernelDisturbance):
+            form = disturbance.kernel_form(arm.n)
+        self._dist_kind, self._dist_params = form or (_pk.DIST_TABLE, np.zeros(0))
         self._no_table = np.zeros((0, 1, arm.n))
 
     @property
