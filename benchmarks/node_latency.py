@@ -38,6 +38,8 @@ commands before the next frame" counts such late answers, "frames never answered
 frames - commands) the frames that got none at all. The mocap rate counts the frames seen
 here (a frame whose last body was dropped is not). CPU is user+system time from /proc over
 the window, per process and summed over the graph (% of one core); RSS at the window's end.
+A command of all zeros is the vent command pressure_node publishes when its input goes stale
+(the empty chain's commands are never all zero): it is counted apart, never as an answer.
 
 ``--host-stalls`` (default on) runs ``host_stalls.py --method wakeup`` beside the sitting
 (pinned real-time threads, about 2 % of a core per CPU here) and says which missed ticks coincide
@@ -129,6 +131,7 @@ class Probe:
         self.lock = threading.Lock()
         self.frames: list = []
         self.commands: list = []
+        self.vents = 0
         self.seen: list[set] = [set() for _ in mocap_topics[:-1]]
         for i, topic in enumerate(mocap_topics[:-1]):
             self.node.create_subscription(PoseStamped, topic, self._on_other(i),
@@ -166,23 +169,29 @@ class Probe:
     def _on_command(self, msg) -> None:
         now = time.time()
         with self.lock:
-            self.commands.append(now)
+            if any(msg.data):
+                self.commands.append(now)
+            else:
+                self.vents += 1
 
     def reset(self) -> None:
         with self.lock:
             self.frames.clear()
             self.commands.clear()
+            self.vents = 0
             for stamps in self.seen:
                 stamps.clear()
 
-    def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(arrival s, stamp s, complete, command arrivals s) of the frames since reset."""
+    def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """(arrival s, stamp s, complete) of the frames, the arrivals (s) of the commands and
+        the number of vent commands since reset."""
         with self.lock:
             recv = np.array([f[0] for f in self.frames], dtype=float)
             ns = [f[1] for f in self.frames]
             complete = np.array([all(n in stamps for stamps in self.seen) for n in ns],
                                 dtype=bool)
-            return recv, np.array(ns, dtype=float) * 1e-9, complete, np.array(self.commands)
+            return (recv, np.array(ns, dtype=float) * 1e-9, complete, np.array(self.commands),
+                    self.vents)
 
     def count_commands(self) -> int:
         with self.lock:
@@ -274,6 +283,7 @@ class Window:
     stamps: np.ndarray = field(default_factory=lambda: np.zeros(0))
     complete: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     commands: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    vents: int = 0
     cpu: dict = field(default_factory=dict)          # role -> CPU seconds in the window
     rss: dict = field(default_factory=dict)          # role -> MB at the end
     probe_cpu: float = 0.0
@@ -365,7 +375,8 @@ def run_window(chain: str, index: int, args, probe: Probe, env: dict, logs: Path
                      and "[FATAL]" in log_path(r).read_text(errors="replace")})
         window.cpu = {r: cpu_seconds(p.pid) - cpu0[r] for r, p in procs.items()}
         window.rss = {r: rss_mb(p.pid) for r, p in procs.items()}
-        window.recv, window.stamps, window.complete, window.commands = probe.take()
+        (window.recv, window.stamps, window.complete, window.commands,
+         window.vents) = probe.take()
         if died:
             # figures over a window in which part of the graph was gone would mislead
             window.failure = "exited during the measurement: " + ", ".join(
@@ -398,6 +409,7 @@ class Figures:
     frames: int = 0
     commands: int = 0
     extra: int = 0                   # commands after a frame's answer, before the next frame
+    vents: int = 0                   # all-zero commands: not answers
     latency: list = field(default_factory=list)
     chain: list = field(default_factory=list)
     missed: int = 0
@@ -418,6 +430,7 @@ def add_window(fig: Figures, w: Window, stalls: Optional[np.ndarray]) -> None:
     fig.seconds += w.t1 - w.t0
     fig.frames += int(np.sum(w.complete))
     fig.commands += len(c)
+    fig.vents += w.vents
     first = np.searchsorted(c, recv)                      # first command after each frame
     nxt = np.append(recv[1:], np.inf)
     answered = (first < len(c)) & (c[np.minimum(first, len(c) - 1)] < nxt) if len(c) else \
@@ -500,6 +513,9 @@ def print_tables(args, scenario, nominal_hz: float, figures: dict, stall_header:
             {c: f[c].missed_incomplete for c in chains}, str, diff=False)
         row("incomplete frames", {c: f[c].incomplete for c in chains}, str, diff=False)
     row("pressure commands", {c: f[c].commands for c in chains}, str)
+    if any(f[c].vents for c in chains):
+        row("vent commands (all zeros: pressure_node's watchdog; not answers)",
+            {c: f[c].vents for c in chains}, str)
     row("latency mocap stamp -> pressure command, p50",
         {c: pct(f[c].latency, 50) for c in chains}, ms)
     row("latency p99", {c: pct(f[c].latency, 99) for c in chains}, ms)

@@ -53,7 +53,8 @@ def test_each_mocap_frame_gives_one_pressure_command(start_node, listener, layou
 
     from soft_dosmc_ros.nodes.common import SENSOR_QOS
     from soft_dosmc_ros.nodes.conversions import joint_state, ns_to_stamp
-    from soft_dosmc_ros.nodes.demo_echo_node import EMPTY_CHAIN, empty_chain_params
+    from soft_dosmc_ros.nodes.demo_echo_node import (EMPTY_CHAIN, EMPTY_COMMAND_VALUE,
+                                                     empty_chain_params)
 
     params = empty_chain_params(MOCAP, FULL, CONTROLLED, ACTUATORS)
     if layout == "separate":
@@ -119,7 +120,7 @@ def test_each_mocap_frame_gives_one_pressure_command(start_node, listener, layou
         # come before this frame's, on the same reliable, ordered publisher
         assert listener.count(commands) == k + 1
     command = listener.messages(commands)[-1]
-    assert list(command.data) == [0.0] * ACTUATORS
+    assert list(command.data) == [EMPTY_COMMAND_VALUE] * ACTUATORS
     assert list(forces.name) == CONTROLLED and len(forces.effort) == len(CONTROLLED)
     assert not forces.position and not forces.velocity
     states = listener.messages("/soft_arm/joint_states")[-1]

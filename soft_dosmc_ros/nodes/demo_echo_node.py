@@ -35,7 +35,7 @@ rclpy and the shared node layer without the chain's own work. Parameters of rela
     relay.<label>.topic / .type (joint_state | float_array) / .qos
     relay.<label>.names / .fields   joint_state: names, and which of position, velocity,
                                     effort carry len(names) zeros
-    relay.<label>.size              float_array: number of values (zeros)
+    relay.<label>.size / .value     float_array: number of values, and their value (0.0)
 
 Stamps of a join input at or before the last tick are dropped as late; at most
 ``MAX_PENDING`` incomplete ticks are buffered (the oldest goes first), and a tick removes every
@@ -145,8 +145,11 @@ def _payload(label: str, kind: str, section: Mapping):
         if not isinstance(size, int) or isinstance(size, bool) or not 1 <= size <= 10_000:
             raise ConfigError(f"relay.{label}.size: expected an integer in [1, 10000], "
                               f"got {size!r}")
+        value = section.get("value", 0.0)
+        if not isinstance(value, float):
+            raise ConfigError(f"relay.{label}.value: expected a float, got {value!r}")
         msg = Float64MultiArray()
-        msg.data = [0.0] * size
+        msg.data = [value] * size
         return msg
     names = section.get("names")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
@@ -272,6 +275,11 @@ def relay_class(name: str) -> type:
     return type(f"Relay_{name}", (RelayNode,), {"NODE_NAME": name})
 
 
+#: the empty chain's pressure commands: not all zero, so that a reader can tell them from
+#: the vent command (all zeros) a real pressure_node publishes when its input goes stale, and
+#: too small to move a simulated arm (Pa, or N m for direct actuation)
+EMPTY_COMMAND_VALUE = 1e-6
+
 #: the empty chain, downstream first like ``chain_container.CHAIN``: relay name -> the node
 #: it stands in for
 EMPTY_CHAIN = {"empty_pressure_node": "pressure_node",
@@ -293,7 +301,7 @@ def empty_chain_params(mocap_topics: Sequence[str], coordinate_names: Sequence[s
     controller_node joins joint_states and disturbance_estimate by stamp, publishes nothing
     before the first reference -> control_input (u_c, u), generalized_forces (tau),
     saturation_law (zeta, zeta_next, delta_u); pressure_node maps every generalized_forces
-    -> pressure_command."""
+    -> pressure_command (:data:`EMPTY_COMMAND_VALUE` for every actuator)."""
     full, ctl = list(coordinate_names), list(controlled_names)
     joint_states = {"topic": "/soft_arm/joint_states", "type": "joint_state"}
     d_hat = {"topic": "/soft_arm/disturbance_estimate", "type": "joint_state"}
@@ -324,7 +332,7 @@ def empty_chain_params(mocap_topics: Sequence[str], coordinate_names: Sequence[s
             "inputs": ["generalized_forces"], "generalized_forces": forces,
             "outputs": ["pressure_command"],
             "pressure_command": {"topic": "/soft_arm/pressure_command", "type": "float_array",
-                                 "size": int(actuators)}},
+                                 "size": int(actuators), "value": EMPTY_COMMAND_VALUE}},
     }
     document = {name: {"ros__parameters": {"relay": sections[name]}} for name in EMPTY_CHAIN}
     # no object twice in the tree: YAML would write it as an alias, which rcl cannot read
