@@ -54,13 +54,14 @@ class MocapEmulator:
         self.rotation_noise = p["rotation_noise_rad"]
         self.latency = p["latency_s"]
         self.drop_probability = p["drop_probability"]
+        self._all_valid = np.ones(len(arm.segments), dtype=bool)   # copied: np.ones costs 5x
 
     def capture(self, t: float, q: np.ndarray, rng: np.random.Generator | None) -> MocapFrame:
         arm = self.arm
         poses = arm.mocap_from_tip_frames(arm.forward_kinematics(q))
         nseg = poses.shape[0]
         if rng is None:
-            return MocapFrame(float(t), poses, np.ones(nseg, dtype=bool))
+            return MocapFrame(float(t), poses, self._all_valid.copy())
         dp = w = _NONE
         if self.position_noise > 0.0:
             dp = rng.normal(scale=self.position_noise, size=(nseg, 3))
@@ -71,5 +72,5 @@ class MocapEmulator:
         if self.drop_probability > 0.0:
             valid = rng.random(nseg) >= self.drop_probability
         else:
-            valid = np.ones(nseg, dtype=bool)
+            valid = self._all_valid.copy()
         return MocapFrame(float(t), poses, valid)
