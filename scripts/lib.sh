@@ -25,6 +25,17 @@
 #   sdr_wait_ready NAME TIMEOUT [PATTERN]
 #                            wait until the log shows READY (or PATTERN, an ERE); status 1 if
 #                            the process died or TIMEOUT seconds passed (log tail to stderr).
+#   sdr_wait_all_ready TIMEOUT NAME...
+#                            sdr_wait_ready for each NAME, started together: the nodes start in
+#                            parallel and each gets TIMEOUT seconds from this call.
+#   sdr_warmup SCENARIO...   compile the core's numba kernels that the scenarios need, once per
+#                            machine and version of the core (`soft-dosmc warmup --if-needed`:
+#                            about 0.2 s when that already happened, without importing numba),
+#                            with the interpreter and package copy the nodes resolve to. Output
+#                            to stdout; status of the warm-up.
+#   sdr_warm_kernels LOGDIR SCENARIO...
+#                            sdr_warmup into LOGDIR/warmup.log, one line here if it compiled
+#                            anything or failed; always status 0.
 #   sdr_check_alive          status 1 (and a message per process) if any recorded process died.
 #   sdr_stop_all [TIMEOUT]   SIGINT to every recorded process group, wait up to TIMEOUT
 #                            (default $SDR_STOP_TIMEOUT, 10 s), then SIGTERM, wait, then
@@ -184,6 +195,63 @@ sdr_wait_ready() {
         fi
         sleep 0.05
     done
+}
+
+sdr_wait_all_ready() {
+    local timeout="${1:?usage: sdr_wait_all_ready TIMEOUT NAME...}" name
+    shift
+    local limit_ns; limit_ns=$(sdr_deadline_ns "$timeout")
+    for name in "$@"; do
+        local left; left=$(awk -v l="$limit_ns" -v now="$(date +%s%N)" 'BEGIN { t = (l - now) / 1e9; printf "%.3f\n", (t > 0 ? t : 0) }')
+        sdr_wait_ready "$name" "$left" || return 1
+    done
+}
+
+# The command (words) that runs `soft-dosmc warmup` like the nodes run: the soft-dosmc found
+# where sdr_resolve finds node executables (never through `ros2 run`, whose CLI costs about a
+# second), as `<its python> -m soft_dosmc_ros.cli.warmup` when it is a Python script; the
+# source tree's module otherwise.
+sdr_warmup_command() {
+    local exe="" prefix py=""
+    local -a prefixes=()
+    IFS=':' read -r -a prefixes <<< "${AMENT_PREFIX_PATH:-}"
+    for prefix in "${prefixes[@]}"; do
+        if [[ -n "$prefix" && -x "$prefix/lib/$SDR_PACKAGE/soft-dosmc" ]]; then exe="$prefix/lib/$SDR_PACKAGE/soft-dosmc"; break; fi
+    done
+    if [[ -z "$exe" && -n "${VIRTUAL_ENV:-}" && -x "$VIRTUAL_ENV/bin/soft-dosmc" ]]; then exe="$VIRTUAL_ENV/bin/soft-dosmc"; fi
+    if [[ -z "$exe" ]]; then exe="$(command -v soft-dosmc 2>/dev/null || true)"; fi
+    if [[ -n "$exe" ]]; then
+        py="$(head -n 1 "$exe" 2>/dev/null | sed -n 's/^#![[:space:]]*\([^[:space:]]*python[0-9.]*\)[[:space:]]*$/\1/p')"
+        if [[ -n "$py" && -x "$py" ]]; then
+            printf '%s -m %s.cli.warmup\n' "$py" "$SDR_PACKAGE"
+        else
+            printf '%s warmup\n' "$exe"
+        fi
+        return 0
+    fi
+    printf 'env PYTHONPATH=%s %s -m %s.cli.warmup\n' "$SDR_ROOT${PYTHONPATH:+:$PYTHONPATH}" \
+        "$SDR_PYTHON" "$SDR_PACKAGE"
+}
+
+sdr_warmup() {
+    local -a cmd=()
+    read -r -a cmd <<< "$(sdr_warmup_command)"
+    "${cmd[@]}" --if-needed --quiet "$@"
+}
+
+# sdr_warm_kernels LOGDIR SCENARIO...: sdr_warmup with its output in LOGDIR/warmup.log and one
+# line here when it compiled something or failed (a failure is not fatal: the nodes then
+# compile what they need themselves, slowly).
+sdr_warm_kernels() {
+    local logdir="${1:?usage: sdr_warm_kernels LOGDIR SCENARIO...}"
+    shift
+    local log="$logdir/warmup.log"
+    if ! sdr_warmup "$@" >"$log" 2>&1; then
+        sdr_log "warm-up failed (see $log); the nodes compile what they need themselves"
+    elif ! grep -q "already done" "$log"; then
+        sdr_log "$(grep -m 1 -o 'warmup took.*' "$log" || echo "warm-up done")"
+    fi
+    return 0
 }
 
 sdr_check_alive() {

@@ -3,8 +3,9 @@
 #
 #   scripts/main_job.sh [--controller NAME] [--scenario FILE] [--runs DIR] [--realtime]
 #
-# Sets up .venv (scripts/setup_env.sh), starts every node with scripts/run_sim.sh in lockstep
-# (deterministic, faster than real time; --realtime runs on the wall clock instead), records
+# Sets up .venv (scripts/setup_env.sh), warms the scenario's numba kernels (soft-dosmc warmup
+# --if-needed: once per machine and core version), starts every node with scripts/run_sim.sh
+# in lockstep (deterministic, faster than real time; --realtime: on the wall clock), records
 # the run to an MCAP bag, then prints the metrics table and writes the figures computed from
 # the bag alone (soft-dosmc analyze). Each controller's run goes to RUNS/NAME (default
 # runs/dosmc); when runs of other controllers exist, a comparison table of all of them follows.
@@ -33,6 +34,10 @@ source "$venv/bin/activate"
 out="$runs/$controller"
 rm -rf "$out"
 mkdir -p "$out"
+# The kernels compile once per machine and core version, here rather than in the six node
+# processes at once (run_sim.sh would do it too; this says so on the terminal).
+echo "== soft-dosmc warmup $(basename "$scenario") (numba kernels; seconds when already cached)"
+soft-dosmc warmup --if-needed --quiet "$scenario" || echo "warm-up failed (status $?); the nodes compile what they need" >&2
 echo "== running $(basename "$scenario") with $controller through the node graph (logs: $out/logs)"
 # shellcheck disable=SC2086
 bash "$root/scripts/run_sim.sh" "$scenario" --controller "$controller" $mode \

@@ -11,6 +11,8 @@
 #     opens (rosbag2 directory, .mcap or .db3), SCENARIO exists and loads, and the bag holds
 #     every mocap topic of the scenario, of the type its ik_node takes (ik_node `mocap.input`
 #     and `topics.mocap_*`; default PoseStamped on /vrpn_mocap/<arm.<seg>.mocap.rigid_body>/pose).
+#   * Then `soft-dosmc warmup --if-needed SCENARIO` (scripts/lib.sh::sdr_warm_kernels, log
+#     warmup.log): the numba kernels compile once per machine and core version (~0.2 s after).
 #   * Starts, each in its own process group, with `--ros-args --params-file SCENARIO
 #     -p use_sim_time:=true`: [recorder_node], [reference_node], pressure_node,
 #     controller_node (with --controller: a node-specific params file selecting NAME, after the
@@ -311,6 +313,9 @@ trap 'INTERRUPTED=130' INT
 trap 'INTERRUPTED=143' TERM
 
 sdr_log "replay $BAG (${BAG_LENGTH} s) with $SCENARIO $([[ "$LOCKSTEP" == 1 ]] && echo "in lockstep (rate cap $RATE)" || echo "at rate $RATE"), reference from $([[ "$BAG_HAS_REFERENCE" == 1 ]] && echo "the bag" || echo reference_node), ROS_DOMAIN_ID=$ROS_DOMAIN_ID, logs in $LOG_DIR"
+# the numba kernels compile once per machine and core version, not in every node at once
+sdr_warm_kernels "$LOG_DIR" "$SCENARIO"
+if [[ -n "$INTERRUPTED" ]]; then exit "$INTERRUPTED"; fi
 for node in "${NODES[@]}"; do
     read -r -a cmd <<< "${COMMANDS[$node]}"
     mapfile -t extra < <(node_args "$node")

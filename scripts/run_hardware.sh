@@ -8,6 +8,8 @@
 #   scripts/run_hardware.sh SCENARIO --emulate [--controller NAME] [--record DIR] ...
 #
 # Contract
+#   * First `soft-dosmc warmup --if-needed SCENARIO` (scripts/lib.sh::sdr_warm_kernels, log
+#     warmup.log): the numba kernels compile once per machine and core version (~0.2 s after).
 #   * Starts (own process groups, `--ros-args --params-file SCENARIO`, one log each):
 #     [recorder_node], vtem_driver_node (vtem.host/port from --vtem in a node-specific params
 #     file after the scenario; the driver vents, acknowledges errors and enables regulation
@@ -104,6 +106,10 @@ start() {   # start NAME [args...]: resolve, start, wait READY
     sdr_start "$name" "$LOG_DIR" "${argv[@]}" "$@"
     sdr_wait_ready "$name" 30 || { sdr_log "$name failed to start (see $LOG_DIR/$name.log)"; exit 1; }
 }
+
+# the numba kernels compile once per machine and core version, before anything connects
+sdr_warm_kernels "$LOG_DIR" "$SCENARIO"
+if [[ -n "$INTERRUPTED" ]]; then exit "$INTERRUPTED"; fi
 
 if [[ "$EMULATE" == 1 ]]; then
     cmd="$(sdr_resolve vtem_emulator)" || { sdr_log "cannot resolve vtem_emulator"; exit 2; }

@@ -6,10 +6,14 @@
 #                      [--record DIR] [--log-dir DIR] [--ready-timeout S] [--wall-timeout S]
 #
 # Contract
-#   * Starts, each in its own process group, with `--ros-args --params-file SCENARIO`:
-#     reference_node, pressure_node, controller_node, observer_node, ik_node, then
-#     sim_plant_node; with --record DIR first recorder_node (recorder.output and the list of
-#     graph topics). Per-run values (--controller, lockstep settings, --duration) go into a
+#   * First `soft-dosmc warmup --if-needed SCENARIO` (scripts/lib.sh::sdr_warmup, log
+#     warmup.log): the numba kernels compile once per machine and version of the core, not
+#     in six processes at once; when that already happened it costs about 0.2 s.
+#   * Starts, each in its own process group, with `--ros-args --params-file SCENARIO`, all at
+#     once: reference_node, pressure_node, controller_node, observer_node, ik_node (with
+#     --record DIR also recorder_node: recorder.output and the list of graph topics); then,
+#     once they are all READY, sim_plant_node.
+#     Per-run values (--controller, lockstep settings, --duration) go into a
 #     node-specific params file after the scenario (a global -p would lose to the scenario).
 #   * --container: pressure, controller, observer and ik nodes run in one process
 #     (chain_container: the same nodes, names, parameters and topics on one executor), so a
@@ -24,7 +28,8 @@
 #     SIM DONE and exits (or after --wall-timeout, default 600 s, which is a failure).
 #     Realtime (default): the run lasts --duration wall seconds (default scenario.duration_s).
 #     --duration is passed to the plant as plant.duration_s in both modes.
-#   * Waits until every node logged READY (--ready-timeout, default 30 s each).
+#   * Waits until every node logged READY (--ready-timeout, default 30 s, counted for each
+#     group of nodes started together).
 #   * Ctrl-C / SIGTERM stop the run early (exit status 130 / 143 unless a node failed).
 #   * Always stops every process it started (SIGINT to each process group, then SIGTERM, then
 #     SIGKILL; `ros2 run` does not forward SIGTERM), one log per node in the log directory
@@ -205,16 +210,43 @@ trap 'INTERRUPTED=130' INT
 trap 'INTERRUPTED=143' TERM
 
 sdr_log "scenario $SCENARIO, $([[ "$LOCKSTEP" == 1 ]] && echo lockstep || echo realtime), ROS_DOMAIN_ID=$ROS_DOMAIN_ID, logs in $LOG_DIR"
-for node in "${NODES[@]}"; do
+
+# Compile the kernels before starting six processes that would each compile them at once
+# (only the first run after installing or changing the core; ~0.2 s otherwise).
+sdr_warm_kernels "$LOG_DIR" "$SCENARIO"
+if [[ -n "$INTERRUPTED" ]]; then exit "$INTERRUPTED"; fi
+
+declare -A ARGS=()
+for node in "${NODES[@]}"; do ARGS[$node]="$(node_args "$node")"; done
+
+start_node() {
+    local node="$1"
+    local -a cmd=() extra=()
     read -r -a cmd <<< "${COMMANDS[$node]}"
-    mapfile -t extra < <(node_args "$node")
+    mapfile -t extra <<< "${ARGS[$node]}"
     sdr_start "$node" "$LOG_DIR" "${cmd[@]}" --ros-args "${extra[@]}"
-    if ! sdr_wait_ready "$node" "$READY_TIMEOUT"; then
-        sdr_log "$node failed to start"
+}
+
+# Every node but the plant starts at once: they only wait for messages. The plant starts
+# once they are all READY: a realtime plant runs from its READY on, and a lockstep plant,
+# which would wait for the chain by itself, would start its ticks while the other nodes are
+# still busy with their first moments (a starved recorder then lost reliable samples in a
+# measured run: its writers keep only 10).
+FIRST=() LATER=()
+for node in "${NODES[@]}"; do
+    if [[ "$node" == sim_plant_node ]]; then LATER+=("$node"); else FIRST+=("$node"); fi
+done
+start_group() {   # start the named nodes together and wait until all are READY
+    local node
+    for node in "$@"; do start_node "$node"; done
+    if ! sdr_wait_all_ready "$READY_TIMEOUT" "$@"; then
+        sdr_log "a node failed to start"
         exit 1
     fi
     if [[ -n "$INTERRUPTED" ]]; then exit "$INTERRUPTED"; fi
-done
+}
+start_group "${FIRST[@]}"
+if (( ${#LATER[@]} )); then start_group "${LATER[@]}"; fi
 sdr_log "all ${#NODES[@]} nodes READY"
 
 plant_log="$LOG_DIR/sim_plant_node.log"

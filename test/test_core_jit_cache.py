@@ -243,6 +243,44 @@ def test_no_writable_home_falls_back_to_a_private_temp_dir(sandbox):
     _assert_loaded(second, ("_jit_probe.caller",))
 
 
+MARKER_CHILD = r"""
+import json, sys
+from soft_dosmc_ros.core import jit
+before = sorted(jit.warmed_keys())
+if len(sys.argv) > 1:
+    jit.mark_warm(sys.argv[1:])
+print(json.dumps({"marker": str(jit.warm_marker()), "before": before,
+                  "after": sorted(jit.warmed_keys()), "numba": "numba" in sys.modules}))
+"""
+
+
+def test_the_warm_marker_follows_the_sources_and_costs_no_numba(sandbox):
+    xdg = _user_dir(sandbox / "xdg")
+
+    def child(*keys):
+        env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "PYTHONPATH": str(sandbox / "pkg"),
+               "HOME": "/nonexistent", "XDG_CACHE_HOME": str(xdg), "PYTHONDONTWRITEBYTECODE": "1"}
+        cmd = [sys.executable, "-c", MARKER_CHILD, *keys]
+        if AS_ROOT:
+            cmd = [SETPRIV, f"--reuid={NOBODY}", f"--regid={NOBODY}", "--clear-groups",
+                   "--inh-caps=-all,+dac_read_search", "--ambient-caps=+dac_read_search", *cmd]
+        proc = subprocess.run(cmd, cwd=str(sandbox), env=env, capture_output=True, text=True,
+                              timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)
+
+    first = child("scenario:a", "scenario:b")
+    assert first["before"] == [] and first["after"] == ["scenario:a", "scenario:b"]
+    assert first["numba"] is False
+    assert Path(first["marker"]).parent == xdg / "soft_dosmc_ros" / "numba"
+    assert child()["after"] == ["scenario:a", "scenario:b"]          # read back, unchanged
+    _append_comment(sandbox / "pkg" / "soft_dosmc_ros" / "core" / "simulation" / "metrics.py")
+    changed = child("scenario:a")
+    assert changed["marker"] != first["marker"] and changed["before"] == []
+    assert changed["after"] == ["scenario:a"]
+    assert not Path(first["marker"]).exists(), "the marker of the old sources is removed"
+
+
 @pytest.mark.skipif(not AS_ROOT, reason="needs a directory owned by another user")
 def test_a_temp_dir_owned_by_someone_else_is_refused(sandbox):
     tmp = _user_dir(sandbox / "tmp2", 0o755)

@@ -1,6 +1,7 @@
 """``soft-dosmc warmup`` in a fresh process: every kernel it reaches compiles in nopython mode
 (no object-mode or pure-Python fallback), a second process loads all of them from the cache
-and compiles nothing, and its report names the kernels the workload never called.
+and compiles nothing, its report names the kernels the workload never called, and a third
+with ``--if-needed`` finds the marker the others left and does nothing.
 
 Cold (an empty cache) the first run compiles the whole core; ``scripts/test.sh`` runs the
 warm-up before the suite, so here both runs are normally warm.
@@ -39,6 +40,11 @@ def test_warmup_compiles_in_nopython_mode_and_a_second_process_only_loads():
     assert compiled2 == 0, second.stdout        # everything came from the cache
     assert loaded2 > 0
     assert re.search(r"^warmup took [\d.]+ s", second.stdout, re.M)
+
+    # the marker it left: --if-needed returns without running (or importing) anything
+    skipped = warmup("--quiet", "--if-needed")
+    assert skipped.returncode == 0 and "already done for these sources" in skipped.stdout
+    assert "kernels:" not in skipped.stdout
 
 
 def test_warmup_of_one_scenario_and_a_missing_file():

@@ -1,6 +1,6 @@
 """``soft-dosmc warmup``: compile (or load from the cache) every numba kernel of the core.
 
-    soft-dosmc warmup [SCENARIO ...] [--duration S] [--strict] [--quiet]
+    soft-dosmc warmup [SCENARIO ...] [--duration S] [--strict] [--quiet] [--if-needed]
 
 Runs a short representative workload in this process: every scenario (default: every
 ``config/*.yaml`` of the package) with every controller through ``run_closed_loop`` for
@@ -17,6 +17,11 @@ the kernels the workload misses. Exit status 1 when a workload step failed, or w
 Run it after installing or changing the core, before starting many processes at once
 (``scripts/test.sh`` and ``scripts/main_job.sh`` do): otherwise each process compiles the
 kernels it meets for itself, at the same time as the others.
+
+A warm-up without failures records its scenarios in a marker beside the cache, named by a
+fingerprint of the core's sources, numba, Python and the host (``jit.warm_marker``).
+``--if-needed`` returns at once, without importing numba, when the marker already lists
+every scenario asked for: the graph scripts run it before starting their nodes.
 """
 from __future__ import annotations
 
@@ -186,18 +191,28 @@ def _run_step(label: str, call: Callable[[], object]) -> list[tuple[str, str]]:
     return []
 
 
+def scenario_key(path: Path) -> str:
+    """Marker key of a scenario: its contents, wherever the file lives."""
+    import hashlib
+    return "scenario:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
 def warmup_command(scenarios: Sequence[str] | None = None, *,
                    duration_s: float = DEFAULT_DURATION_S, strict: bool = False,
-                   quiet: bool = False) -> int:
+                   quiet: bool = False, if_needed: bool = False) -> int:
     t0 = time.perf_counter()
-    import_failures = import_core()
-    from ..core import jit
-    t_import = time.perf_counter() - t0
     files = [Path(s) for s in scenarios] if scenarios else default_scenarios()
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
         print(f"error: no such scenario file: {', '.join(missing)}", file=sys.stderr)
         return EXIT_ERROR
+    from ..core import jit              # no numba yet
+    keys = [scenario_key(f) for f in files]
+    if if_needed and jit.warm_marker() is not None and set(keys) <= jit.warmed_keys():
+        print(f"warmup: already done for these sources ({jit.warm_marker()})")
+        return EXIT_OK
+    import_failures = import_core()
+    t_import = time.perf_counter() - t0
     if not files:
         print("warning: no scenario files found (config/*.yaml); warming the kernels that "
               "importing the core reaches only", file=sys.stderr)
@@ -237,6 +252,7 @@ def warmup_command(scenarios: Sequence[str] | None = None, *,
           f"{'; ' + str(len(failures)) + ' steps failed' if failures else ''})")
     if failures or not_nopython:
         return EXIT_ERROR
+    jit.mark_warm(keys)
     if strict and by_status["unused"]:
         return EXIT_ERROR
     return EXIT_OK
@@ -259,8 +275,11 @@ def add_parser(sub) -> None:
     wp.add_argument("--strict", action="store_true",
                     help="exit 1 when a kernel was never called by the workload")
     wp.add_argument("--quiet", action="store_true", help="no line per step")
+    wp.add_argument("--if-needed", action="store_true", dest="if_needed",
+                    help="do nothing when a warm-up of these sources and scenarios already ran")
     wp.set_defaults(handler=lambda a: warmup_command(a.scenarios, duration_s=a.duration,
-                                                     strict=a.strict, quiet=a.quiet))
+                                                     strict=a.strict, quiet=a.quiet,
+                                                     if_needed=a.if_needed))
 
 
 def main(argv=None) -> int:

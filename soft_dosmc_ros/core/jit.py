@@ -35,6 +35,12 @@ warmup``) and for the test that each one really compiled in nopython mode;
 :func:`kernel_states` says, per kernel, whether this process compiled it, loaded it from the
 cache, or finds it only on disk (a kernel called from other kernels alone is linked into
 their machine code, so a process that loads them from the cache never touches it).
+
+numba itself is imported on the first :func:`kernel` (or ``prange``), not by importing this
+module: the cache location and the warm-up marker (:func:`warm_marker`, which the scripts
+read to skip a warm-up that already ran) cost no LLVM. The first :func:`kernel` also
+initialises numba's CPU target (:func:`prepare`), which numba would otherwise do on the
+first call of a kernel: a node pays it before READY instead of on its first tick.
 """
 from __future__ import annotations
 
@@ -128,14 +134,38 @@ CACHE_SOURCE, _CACHE_DIR = _choose_cache_dir()
 """Why the cache is where it is: ``NUMBA_CACHE_DIR``, ``in-tree``, ``XDG_CACHE_HOME``,
 ``tmp`` or ``disabled``."""
 
-import numba  # noqa: E402  (after the cache directory is settled)
-from numba.core import config as _numba_config  # noqa: E402
-from numba.core.caching import FunctionCache as _FunctionCache  # noqa: E402
 
-if _CACHE_DIR is not None:
-    # numba reads NUMBA_CACHE_DIR when it is first imported; if something imported it before
-    # this module, the environment alone would come too late.
-    _numba_config.CACHE_DIR = _CACHE_DIR
+
+@functools.lru_cache(maxsize=1)
+def _numba():
+    """numba, imported on first use with the cache directory chosen above."""
+    import numba
+    from numba.core import config
+
+    if _CACHE_DIR is not None:
+        # numba reads NUMBA_CACHE_DIR when it is first imported; if something imported it
+        # before this module, the environment alone would come too late.
+        config.CACHE_DIR = _CACHE_DIR
+    return numba
+
+
+@functools.lru_cache(maxsize=1)
+def prepare() -> None:
+    """Initialise numba's CPU target now (its registries of typing and lowering, the BLAS
+    check): numba does it on the first call of any kernel, compiled or loaded from the cache,
+    and that costs 0.5-0.7 s here. :func:`kernel` calls this once, so a process pays it while
+    it imports the core (a node: before it reports READY), not on its first tick, which
+    would otherwise miss a lockstep plant's 1 s answer timeout."""
+    _numba()
+    from numba.core.registry import cpu_target
+
+    cpu_target.target_context.refresh()
+
+
+def __getattr__(name: str):
+    if name == "prange":
+        return _numba().prange
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def cache_root() -> Path | None:
@@ -210,20 +240,26 @@ def source_digest(py_file: str) -> str:
     return digest.hexdigest()
 
 
-class _CoreFunctionCache(_FunctionCache):
-    """numba's function cache with :func:`source_digest` and the compile options in the
-    source stamp (module doc): numba's own index key has neither."""
+@functools.lru_cache(maxsize=1)
+def _cache_class():
+    from numba.core.caching import FunctionCache
 
-    def __init__(self, py_func, options: dict):
-        super().__init__(py_func)
-        cache_file = self._cache_file
-        cache_file._source_stamp = (cache_file._source_stamp,
-                                    source_digest(inspect.getfile(py_func)),
-                                    tuple(sorted((k, repr(v)) for k, v in options.items())))
+    class CoreFunctionCache(FunctionCache):
+        """numba's function cache with :func:`source_digest` and the compile options in the
+        source stamp (module doc): numba's own index key has neither."""
 
-    def fresh_entries(self) -> int:
-        """Number of signatures of this kernel in its on-disk index that match the sources."""
-        return len(self._cache_file._load_index())
+        def __init__(self, py_func, options: dict):
+            super().__init__(py_func)
+            cache_file = self._cache_file
+            cache_file._source_stamp = (cache_file._source_stamp,
+                                        source_digest(inspect.getfile(py_func)),
+                                        tuple(sorted((k, repr(v)) for k, v in options.items())))
+
+        def fresh_entries(self) -> int:
+            """Signatures of this kernel in its on-disk index that match the sources."""
+            return len(self._cache_file._load_index())
+
+    return CoreFunctionCache
 
 
 _warned_no_cache = False
@@ -235,7 +271,7 @@ def _attach_cache(dispatcher, py_func, options: dict) -> None:
         reason = "no writable cache directory (in-tree, XDG_CACHE_HOME, ~/.cache or tmp)"
     else:
         try:
-            dispatcher._cache = _CoreFunctionCache(py_func, options)
+            dispatcher._cache = _cache_class()(py_func, options)
             return
         except (RuntimeError, OSError) as err:    # numba: "no locator available"
             reason = str(err)
@@ -259,14 +295,13 @@ def kernel(fn=None, *, parallel: bool = False, inline: bool = False):
     def wrap(f):
         options = {"nogil": True, "parallel": parallel,
                    "inline": "always" if inline else "never"}
-        dispatcher = numba.njit(**options)(f)
+        prepare()
+        dispatcher = _numba().njit(**options)(f)
         _attach_cache(dispatcher, f, options)
         KERNELS[f"{f.__module__}.{f.__qualname__}"] = dispatcher
         return dispatcher
     return wrap(fn) if fn is not None else wrap
 
-
-prange = numba.prange
 
 
 @dataclass(frozen=True)
@@ -299,7 +334,7 @@ def kernel_states() -> list[KernelState]:
     for name, disp in sorted(KERNELS.items()):
         stats = disp.stats
         cache = disp._cache
-        on_disk = cache.fresh_entries() if isinstance(cache, _CoreFunctionCache) else -1
+        on_disk = cache.fresh_entries() if hasattr(cache, "fresh_entries") else -1
         states.append(KernelState(
             name=name, signatures=len(disp.signatures),
             nopython=len(disp.nopython_signatures),
@@ -315,4 +350,63 @@ def describe_cache() -> str:
     where = {"in-tree": f"beside the sources ({_CORE_DIR}/**/__pycache__)",
              "disabled": "nowhere (no writable directory: every process compiles)"}
     text = where.get(CACHE_SOURCE, str(_CACHE_DIR))
-    return f"numba {numba.__version__} cache: {text} [{CACHE_SOURCE}], python {sys.version.split()[0]}"
+    return (f"numba {_numba().__version__} cache: {text} [{CACHE_SOURCE}], "
+            f"python {sys.version.split()[0]}")
+
+
+# ----------------------------------------------------------------------------- warm marker
+#: ``warm_marker()`` files start with this; older ones are removed when a new one is written.
+MARKER_PREFIX = "soft_dosmc_ros-warm-"
+
+
+@functools.lru_cache(maxsize=1)
+def fingerprint() -> str:
+    """What the cache's contents depend on, short of numba's own checks: every file of
+    ``core/``, the numba and Python versions, and the machine (a home directory shared over
+    NFS by hosts with other CPUs holds no machine code for this one)."""
+    from importlib import metadata
+
+    digest = hashlib.sha256()
+    for path in sorted(_CORE_DIR.rglob("*.py")):
+        digest.update(path.relative_to(_CORE_DIR).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    try:
+        numba_version = metadata.version("numba")
+    except metadata.PackageNotFoundError:
+        numba_version = "?"
+    host = os.uname()
+    digest.update(f"{numba_version}|{sys.version}|{host.nodename}|{host.machine}".encode())
+    return digest.hexdigest()
+
+
+def warm_marker() -> Path | None:
+    """The file in which ``soft-dosmc warmup`` lists what it warmed for the current sources
+    (one key per line); ``None`` when there is no cache."""
+    if CACHE_SOURCE == "disabled":
+        return None
+    root = cache_root() or (_CORE_DIR / "__pycache__")
+    return root / f"{MARKER_PREFIX}{fingerprint()[:24]}"
+
+
+def warmed_keys() -> set[str]:
+    marker = warm_marker()
+    try:
+        return set(marker.read_text(encoding="utf-8").split()) if marker else set()
+    except OSError:
+        return set()
+
+
+def mark_warm(keys) -> None:
+    """Record ``keys`` in :func:`warm_marker` (and drop markers of older sources)."""
+    marker = warm_marker()
+    if marker is None:
+        return
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        for old in marker.parent.glob(MARKER_PREFIX + "*"):
+            if old != marker:
+                old.unlink(missing_ok=True)
+        with open(marker, "a", encoding="utf-8") as handle:
+            handle.write("".join(f"{key}\n" for key in keys))
+    except OSError:
+        pass
