@@ -85,7 +85,7 @@ class SimulatedPlant:
         self.disturbance = disturbance
         self.internal_dt = float(internal_dt)
         self.integrator = integrator
-        self._A = np.ascontiguousarray(self.actuation.A, dtype=float)
+        self._A = np.array(self.actuation.A, dtype=float, order="C")   # writable: faster to pass
         # coordinate index and rest length of every extensible segment's dL
         ext = [(arm.slices[i].start + 2, seg.length_m, seg.name)
                for i, seg in enumerate(arm.segments) if seg.extensible]
