@@ -121,8 +121,23 @@ class SimulatedPlant:
         return np.zeros(self.arm.n) if self.disturbance is None else self.disturbance(t)
 
     def accelerations(self, t: float, q: np.ndarray, qd: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """``qdd`` of the true arm under delivered inputs ``p`` plus the disturbance."""
-        qdd = self.arm.accelerations(q, qd, self._A @ p)
+        """``qdd`` of the true arm under delivered inputs ``p`` plus the disturbance: exactly
+        ``arm.accelerations(q, qd, A @ p) + disturbance(t)``, in one kernel call when the
+        disturbance has a kernel form. Raises ``numpy.linalg.LinAlgError`` when the inertia
+        is not positive definite, as ``Arm.accelerations`` does."""
+        tau = self._A @ p
+        n = tau.shape[0]
+        if self._dist_kind != _pk.DIST_TABLE:
+            q = np.ascontiguousarray(q, dtype=float)
+            qd = np.ascontiguousarray(qd, dtype=float)
+            if q.shape == qd.shape == (n,):
+                qdd = np.empty(n)
+                if not _pk.true_accelerations(self._model, q, qd, tau, float(t),
+                                              self._dist_kind, self._dist_params, qdd):
+                    raise np.linalg.LinAlgError(f"inertia not positive definite at "
+                                                f"q={q.tolist()}")
+                return qdd
+        qdd = self.arm.accelerations(q, qd, tau)       # checks and names a bad argument
         if self.disturbance is not None:
             qdd = qdd + self.disturbance(t)
         return qdd

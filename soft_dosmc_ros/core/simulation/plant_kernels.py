@@ -78,6 +78,16 @@ def disturbance_value(kind, params, t, out):
 
 
 @kernel
+def true_accelerations(model, q, qd, tau, t, dist_kind, dist_params, out):
+    """``B^-1 (tau - C qd - G - K q - D qd) + d(t)`` into ``out`` for a closed-form
+    disturbance; ``False`` when the inertia is not positive definite."""
+    if not model_accelerations(model, q, qd, tau, out):
+        return False
+    add_disturbance(dist_kind, dist_params, np.empty((0, 1, out.shape[0])), 0, 0, t, out)
+    return True
+
+
+@kernel
 def in_range(q, qd, dl_index, rest_length):
     """Finite ``q``, ``qd`` and every extensible segment longer than zero."""
     for i in range(q.shape[0]):
