@@ -16,7 +16,7 @@ step as an argument, vectorised over coordinates)::
     steady rate other than the nominal one is exact too. **Dropped frame:** when an interval
     differs from the previous one by more than ``dt_tolerance`` (relative), the weights are
     recomputed by least squares on the actual sample times for as long as the irregular
-    interval is inside the window (``window - 1`` updates, about 15 us each instead of 4 us),
+    interval is inside the window (``window - 1`` updates, a few tenths of a us more each),
     so the estimate stays exact on polynomials of degree <= ``degree`` across gaps.
 
 ``KalmanVelocity`` (``kind: "kalman"``, the recommended default)
@@ -55,22 +55,23 @@ Measured figures (``benchmarks/velocity_estimator.py``; 100 Hz, noise std 1e-3, 
 relative to an ideal differentiator; the low-frequency lag equals the group delay at 0 and is
 verified on a velocity ramp (a parabola in ``q``), as ``(qd_true - qd_est) / qdd``; the noise
 gain is ``std(qd) / std(q noise)`` for white noise, analytic from the filter and checked with
-a seeded simulation; lags in ms at 0 / 1 / 2 / 5 Hz; update time for ``n = 6``, CPython 3,
-one core of the development machine):
+a seeded simulation; lags in ms at 0 / 1 / 2 / 5 Hz; update time for ``n = 6``, best of 5,
+one numba kernel call per update, on the shared 2-core development host under load):
 
 =============================  ======  ======  ======  ======  ==========  =======  =======
 estimator (100 Hz)             0 Hz    1 Hz    2 Hz    5 Hz    noise gain  update   gap
 =============================  ======  ======  ======  ======  ==========  =======  =======
-kalman, defaults (qc = 100)    0.0     0.9     3.2     14.9    35.0 /s     5-6 us   ~15 us
-kalman, process_noise 10       0.0     2.9     10.0    35.7    20.3 /s     5-6 us   ~15 us
-savgol, window 11, degree 2    0.0     1.4     4.9     16.7    35.4 /s     5-6 us   ~21 us
-savgol, window 15, degree 2    0.0     3.7     11.6    31.4    22.6 /s     5-6 us   ~21 us
-savgol, window 9, degree 1     40      40      40      40      12.9 /s     5-6 us   ~20 us
+kalman, defaults (qc = 100)    0.0     0.9     3.2     14.9    35.0 /s     3.5 us   3.6 us
+kalman, process_noise 10       0.0     2.9     10.0    35.7    20.3 /s     3.5 us   3.6 us
+savgol, window 11, degree 2    0.0     1.4     4.9     16.7    35.4 /s     5.3 us   6.0 us
+savgol, window 15, degree 2    0.0     3.7     11.6    31.4    22.6 /s     5.5 us   6.0 us
+savgol, window 9, degree 1     40      40      40      40      12.9 /s     5.4 us   5.9 us
 =============================  ======  ======  ======  ======  ==========  =======  =======
 
 The ramp check reproduces the low-frequency lag to < 1e-3 ms (0 and 40 ms); the simulated noise
 gain (20 000 samples, seed 7) is within 0.5 % of the analytic one; a rejected (NaN) sample
-costs ~2.5 us (machine shared with other jobs: +-20 %). The degree-2 filters pay for their zero low-frequency lag with amplitude peaking:
+costs about as much as an accepted one (the finiteness test is inside the kernel; host
+shared with other jobs: +-30 %). The degree-2 filters pay for their zero low-frequency lag with amplitude peaking:
 |G| = 1.03 at 1 Hz, 1.11 at 2 Hz and 1.5 at 5 Hz for the default Kalman filter. At 500 Hz the
 Kalman filter with the same physical tuning (``nominal_dt = 0.002``) has noise gain 25 /s and
 0.5 ms lag at 1 Hz, whereas the Savitzky-Golay window, counted in samples, must be retuned
@@ -265,8 +266,9 @@ class SavitzkyGolayVelocity(VelocityEstimator):
                              self.degree, samples, times, qd)
         if left < 0:
             if left == -1:                     # a non-finite sample: rejected as a whole
-                return state.qd, state._replace(pending=state.pending + dt, valid=False,
-                                                rejected=state.rejected + 1)
+                return state.qd, SavGolState(state.samples, state.times, state.qd,
+                                             state.exact_left, state.last_dt,
+                                             state.pending + dt, False, state.rejected + 1)
             raise np.linalg.LinAlgError(f"savgol: singular fit on the sample times "
                                         f"{times.tolist()}")
         return qd, SavGolState(samples, times, qd, left, total, 0.0, True, state.rejected)
@@ -394,8 +396,7 @@ class KalmanVelocity(VelocityEstimator):
         dt = _check_dt(dt)
         x_new = np.empty(shape)
         if not kalman_update(x, q, dt + state.pending, self._tuning, x_new):
-            return x[1], state._replace(pending=state.pending + dt, valid=False,
-                                        rejected=state.rejected + 1)
+            return x[1], KalmanState(x, state.pending + dt, False, state.rejected + 1)
         return x_new[1], KalmanState(x_new, 0.0, True, state.rejected)
 
     def _response(self, z_inv: complex, index: int = 0) -> complex:
