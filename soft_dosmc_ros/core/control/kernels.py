@@ -107,17 +107,12 @@ def surface_point(e, ed, alpha, beta, nu, delta, iota1, iota2):
 
     The C1 blend ``(iota1 + iota2 |e|) e`` applies where ``|e| < delta`` and
     ``s_bar = ed + alpha e + beta sig(e)^nu != 0``; elsewhere ``sig(e)^nu`` with the slope
-    ``nu |e|^(nu-1)``, evaluated as ``nu |e|^nu / |e|`` for ``|e| >= delta`` (one ``pow``
-    per coordinate fewer) and as ``nu max(|e|, E_FLOOR)^(nu-1)`` on the ``s_bar = 0``
-    branch (finite at ``e = 0``, where ``ed`` multiplies it)."""
+    ``nu max(|e|, E_FLOOR)^(nu-1)`` (finite at ``e = 0``, where ``ed`` multiplies it).
+    (``|e|^(nu-1)`` as ``|e|^nu / |e|`` would save a ``pow`` but not give numpy's digits.)"""
     ae = abs(e)
     lin = alpha * e
-    p_nu = ae ** nu
-    sig_nu = sign(e) * p_nu
-    if not ae < delta:                                  # also NaN: propagates
-        s_nu = sig_nu
-        slope = nu * p_nu / ae
-    elif ed + lin + beta * sig_nu != 0.0:
+    sig_nu = sign(e) * ae ** nu
+    if ae < delta and ed + lin + beta * sig_nu != 0.0:
         s_nu = (iota1 + iota2 * ae) * e
         slope = iota1 + (2.0 * iota2) * ae
     else:
@@ -178,13 +173,10 @@ def sliding_surface_into(e, ed, alpha, beta, nu, delta, out):
 # --------------------------------------------------------------------------- round trip
 @kernel(inline=True)
 def mat_vec(B, x, out):
-    """``out = B x`` for a square ``B``."""
-    n = x.shape[0]
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += B[i, j] * x[j]
-        out[i] = acc
+    """``out = B x`` for a square ``B``, by BLAS ``dgemv`` (``np.dot``): the digits of
+    numpy's ``B @ x``, which a plain loop (0.2 us faster) does not reproduce; closed loops
+    amplify such round-off (the golden series of the numpy core)."""
+    np.dot(B, x, out)
 
 
 @kernel(inline=True)
