@@ -1,5 +1,7 @@
 """numba (LLVM, about 100 MB resident per process) stays out of the processes that need no
-kernel: the recorder, the bag replay, the VTEM driver and its emulator, started for real.
+kernel: the recorder, the bag replay, the VTEM driver and its emulator, started for real,
+and the bag-reading commands of ``soft-dosmc`` (bag-info, analyze without a scenario,
+compare-runs).
 
 A process that imported numba has llvmlite's shared library mapped (``/proc/PID/maps``); a
 chain node, which does need kernels, is the positive control of that check. Each
@@ -63,17 +65,18 @@ def test_nodes_without_kernels_never_map_llvm(start_node, ros_env, tmp_path):
         emulator.kill()
 
 
-@pytest.mark.parametrize("argv", [["bag-info", str(BAG)], ["--help"]])
-def test_bag_reading_cli_never_imports_numba(argv):
+def test_bag_reading_cli_never_imports_numba(tmp_path):
+    """``soft-dosmc bag-info``, ``analyze`` (without a scenario: it only reads the bag) and
+    ``compare-runs`` in one process: numba is never imported."""
     import subprocess
 
+    out_dir = tmp_path / "analysis"
+    calls = [["bag-info", str(BAG)], ["analyze", str(BAG), "--out", str(out_dir)],
+             ["compare-runs", str(out_dir / "metrics.json")]]
     code = ("import sys\n"
             "from soft_dosmc_ros.cli.main import main\n"
-            "try:\n"
-            f"    code = main({argv!r})\n"
-            "except SystemExit as exit_:\n"
-            "    code = exit_.code\n"
-            "print('NUMBA', 'numba' in sys.modules, 'EXIT', code)\n")
+            f"codes = [main(argv) for argv in {calls!r}]\n"
+            "print('NUMBA', 'numba' in sys.modules, 'EXIT', codes)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         cwd=str(REPO), timeout=120)
-    assert "NUMBA False EXIT 0" in out.stdout, out.stdout[-2000:] + out.stderr[-2000:]
+                         cwd=str(REPO), timeout=300)
+    assert "NUMBA False EXIT [0, 0, 0]" in out.stdout, out.stdout[-2000:] + out.stderr[-2000:]

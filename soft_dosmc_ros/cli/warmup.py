@@ -1,18 +1,21 @@
 """``soft-dosmc warmup``: compile (or load from the cache) every numba kernel of the core.
 
     soft-dosmc warmup [SCENARIO ...] [--duration S] [--strict] [--quiet] [--if-needed]
+                      [--top N]
 
 Runs a short representative workload in this process: every scenario (default: every
 ``config/*.yaml`` of the package) with every controller through ``run_closed_loop`` for
 ``--duration`` simulated seconds (0.05 s), the ``Arm`` API (terms, batch dynamics,
-kinematics, IK, Coriolis matrix, frames, energy) on each scenario's full, true and controlled
-arm, and every kind of velocity estimator. The kernels compile on first use and land in the on-disk cache
-(``soft_dosmc_ros.core.jit``), so that processes started afterwards only load them. Then it
-prints what every kernel in ``jit.KERNELS`` did: compiled here, loaded from the cache, cached
-only through its callers (linked into their machine code), inlined into its callers (an
-``inline=True`` helper has no machine code of its own), or never called at all, which names
-the kernels the workload misses. Exit status 1 when a workload step failed, or with
-``--strict`` when a kernel was never called; 0 otherwise.
+kinematics, IK, Coriolis matrix, frames, energy) on each scenario's full, true and
+controlled arm, and every kind of velocity estimator. The kernels compile on first use and
+land in the on-disk cache (``soft_dosmc_ros.core.jit``), so that processes started
+afterwards only load them. Then it prints what every kernel in ``jit.KERNELS`` did:
+compiled here, loaded from the cache, cached only through its callers (linked into their
+machine code), inlined into its callers (an ``inline=True`` helper has no machine code of
+its own), or never called at all, which names the kernels the workload misses; and, when it
+compiled anything, the ``--top`` kernels that took longest (``jit.CompileClock``). Exit
+status 1 when a workload step failed, or with ``--strict`` when a kernel was never called;
+0 otherwise.
 
 Run it after installing or changing the core, before starting many processes at once
 (``scripts/test.sh`` and ``scripts/main_job.sh`` do): otherwise each process compiles the
@@ -199,7 +202,7 @@ def scenario_key(path: Path) -> str:
 
 def warmup_command(scenarios: Sequence[str] | None = None, *,
                    duration_s: float = DEFAULT_DURATION_S, strict: bool = False,
-                   quiet: bool = False, if_needed: bool = False) -> int:
+                   quiet: bool = False, if_needed: bool = False, top: int = 8) -> int:
     t0 = time.perf_counter()
     files = [Path(s) for s in scenarios] if scenarios else default_scenarios()
     missing = [str(f) for f in files if not f.is_file()]
@@ -211,6 +214,7 @@ def warmup_command(scenarios: Sequence[str] | None = None, *,
     if if_needed and jit.warm_marker() is not None and set(keys) <= jit.warmed_keys():
         print(f"warmup: already done for these sources ({jit.warm_marker()})")
         return EXIT_OK
+    clock = jit.CompileClock().__enter__()
     import_failures = import_core()
     t_import = time.perf_counter() - t0
     if not files:
@@ -229,6 +233,7 @@ def warmup_command(scenarios: Sequence[str] | None = None, *,
             print(f"  {label}: {time.perf_counter() - t_step:.2f} s"
                   + (f" ({len(failed)} failed)" if failed else ""), flush=True)
     wall = time.perf_counter() - t0
+    clock.__exit__(None, None, None)
 
     states = jit.kernel_states()
     by_status: dict[str, list] = {"compiled": [], "loaded": [], "cached": [], "inlined": [],
@@ -245,6 +250,12 @@ def warmup_command(scenarios: Sequence[str] | None = None, *,
               + ", ".join(s.name for s in by_status["unused"]))
     if not_nopython:
         print(f"not in nopython mode: {', '.join(not_nopython)}")
+    if clock.seconds:
+        slow = sorted(clock.seconds.items(), key=lambda item: -item[1])
+        print(f"compiling took {sum(clock.seconds.values()):.1f} s; slowest (s, without the "
+              f"kernels compiled inside them): "
+              + ", ".join(f"{name.removeprefix('soft_dosmc_ros.core.')} {sec:.1f}"
+                          for name, sec in slow[:top]))
     for label, message in failures:
         print(f"failed: {label}: {message}", file=sys.stderr)
     print(f"warmup took {wall:.1f} s ({t_import:.1f} s importing the core; "
@@ -275,11 +286,13 @@ def add_parser(sub) -> None:
     wp.add_argument("--strict", action="store_true",
                     help="exit 1 when a kernel was never called by the workload")
     wp.add_argument("--quiet", action="store_true", help="no line per step")
+    wp.add_argument("--top", type=int, default=8,
+                    help="name this many of the slowest kernels to compile (8)")
     wp.add_argument("--if-needed", action="store_true", dest="if_needed",
                     help="do nothing when a warm-up of these sources and scenarios already ran")
     wp.set_defaults(handler=lambda a: warmup_command(a.scenarios, duration_s=a.duration,
                                                      strict=a.strict, quiet=a.quiet,
-                                                     if_needed=a.if_needed))
+                                                     if_needed=a.if_needed, top=a.top))
 
 
 def main(argv=None) -> int:

@@ -52,6 +52,7 @@ import os
 import stat
 import sys
 import tempfile
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -343,6 +344,49 @@ def kernel_states() -> list[KernelState]:
             on_disk=on_disk, cache_path=stats.cache_path,
             inline=disp.targetoptions.get("inline") == "always"))
     return states
+
+
+class CompileClock:
+    """Seconds of compilation per kernel while active (``with CompileClock() as clock``),
+    *exclusive* of the kernels compiled inside it (a caller compiles its callees during its
+    own type inference): ``clock.seconds`` maps :data:`KERNELS` names to seconds. Helpers
+    declared ``inline=True`` have no compilation of their own; their cost is their callers'."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._stack: list[list] = []
+        self._listener = None
+
+    def __enter__(self) -> "CompileClock":
+        from numba.core import event
+
+        clock = self
+
+        class _Listener(event.Listener):
+            def on_start(self, ev):
+                disp = ev.data.get("dispatcher")
+                fn = getattr(disp, "py_func", None)
+                name = f"{fn.__module__}.{fn.__qualname__}" if fn is not None else "?"
+                clock._stack.append([name, time.perf_counter(), 0.0])
+
+            def on_end(self, ev):
+                if not clock._stack:
+                    return
+                name, t0, inner = clock._stack.pop()
+                took = time.perf_counter() - t0
+                clock.seconds[name] = clock.seconds.get(name, 0.0) + took - inner
+                if clock._stack:
+                    clock._stack[-1][2] += took
+
+        _numba()
+        self._listener = _Listener()
+        event.register("numba:compile", self._listener)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        from numba.core import event
+
+        event.unregister("numba:compile", self._listener)
 
 
 def describe_cache() -> str:
