@@ -214,7 +214,9 @@ class Dosmc:
             self.n, (g.alpha, g.beta, g.kappa1, g.kappa2, g.k_zeta, g.hbar1, g.hbar2),
             (g.nu, g.delta, g.iota1, g.iota2, g.rho, g.sigma, g.phi,
              float(self.use_saturation_law), g.zeta_substeps), box)
-        self._zeros = frozen(np.zeros(self.n))
+        # missing reference derivatives and d_hat; writable like the arrays callers pass, so
+        # the kernel sees the same argument types either way (numba specializes on them)
+        self._zeros = np.zeros(self.n)
         self._out_shape = (OUT_ROWS, self.n)
 
     def with_gains(self, gains: DosmcGains) -> "Dosmc":

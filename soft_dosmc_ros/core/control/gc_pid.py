@@ -98,7 +98,10 @@ class GcPid:
         self._clips = box is not None      # the kernel clips itself: one call per tick
         self._P = pack_parameters(self.n, (g.kp, g.kd, g.ki),            # kernels.G_*, GC_*
                                   (float(g.elastic_compensation), float(g.anti_windup)), box)
-        self._zeros = frozen(np.zeros(self.n))
+        # missing reference derivatives and K q when not compensated: writable like the
+        # arrays callers pass, so the kernel sees the same argument types either way (numba
+        # specializes on them)
+        self._zeros = np.zeros(self.n)
 
     def with_gains(self, gains: GcPidGains) -> "GcPid":
         if gains.n != self.n:

@@ -106,7 +106,9 @@ class Ismc:
         self._clips = box is not None      # the kernel clips itself: one call per tick
         self._P = pack_parameters(self.n, (g.k1, g.k2, g.eta, g.k_s),   # kernels.I_*, IC_*
                                   (g.phi, float(g.anti_windup)), box)
-        self._zeros = frozen(np.zeros(self.n))
+        # missing reference derivatives: writable like the arrays callers pass,
+        # so the kernel sees the same argument types either way (numba specializes on them)
+        self._zeros = np.zeros(self.n)
 
     def with_gains(self, gains: IsmcGains) -> "Ismc":
         if gains.n != self.n:
