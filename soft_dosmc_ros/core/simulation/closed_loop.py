@@ -83,33 +83,77 @@ def make_plant(scenario: Scenario) -> SimulatedPlant:
                           internal_dt=cfg.internal_dt, integrator=cfg.integrator)
 
 
+ENGINES = ("auto", "kernel", "python")
+
+
 def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
                     duration_s: float | None = None,
                     progress: Callable[[int, int], None] | None = None,
                     record_frames: bool = False,
-                    fault: Callable[[float, np.ndarray], np.ndarray] | None = None) -> RunResult:
+                    fault: Callable[[float, np.ndarray], np.ndarray] | None = None,
+                    engine: str = "auto") -> RunResult:
     """Run a scenario offline with one controller; returns the recorded time series.
 
     ``record_frames`` also keeps every mocap frame (``mocap_poses (K, n_seg, 4, 4)``,
     ``mocap_valid (K, n_seg)``) and the full-arm estimate (``q_full_meas``, ``qd_full_est``),
     enough to write the run as a bag. ``fault(t, tau) -> tau`` replaces the controller output
     (e.g. NaN from some time on, to exercise the pressure side's venting).
+
+    ``engine``: ``"kernel"`` runs every tick inside one numba call
+    (:func:`.closed_loop_kernels.run_ticks`: the same stage kernels in the same order, the
+    same draws from the rng, the same series); ``"python"`` the loop below, one stage call
+    at a time; ``"auto"`` (default) the kernel whenever the configuration allows it
+    (:func:`kernel_unsupported`), else the Python loop. With the kernel, ``progress`` is
+    called once, at the end. A stage that fails in the kernel makes the Python loop run the
+    scenario again, so the error raised is the Python loop's own.
     """
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
     controller = controller or scenario.controller
-    rng = np.random.default_rng(scenario.seed)
-    plant = make_plant(scenario)
-    mocap = MocapEmulator(plant.arm, scenario.plant.mocap)
-    if abs(mocap.rate_hz - scenario.rate_hz) > 1e-9:
-        raise ValueError(f"plant.mocap.rate_hz ({mocap.rate_hz}) must equal scenario.rate_hz "
-                         f"({scenario.rate_hz}) offline: the chain is event-driven by mocap")
-    estimator = ConfigurationEstimator(scenario.arm, scenario.velocity, scenario.ik_iterations)
-    stack = ControlStack(scenario, controller)
+    setup = _Setup(scenario, controller, duration_s)
+    if engine != "python":
+        reason = kernel_unsupported(setup, fault=fault)
+        if reason is None:
+            result = _run_kernel(setup, record_frames)
+            if result is not None:
+                if progress is not None:
+                    progress(setup.n_ticks, setup.n_ticks)
+                return result
+            # a stage failed inside the kernel: the Python loop raises its own error
+            setup = _Setup(scenario, controller, duration_s)
+        elif engine == "kernel":
+            raise ValueError(f"engine='kernel': this run cannot use the fused kernel: {reason}")
+    return _run_python(setup, progress, record_frames, fault)
+
+
+class _Setup:
+    """The stage objects of one run, built in the order the loop always built them."""
+
+    def __init__(self, scenario: Scenario, controller: str, duration_s: float | None) -> None:
+        self.scenario = scenario
+        self.controller = controller
+        self.rng = np.random.default_rng(scenario.seed)
+        self.plant = plant = make_plant(scenario)
+        self.mocap = mocap = MocapEmulator(plant.arm, scenario.plant.mocap)
+        if abs(mocap.rate_hz - scenario.rate_hz) > 1e-9:
+            raise ValueError(f"plant.mocap.rate_hz ({mocap.rate_hz}) must equal scenario.rate_hz "
+                             f"({scenario.rate_hz}) offline: the chain is event-driven by mocap")
+        self.estimator = ConfigurationEstimator(scenario.arm, scenario.velocity,
+                                                scenario.ik_iterations)
+        self.stack = ControlStack(scenario, controller)
+        duration = scenario.duration_s if duration_s is None else duration_s
+        self.n_ticks = int(round(duration * scenario.rate_hz))
+
+
+def _run_python(setup: _Setup, progress, record_frames: bool, fault) -> RunResult:
+    """The offline loop, one stage call at a time (module doc)."""
+    scenario, controller = setup.scenario, setup.controller
+    rng, plant, mocap = setup.rng, setup.plant, setup.mocap
+    estimator, stack = setup.estimator, setup.stack
     idx = scenario.controlled_index
     dt = scenario.dt
-    duration = scenario.duration_s if duration_s is None else duration_s
-    n_ticks = int(round(duration * scenario.rate_hz))
+    n_ticks = setup.n_ticks
     latency = mocap.latency
-
     state = plant.initial_state(scenario.plant.initial_q)
     est_state = estimator.initial_state()
     command = stack.mapper.vent()
@@ -193,3 +237,154 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
                      step_times=list(scenario.reference.step_times()),
                      disturbance_window_s=scenario.disturbance_window_s, skipped_ticks=skipped)
 
+
+
+# ----------------------------------------------------------------------------- fused kernel
+#: series of :func:`.closed_loop_kernels.run_ticks` (its ``rec`` tuple), with their widths
+_KERNEL_SERIES = ("q", "q_full", "q_meas", "qd", "qd_est", "d", "d_hat", "u", "u_c", "tau",
+                  "pressure_cmd", "pressure_meas", "zeta", "saturated", "mocap_poses",
+                  "mocap_valid", "q_full_meas", "qd_full_est", "vented")
+#: the order in which the Python loop records its series (the kernel path's dict keeps it)
+_SERIES_ORDER = ("time", "q", "q_full", "q_meas", "qd", "qd_est", "q_d", "qd_d", "d", "d_hat",
+                 "u", "u_c", "tau", "tau_c", "pressure_cmd", "pressure_meas", "zeta",
+                 "saturated", "latency_s", "mocap_poses", "mocap_valid", "q_full_meas",
+                 "qd_full_est", "vented")
+_FRAME_SERIES = ("mocap_poses", "mocap_valid", "q_full_meas", "qd_full_est", "vented")
+
+
+def kernel_unsupported(setup: "_Setup", *, fault=None) -> str | None:
+    """Why the run of ``setup`` cannot use the fused kernel, or ``None`` when it can: a box
+    law in {dosmc, dosmc_nosat, gc_pid, ismc}, a structured (closed-form) pressure map, a
+    closed-form plant disturbance, a velocity estimator with a kernel, and no ``fault``.
+    (The stage objects' packed kernel arrays are read here, in one place.)"""
+    from ..control.dosmc import Dosmc
+    from ..control.gc_pid import GcPid
+    from ..control.ismc import Ismc
+    from ..estimation.velocity import KalmanVelocity, SavitzkyGolayVelocity
+    from . import plant_kernels as _pk
+
+    if fault is not None:
+        return "a fault callable replaces the controller output in Python"
+    law = setup.stack.law
+    if type(law) not in (Dosmc, GcPid, Ismc):
+        return f"law {type(law).__name__} has no fused form"
+    if not getattr(law, "_clips", False):
+        return (f"controller {setup.controller!r}: the actuator map of the controlled "
+                f"coordinates is not a box (the law calls saturate in Python)")
+    if not getattr(setup.stack.mapper.sub, "_structured_only", False):
+        return "the pressure map needs a least-squares solver (not closed form)"
+    if setup.plant._dist_kind == _pk.DIST_TABLE:
+        return "the plant disturbance is a Python callable (no kernel form)"
+    velocity = setup.estimator.velocity
+    if type(velocity) is KalmanVelocity:
+        if velocity._size is not None and velocity._size != setup.scenario.arm.n:
+            return "the Kalman tuning does not match the arm's coordinates"
+    elif type(velocity) is not SavitzkyGolayVelocity:
+        return f"velocity estimator {type(velocity).__name__} has no kernel"
+    return None
+
+
+def _kernel_arguments(setup: "_Setup", record_frames: bool):
+    """The argument tuples of :func:`.closed_loop_kernels.run_ticks` from the stage objects
+    (their packed kernel arrays, as their own methods pass them), and the output series."""
+    from ..control.dosmc import Dosmc
+    from ..control.gc_pid import GcPid
+    from ..estimation.velocity import KalmanVelocity
+    from ..model.arm import _TIP
+    from . import closed_loop_kernels as _ck
+
+    scenario, plant, stack = setup.scenario, setup.plant, setup.stack
+    arm, true_arm = scenario.arm, plant.arm
+    _, markers, _ = true_arm._mocap_constants()
+    mocap = (true_arm.kernel_params, _TIP, np.ascontiguousarray(true_arm.base_in_world),
+             np.ascontiguousarray(markers), float(setup.mocap.position_noise),
+             float(setup.mocap.rotation_noise), float(setup.mocap.drop_probability))
+
+    world_to_base, _, marker_inv = arm._mocap_constants()
+    velocity = setup.estimator.velocity
+    if type(velocity) is KalmanVelocity:
+        kind, tuning = _ck.VEL_KALMAN, velocity._tuning
+        weights, degree, tolerance = np.zeros(1), 0, 0.0
+        times0, last_dt0 = np.zeros(1), 0.0
+    else:
+        kind, tuning = _ck.VEL_SAVGOL, np.zeros((1, 1))
+        weights, degree, tolerance = velocity._unit_weights, velocity.degree, velocity.dt_tolerance
+        first = velocity.initial_state(np.zeros(arm.n))
+        times0, last_dt0 = first.times, first.last_dt
+    estimator = (arm._seg_int, arm._seg_f, world_to_base, marker_inv,
+                 int(setup.estimator.ik_iterations), kind, tuning, weights, int(degree),
+                 float(tolerance), np.ascontiguousarray(times0, dtype=float), float(last_dt0))
+
+    law = stack.law
+    law_code = (_ck.LAW_DOSMC if isinstance(law, Dosmc) else
+                _ck.LAW_GC_PID if isinstance(law, GcPid) else _ck.LAW_ISMC)
+    obs = stack.observer
+    idx = np.ascontiguousarray(scenario.controlled_index, dtype=np.int64)
+    control = (idx, stack.model.kernel_params, obs._gains, obs._phi, obs._substeps, law_code,
+               law._P)
+
+    mapper = stack.mapper
+    sub = mapper.sub
+    pressure = (sub._tau_bounds, sub._s_idx, sub._s_coef, sub._p_idx, sub._p_val,
+                sub._zero_act, sub._in_bounds, mapper._base_sub,
+                np.ascontiguousarray(mapper.parent, dtype=np.int64),
+                np.ascontiguousarray(mapper.idle, dtype=float))
+
+    plant_args = (plant._model, plant._A, plant.internal_dt, plant._rk4, plant._bounds,
+                  float(plant._lag), float(plant._rate), float(plant._noise_std),
+                  plant._dist_kind, plant._dist_params, plant._no_table, plant._dl_index,
+                  plant._rest_length, plant.arm.A)
+    start = plant.initial_state(scenario.plant.initial_q)
+    reg = start.regulator
+    state = (start.q.copy(), start.qd.copy(), reg.p.copy(), reg.pending.copy(),
+             mapper.vent())
+
+    K, n, nc, m = setup.n_ticks, arm.n, len(idx), plant.m
+    S = len(arm.segments)
+    dt = scenario.dt
+    rows = [scenario.reference.at(k * dt) for k in range(K)]
+    reference = tuple(np.ascontiguousarray(np.array([r[j] for r in rows], dtype=float)
+                                           .reshape(K, nc)) for j in range(3))
+    F = K if record_frames else 0
+    shapes = {"q": (K, nc), "q_full": (K, n), "q_meas": (K, nc), "qd": (K, nc),
+              "qd_est": (K, nc), "d": (K, nc), "d_hat": (K, nc), "u": (K, nc),
+              "u_c": (K, nc), "tau": (K, nc), "pressure_cmd": (K, m),
+              "pressure_meas": (K, m), "zeta": (K, nc), "saturated": (K, nc),
+              "mocap_poses": (F, S, 4, 4), "mocap_valid": (F, S), "q_full_meas": (F, n),
+              "qd_full_est": (F, n), "vented": (F,)}
+    boolean = {"saturated", "mocap_valid", "vented"}
+    rec = {key: np.empty(shapes[key], dtype=bool if key in boolean else float)
+           for key in _KERNEL_SERIES}
+    args = (K, float(dt), float(setup.mocap.latency), setup.rng, mocap, estimator, control,
+            pressure, plant_args, state, reference,
+            tuple(rec[key] for key in _KERNEL_SERIES), bool(record_frames))
+    return args, rec, reference
+
+
+def _run_kernel(setup: "_Setup", record_frames: bool) -> RunResult | None:
+    """The run in one kernel call; ``None`` when a stage failed in it (the caller reruns the
+    Python loop, which raises that stage's error)."""
+    from .closed_loop_kernels import STATUS_OK, run_ticks
+
+    scenario = setup.scenario
+    args, rec, reference = _kernel_arguments(setup, record_frames)
+    status, _, skipped = run_ticks(*args)
+    if status != STATUS_OK:
+        return None
+    K = setup.n_ticks
+    series = {}
+    if K:
+        dt = scenario.dt
+        rec["time"] = np.array([k * dt for k in range(K)], dtype=float)
+        rec["q_d"], rec["qd_d"] = reference[0], reference[1]
+        rec["tau_c"] = rec["tau"].copy()          # no law reports a tau_c of its own
+        rec["latency_s"] = np.full(K, float(setup.mocap.latency))
+        keys = _SERIES_ORDER if record_frames else tuple(
+            key for key in _SERIES_ORDER if key not in _FRAME_SERIES)
+        series = {key: rec[key] for key in keys}
+    return RunResult(scenario=scenario.name, controller=setup.controller,
+                     coordinate_names=scenario.controlled.coordinate_names,
+                     full_names=scenario.arm.coordinate_names, series=series,
+                     step_times=list(scenario.reference.step_times()),
+                     disturbance_window_s=scenario.disturbance_window_s,
+                     skipped_ticks=int(skipped))
