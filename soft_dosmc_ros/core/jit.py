@@ -44,11 +44,11 @@ first call of a kernel: a node pays it before READY instead of on its first tick
 """
 from __future__ import annotations
 
-import ast
 import functools
 import hashlib
 import inspect
 import os
+import re
 import stat
 import sys
 import tempfile
@@ -192,23 +192,44 @@ def _resolve(package: list[str], module: str | None, level: int, names) -> list[
                           _CORE_DIR.joinpath(*stem, "__init__.py")):
             if candidate is not None and candidate.is_file():
                 found.append(candidate.resolve())
+    for depth in range(len(parts)):       # importing a.b.c runs a/__init__ and a/b/__init__
+        init = _CORE_DIR.joinpath(*parts[:depth], "__init__.py")
+        if init.is_file():
+            found.append(init.resolve())
     return found
+
+
+#: ``from .x import (a, b)`` / ``import a.b as c, d`` anywhere in a file (a regular expression,
+#: not ``ast``: parsing every imported file cost 0.4 s of each process's start-up; a false
+#: match in a string only adds a dependency, which is the safe side)
+_IMPORT_RE = re.compile(r"^[ \t]*(?:from[ \t]+(\.*)([\w.]*)[ \t]+import[ \t]+(\([^)]*\)|[^\n#;]*)"
+                        r"|import[ \t]+([^\n#;]*))", re.M)
+
+
+def _names(text: str) -> list[str]:
+    """``"(a, b as c,  # note\n d)"`` -> ``["a", "b", "d"]``."""
+    text = re.sub(r"#[^\n]*", "", text).replace("\\\n", " ").strip("() \t\n")
+    return [part.split()[0] for part in text.split(",") if part.split()]
+
+
+def _imports_in(text: str, package: list[str]) -> tuple[Path, ...]:
+    """The ``core/`` files that source ``text`` of a module in ``package`` (its path in
+    ``core/``, e.g. ``["model"]``; an ``__init__`` is in its own package) imports."""
+    found: list[Path] = []
+    for dots, module, names, plain in _IMPORT_RE.findall(text):
+        if plain:
+            for name in _names(plain):
+                found += _resolve(package, name, 0, [])
+        elif dots or module:
+            found += _resolve(package, module or None, len(dots), _names(names))
+    return tuple(dict.fromkeys(found))
 
 
 @functools.lru_cache(maxsize=None)
 def _imports_of(path: Path) -> tuple[Path, ...]:
     """The ``core/`` files that ``path`` imports (anywhere in it, lazily or not)."""
-    rel = path.relative_to(_CORE_DIR)
-    package = list(rel.parent.parts)        # a module's package; an __init__ is its own
-    tree = ast.parse(path.read_bytes(), filename=str(path))
-    found: list[Path] = []
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom):
-            found += _resolve(package, node.module, node.level, [a.name for a in node.names])
-        elif isinstance(node, ast.Import):
-            for alias in node.names:
-                found += _resolve(package, alias.name, 0, [])
-    return tuple(dict.fromkeys(found))
+    return _imports_in(path.read_text(encoding="utf-8"),
+                       list(path.relative_to(_CORE_DIR).parent.parts))
 
 
 @functools.lru_cache(maxsize=None)
