@@ -13,6 +13,12 @@ tick k at ``t_k = k / rate``:
   4. ``pressure_node`` maps ``tau`` to actuator inputs; they reach the plant ``latency_s``
      after the capture (the plant integrates the interval piecewise);
   5. the plant advances to ``t_{k+1}`` through its regulator.
+
+Two engines run this loop (``run_closed_loop(..., engine=)``): the Python loop below, one
+stage call at a time, and :func:`.closed_loop_kernels.run_ticks`, every tick inside one
+numba call, which calls the same stage kernels in the same order with the same draws from
+the rng and so records the same series (bit-identical in the tests). ``"auto"`` takes the
+kernel whenever the stages have kernel forms (:func:`kernel_unsupported`).
 """
 from __future__ import annotations
 
@@ -342,9 +348,11 @@ def _kernel_arguments(setup: "_Setup", record_frames: bool):
     K, n, nc, m = setup.n_ticks, arm.n, len(idx), plant.m
     S = len(arm.segments)
     dt = scenario.dt
-    rows = [scenario.reference.at(k * dt) for k in range(K)]
-    reference = tuple(np.ascontiguousarray(np.array([r[j] for r in rows], dtype=float)
-                                           .reshape(K, nc)) for j in range(3))
+    # the reference at every tick, as the loop asks for it (one Python call per tick: most
+    # of what this run costs outside the kernel)
+    at = scenario.reference.at
+    table = np.array([at(k * dt) for k in range(K)], dtype=float).reshape(K, 3, nc)
+    reference = tuple(np.ascontiguousarray(table[:, j]) for j in range(3))
     F = K if record_frames else 0
     shapes = {"q": (K, nc), "q_full": (K, n), "q_meas": (K, nc), "qd": (K, nc),
               "qd_est": (K, nc), "d": (K, nc), "d_hat": (K, nc), "u": (K, nc),
@@ -375,7 +383,7 @@ def _run_kernel(setup: "_Setup", record_frames: bool) -> RunResult | None:
     series = {}
     if K:
         dt = scenario.dt
-        rec["time"] = np.array([k * dt for k in range(K)], dtype=float)
+        rec["time"] = np.arange(K, dtype=float) * dt      # k * dt, the same digits
         rec["q_d"], rec["qd_d"] = reference[0], reference[1]
         rec["tau_c"] = rec["tau"].copy()          # no law reports a tau_c of its own
         rec["latency_s"] = np.full(K, float(setup.mocap.latency))
