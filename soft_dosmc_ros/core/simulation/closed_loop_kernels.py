@@ -153,6 +153,7 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
     q_row = np.empty((1, n))
     fk = np.empty((1, S, 1, 4, 4))
     poses = np.empty((S, 4, 4))
+    pose_tmp = np.empty((4, 4))
     valid = np.empty(S, dtype=np.bool_)
     dp = np.empty((S if pos_noise > 0.0 else 0, 3))
     w = np.empty((S if rot_noise > 0.0 else 0, 3))
@@ -225,8 +226,9 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
         for i in range(n):
             q_row[0, i] = q[i]
         frames(true_model, q_row, tip_sigma, fk)
-        for i in range(S):
-            poses[i] = np.dot(np.dot(base_in_world, fk[0, i, 0]), markers[i])
+        for i in range(S):                     # numpy's base @ tips @ markers (dgemm)
+            np.dot(base_in_world, fk[0, i, 0], pose_tmp)
+            np.dot(pose_tmp, markers[i], poses[i])
         if pos_noise > 0.0:
             for i in range(S):
                 for c in range(3):
@@ -382,11 +384,11 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
         # 5. ground truth d_true at t_k on the controlled coordinates
         # (the plant's A @ p as SimulatedPlant.accelerations forms it, the arm's A @ p as
         # run_closed_loop does: numpy's dgemv digits, by np.dot, for either layout)
-        tau_full[:] = np.dot(plant[1], p)
+        np.dot(plant[1], p, tau_full)
         if not _pk.true_accelerations(plant[0], q, qd, tau_full, t, dist_kind, dist_params,
                                       qdd_true):
             return STATUS_GROUND_TRUTH, k, skipped
-        tau_full[:] = np.dot(A_arm, p)
+        np.dot(A_arm, p, tau_full)
         for i in range(nc):
             q_i[i] = q[idx[i]]
             qd_i[i] = qd[idx[i]]
