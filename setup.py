@@ -46,7 +46,9 @@ setup(
         "test": ["pytest>=7", "hypothesis>=6.80", "colcon-common-extensions", "pymodbus>=3.6,<4"],
         "hardware": ["pymodbus>=3.6,<4"],
     },
-    zip_safe=True,
+    # numba reads the kernels' source files (cache stamps, the dependency digest of
+    # core/jit.py), so the package must be installed as plain files, never as a zipped egg
+    zip_safe=False,
     maintainer="soft_dosmc_ros developers",
     maintainer_email="dev@soft-dosmc-ros.invalid",
     description="DOSMC shape control of pneumatic soft arms (Delta-parameterized PCC) as rclpy nodes",
