@@ -170,16 +170,26 @@ def test_python_disturbance_falls_back_to_the_python_loop(scenarios, monkeypatch
     assert not np.array_equal(auto.series["d"], own.series["d"])
 
 
-def test_a_failing_stage_raises_the_python_loops_error(scenarios):
+def test_a_failing_stage_raises_the_python_loops_error(scenarios, monkeypatch):
     """A plant driven out of the model's range: the kernel stops, the Python loop reruns and
     raises its own error (same type, same message)."""
     base = scenarios["paper_sim_1seg.yaml"]
     q0 = np.zeros(base.arm.n)
     q0[2] = -0.999 * base.arm.segments[0].length_m        # nearly zero length, compressing
     scenario = dataclasses.replace(base, plant=dataclasses.replace(base.plant, initial_q=q0))
+    kernel_results = []
+    real = closed_loop._run_kernel
+
+    def spy(*args, **kwargs):
+        kernel_results.append(real(*args, **kwargs))
+        return kernel_results[-1]
+
+    monkeypatch.setattr(closed_loop, "_run_kernel", spy)
     errors = []
     for engine in ("kernel", "python"):
         with pytest.raises(Exception) as info:
             run_closed_loop(scenario, "dosmc_nosat", duration_s=2.0, engine=engine)
         errors.append((type(info.value), str(info.value)))
+    assert kernel_results == [None]                # the kernel ran and stopped at the failure
     assert errors[0] == errors[1]
+    assert "simulated arm" in errors[0][1]
