@@ -244,7 +244,6 @@ def _run_python(setup: _Setup, progress, record_frames: bool, fault) -> RunResul
                      disturbance_window_s=scenario.disturbance_window_s, skipped_ticks=skipped)
 
 
-
 # ----------------------------------------------------------------------------- fused kernel
 #: series of :func:`.closed_loop_kernels.run_ticks` (its ``rec`` tuple), with their widths
 _KERNEL_SERIES = ("q", "q_full", "q_meas", "qd", "qd_est", "d", "d_hat", "u", "u_c", "tau",
@@ -262,15 +261,22 @@ def kernel_unsupported(setup: "_Setup", *, fault=None) -> str | None:
     """Why the run of ``setup`` cannot use the fused kernel, or ``None`` when it can: a box
     law in {dosmc, dosmc_nosat, gc_pid, ismc}, a structured (closed-form) pressure map, a
     closed-form plant disturbance, a velocity estimator with a kernel, and no ``fault``.
-    (The stage objects' packed kernel arrays are read here, in one place.)"""
+    (The stage objects' packed kernel arrays are read here and in :func:`_kernel_arguments`.)"""
+    if fault is not None:
+        return "a fault callable replaces the controller output in Python"
+    try:
+        return _unsupported_stage(setup)
+    except AttributeError as err:         # a stage object without the packed arrays read here
+        return f"a stage has no kernel form ({err})"
+
+
+def _unsupported_stage(setup: "_Setup") -> str | None:
     from ..control.dosmc import Dosmc
     from ..control.gc_pid import GcPid
     from ..control.ismc import Ismc
     from ..estimation.velocity import KalmanVelocity, SavitzkyGolayVelocity
     from . import plant_kernels as _pk
 
-    if fault is not None:
-        return "a fault callable replaces the controller output in Python"
     law = setup.stack.law
     if type(law) not in (Dosmc, GcPid, Ismc):
         return f"law {type(law).__name__} has no fused form"
