@@ -27,6 +27,14 @@ Every stage's state lives in arrays owned by the caller (updated in place), ever
 series in preallocated output arrays. Nothing here raises: the first failure stops the loop
 and is returned as ``(status, tick)`` (``STATUS_*``); the caller then knows that tick's stage
 raised in the Python loop (it reruns that loop to raise the same error).
+
+Cost (``paper_sim_2seg.yaml``, 25 s, DOSMC: 12 500 ticks, 25 000 plant substeps; shared
+2-core host at load 1.5-4): 0.9-1.1 s per call, against 4.4-5.5 s for the Python loop.
+Nearly all of it is model evaluations, five per tick at 11-15 us each here: two plant
+substeps, the controlled arm's ``terms``, and the ground truth ``d_true`` (the true
+accelerations and the nominal ``terms`` at the plant state); IK 4-6 us, the mocap frame 2 us,
+observer + law + mapper + noise + the rest about 7 us. The reference table built before the
+call (one ``reference.at`` per tick, in Python) adds 0.1-0.2 s.
 """
 from __future__ import annotations
 
