@@ -77,7 +77,7 @@ def warmup(env: dict, *args: str) -> tuple[float, str]:
 
 def summary_lines(text: str) -> str:
     keep = [line for line in text.splitlines()
-            if line.startswith(("kernels:", "never called", "warmup took"))]
+            if line.startswith(("kernels:", "never called", "compiling took", "warmup took"))]
     return "\n".join("    " + line for line in keep)
 
 
