@@ -136,7 +136,6 @@ CACHE_SOURCE, _CACHE_DIR = _choose_cache_dir()
 ``tmp`` or ``disabled``."""
 
 
-
 @functools.lru_cache(maxsize=1)
 def _numba():
     """numba, imported on first use with the cache directory chosen above."""
@@ -294,6 +293,16 @@ def _attach_cache(dispatcher, py_func, options: dict) -> None:
     else:
         try:
             dispatcher._cache = _cache_class()(py_func, options)
+            return
+        except AttributeError as err:             # numba's cache internals moved
+            dispatcher.enable_caching()
+            if _warned_no_cache:
+                return
+            _warned_no_cache = True
+            warnings.warn(f"soft_dosmc_ros: numba {_numba().__version__} caches kernels without "
+                          f"the core's dependency digest ({err}): after changing a kernel that "
+                          f"others call from another file, remove the cache "
+                          f"({describe_cache()})", RuntimeWarning, stacklevel=3)
             return
         except (RuntimeError, OSError) as err:    # numba: "no locator available"
             reason = str(err)
