@@ -52,3 +52,18 @@ def test_importing_the_core_loads_no_ros_module():
                          cwd=str(CORE.parents[1]), check=True)
     assert out.stdout.strip() == "", f"importing the core loaded: {out.stdout.strip()}"
     assert len(modules) > 15
+
+
+#: core modules that processes without kernels read (recorder, VTEM driver, bag tools)
+KERNEL_FREE = ("soft_dosmc_ros.core", "soft_dosmc_ros.core.errors", "soft_dosmc_ros.core.config",
+               "soft_dosmc_ros.core.params", "soft_dosmc_ros.core.jit",
+               "soft_dosmc_ros.core.simulation.metrics")
+
+
+def test_the_kernel_free_core_modules_load_no_numba():
+    code = ("import importlib, sys\n"
+            f"for m in {KERNEL_FREE!r}: importlib.import_module(m)\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=str(CORE.parents[1]), check=True)
+    assert out.stdout.strip() == "[]", out.stdout
