@@ -139,7 +139,7 @@ def node_jets(params, q, qd, want_jd, T, dT, Tdd, dTd):
             _compose(Xdd, L, 1.0, Tddn, c0)
             _compose_add(Xd, Ld, 0.0, 2.0, Tddn, c0)
             _compose_add(X, Ldd, 0.0, 1.0, Tddn, c0)
-            if want_jd or tip:
+            if want_jd:                # rates of the partials: only for C itself
                 for j in range(p):
                     _compose(dXd[j], L, 1.0, dTdn[j], c0)
                     _compose_add(dX[j], Ld, 0.0, 1.0, dTdn[j], c0)
@@ -169,7 +169,8 @@ def node_jets(params, q, qd, want_jd, T, dT, Tdd, dTd):
                     Xdd[r, c] = Tddn[r, c]
                     for j in range(top):
                         dX[j, r, c] = dTn[j, r, c]
-                        dXd[j, r, c] = dTdn[j, r, c]
+                        if want_jd:
+                            dXd[j, r, c] = dTdn[j, r, c]
 
 
 @kernel
