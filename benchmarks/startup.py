@@ -5,7 +5,9 @@
 
 1. Cold compile of the whole core: ``soft-dosmc warmup`` (every scenario x controller, the
    Arm API) in a fresh process with an empty ``NUMBA_CACHE_DIR``; then the same warm (a
-   second process on that cache), and the warm import of every core module alone.
+   second process on that cache), the warm import of every core module alone, and the graph
+   on that cache, which says whether the nodes still had to compile a kernel the warm-up
+   did not reach (a kernel called from Python has other signatures than inside another).
 2. One node at a time, warm (the default cache, warmed first with ``--if-needed``): time
    from the process start to its ``READY`` line (``chain_container``: its four), and its
    VmRSS then, ``--runs`` times each.
@@ -115,6 +117,14 @@ def cold_and_warm() -> dict:
             figures["import"] = imp
             print(f"warm import of every core module: {imp:.2f} s (median of {len(runs)}); "
                   f"then the first model evaluation (loads its kernels): {first:.2f} s")
+        # does the warm-up cover what the nodes run? the graph on the cache it alone filled
+        for label, extra in (("separate nodes, lockstep", ["--lockstep"]),
+                             ("--container, realtime", ["--container"])):
+            run = graph(ROOT / "scripts" / "run_sim.sh", ROOT / "config" / "paper_experiment.yaml",
+                        extra, 1.0, NUMBA_CACHE_DIR=cache)
+            print(f"graph ({label}) on the cache the warm-up alone filled: kernels compiled by "
+                  f"the nodes: {run['compiled'] or 'none'}, exit {run['status']}"
+                  + (f"; the script ran a warm-up first: {run['warmup']}" if run["warmup"] else ""))
     return figures
 
 
@@ -154,10 +164,11 @@ def node_ready(node: str, scenario: Path, runs: int) -> list[tuple[float, float]
     return results
 
 
-def graph(script: Path, scenario: Path, args: list[str], duration: float) -> dict | None:
+def graph(script: Path, scenario: Path, args: list[str], duration: float,
+          **env_extra: str) -> dict | None:
     """One run of ``script``: seconds to all READY, VmRSS of each node, kernels compiled."""
     logs = Path(tempfile.mkdtemp(prefix="sdr_startup_graph_"))
-    env = base_env(NUMBA_DEBUG_CACHE="1")
+    env = base_env(NUMBA_DEBUG_CACHE="1", **env_extra)
     env.pop("ROS_DOMAIN_ID", None)          # lib.sh claims a free one
     cmd = ["bash", str(script), str(scenario), "--duration", f"{duration}", "--log-dir",
            str(logs), *args]

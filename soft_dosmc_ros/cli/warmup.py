@@ -5,7 +5,8 @@
 
 Runs a short representative workload in this process: every scenario (default: every
 ``config/*.yaml`` of the package) with every controller through ``run_closed_loop`` for
-``--duration`` simulated seconds (0.05 s), the ``Arm`` API (terms, batch dynamics,
+``--duration`` simulated seconds (0.05 s), with each of its engines (the fused kernel, and
+the Python loop of stage objects that the nodes run), the ``Arm`` API (terms, batch dynamics,
 kinematics, IK, Coriolis matrix, frames, energy) on each scenario's full, true and
 controlled arm, and every kind of velocity estimator. The kernels compile on first use and
 land in the on-disk cache (``soft_dosmc_ros.core.jit``), so that processes started
@@ -120,9 +121,16 @@ def _arm_steps(label: str, arm) -> list[tuple[str, Callable[[], object]]]:
 
 def workload(scenario_files: Sequence[Path], duration_s: float):
     """``(label, call)`` of every warm-up step, in order."""
+    from ..core.simulation import closed_loop
     from ..core.simulation.closed_loop import run_closed_loop
     from ..core.simulation.scenario import CONTROLLERS, load_scenario
 
+    # Both engines of the closed loop: the fused kernel (offline runs) and the Python loop of
+    # stage objects, which is what the nodes run, one stage per process; a kernel called from
+    # Python gets other signatures than inside the fused one (a bool is no literal, arrays
+    # the stages hand on are read-only), which the nodes would otherwise compile themselves.
+    engines = list(getattr(closed_loop, "ENGINES", ()) or [None])
+    engines = [e for e in engines if e != "auto"] or [None]
     steps: list[tuple[str, Callable[[], object]]] = []
     for path in scenario_files:
         name = Path(path).stem
@@ -133,10 +141,13 @@ def workload(scenario_files: Sequence[Path], duration_s: float):
 
         steps.append((f"{name}: load", load))
         for i, controller in enumerate(CONTROLLERS):
-            def run(controller=controller, holder=holder, record=(i == 0)):
-                return run_closed_loop(holder["scenario"], controller, duration_s=duration_s,
-                                       record_frames=record)
-            steps.append((f"{name}: run_closed_loop {controller}", run))
+            for engine in engines:
+                def run(controller=controller, holder=holder, record=(i == 0), engine=engine):
+                    extra = {"engine": engine} if engine else {}
+                    return run_closed_loop(holder["scenario"], controller, duration_s=duration_s,
+                                           record_frames=record, **extra)
+                steps.append((f"{name}: run_closed_loop {controller}"
+                              + (f" ({engine})" if engine else ""), run))
 
         def arm_api(name=name, holder=holder):
             sc = holder["scenario"]
