@@ -32,7 +32,10 @@ def test_every_model_kernel_compiles_in_nopython_mode():
     q = np.array([0.1, -0.2, 0.05, 0.3, 0.1, -0.02])
     qd = np.linspace(-1.0, 1.0, arm.n)
     arm.terms(q, qd)
+    many = 40                      # past Arm's threshold for the parallel batch kernels
+    arm.terms_batch(np.tile(q, (many, 1)), np.tile(qd, (many, 1)))
     arm.terms_batch(np.stack([q, q]), np.stack([qd, qd]))
+    arm.dynamics_batch(np.tile(q, (many, 1)), np.tile(qd, (many, 1)))
     arm.dynamics_batch(q, qd)
     arm.accelerations(q, qd, np.zeros(arm.n))
     arm.coriolis_matrix(q, qd)
@@ -54,6 +57,7 @@ def test_every_model_kernel_compiles_in_nopython_mode():
         if disp.signatures:
             assert disp.nopython_signatures, f"{name} compiled outside nopython mode"
     for entry in (chain_kernels.terms, chain_kernels.accelerations, chain_kernels.terms_batch,
+                  chain_kernels.dynamics_batch, chain_kernels.dynamics_serial,
                   chain_kernels.coriolis, chain_kernels.frames, ik_kernels.inverse_kinematics,
                   ik_kernels.mocap_inverse_kinematics):
         assert entry.nopython_signatures, entry
@@ -99,10 +103,16 @@ def test_accelerations_and_batch_agree_with_terms(case):
     expected = np.linalg.solve(terms.B, tau - terms.Cqd - terms.G - terms.Kq - terms.Dqd)
     _close(arm.accelerations(q, qd, tau), expected, 1e-9)
     _close(terms.F, -np.linalg.solve(terms.B, terms.h), 1e-9)
-    batch = arm.terms_batch(np.stack([q, 0.5 * q, q]), np.stack([qd, qd, -qd]))
-    for name, value in zip(("B", "Cqd", "G", "Kq", "Dqd", "F"), batch):
-        np.testing.assert_array_equal(value[0], getattr(terms, name))
-    np.testing.assert_array_equal(batch[5][2], arm.terms(q, -qd).F)
+    for count in (3, 40):          # the caller's thread, and the parallel kernel
+        qs = np.tile(q, (count, 1))
+        qs[1] *= 0.5
+        qds = np.tile(qd, (count, 1))
+        qds[2] *= -1.0
+        batch = arm.terms_batch(qs, qds)
+        for name, value in zip(("B", "Cqd", "G", "Kq", "Dqd", "F"), batch):
+            np.testing.assert_array_equal(value[0], getattr(terms, name))
+        np.testing.assert_array_equal(batch[5][2], arm.terms(q, -qd).F)
+        np.testing.assert_array_equal(arm.dynamics_batch(qs, qds)[0][-1], terms.B)
 
 
 def test_stiffness_changed_in_place_reaches_the_kernels():

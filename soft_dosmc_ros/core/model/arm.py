@@ -321,7 +321,8 @@ class Arm:
         B = np.empty((M, self.n, self.n))
         Cqd = np.empty((M, self.n))
         G = np.empty((M, self.n))
-        _k.dynamics_batch(self.kernel_params, q, qd, B, Cqd, G)
+        batch = _k.dynamics_batch if M >= _PARALLEL_FROM else _k.dynamics_serial
+        batch(self.kernel_params, q, qd, B, Cqd, G)
         return B, Cqd, G
 
     def terms_batch(self, q, qd) -> tuple:
@@ -335,7 +336,11 @@ class Arm:
         M, n = q.shape
         out = (np.empty((M, n, n)),) + tuple(np.empty((M, n)) for _ in range(5))
         ok = np.empty(M, dtype=np.bool_)
-        _k.terms_batch(self.kernel_params, q, qd, *out, ok)
+        if M >= _PARALLEL_FROM:
+            _k.terms_batch(self.kernel_params, q, qd, *out, ok)
+        else:
+            for i in range(M):
+                ok[i] = _k.terms(self.kernel_params, q[i], qd[i], *(a[i] for a in out))
         if not ok.all():
             bad = int(np.flatnonzero(~ok)[0])
             raise np.linalg.LinAlgError(f"terms_batch: inertia not positive definite at state "
@@ -418,3 +423,6 @@ class Arm:
 
 
 _TIP = np.ones(1)
+#: Batches at least this large run on numba's worker threads; smaller ones on the caller's
+#: thread (waking the workers costs tens of microseconds, more than a few states).
+_PARALLEL_FROM = 32

@@ -265,6 +265,14 @@ def dynamics_batch(params, q, qd, B, Cqd, G):
         dynamics(params, q[s], qd[s], B[s], Cqd[s], G[s])
 
 
+@kernel
+def dynamics_serial(params, q, qd, B, Cqd, G):
+    """:func:`dynamics_batch` on this thread alone: for a handful of states, starting the
+    worker threads costs more than the states themselves."""
+    for s in range(q.shape[0]):
+        dynamics(params, q[s], qd[s], B[s], Cqd[s], G[s])
+
+
 @kernel(parallel=True)
 def terms_batch(params, q, qd, B, Cqd, G, Kq, Dqd, F, ok):
     """:func:`terms` for states ``(M, n)`` in parallel; ``ok (M,)`` flags a definite ``B``."""
@@ -302,13 +310,13 @@ def node_kinematics(params, q, qd, T, dT, Tdd):
     node_jets(params, q, qd, False, T, dT, Tdd, dT[:0])
 
 
-@kernel(parallel=True)
+@kernel
 def gravitational_energy(params, q, U):
     """``U[s] = -sum m_k g . p_k`` over the nodes, for states ``q (M, n)``."""
     seg_int, seg_f, sigma, w, gravity, K, D, rot = params
     n = q.shape[1]
     Q = sigma.shape[0]
-    for s in prange(q.shape[0]):
+    for s in range(q.shape[0]):
         T, dT, Tdd, dTd = _scratch(params, n)
         node_jets(params, q[s], np.zeros(n), False, T, dT, Tdd, dTd)
         acc = 0.0
