@@ -50,7 +50,8 @@ def test_warmup_compiles_in_nopython_mode_and_a_second_process_only_loads():
 def test_warmup_of_one_scenario_and_a_missing_file():
     one = warmup(str(REPO / "config" / "paper_experiment.yaml"), "--duration", "0.02")
     assert one.returncode == 0, one.stdout[-3000:] + one.stderr[-3000:]
-    assert "paper_experiment: run_closed_loop dosmc:" in one.stdout
+    assert "paper_experiment: run_closed_loop dosmc (kernel):" in one.stdout
+    assert "paper_experiment: run_closed_loop dosmc (python):" in one.stdout
     assert "circle_tracking" not in one.stdout
     missing = warmup(str(REPO / "config" / "no_such.yaml"))
     assert missing.returncode == 1 and "no such scenario file" in missing.stderr
