@@ -149,6 +149,10 @@ def workload(scenario_files: Sequence[Path], duration_s: float):
                 steps.append((f"{name}: run_closed_loop {controller}"
                               + (f" ({engine})" if engine else ""), run))
 
+            def node_inputs(controller=controller, holder=holder):
+                return _law_with_message_arrays(holder["scenario"], controller)
+            steps.append((f"{name}: {controller} on message arrays", node_inputs))
+
         def arm_api(name=name, holder=holder):
             sc = holder["scenario"]
             arms = [("arm", sc.arm), ("controlled", sc.controlled)]
@@ -165,6 +169,27 @@ def workload(scenario_files: Sequence[Path], duration_s: float):
         steps.append((f"{name}: Arm API", arm_api))
     steps.append(("velocity estimators", _velocity_estimators))
     return steps
+
+
+def _law_with_message_arrays(scenario, controller: str) -> None:
+    """One observer and law step on fresh, writable arrays, as controller_node and
+    observer_node pass them (arrays copied out of messages). numba compiles another version
+    of a kernel for read-only arrays, and the closed loop hands on the observer's read-only
+    state, so without this step a node would compile on its first tick."""
+    import numpy as np
+
+    from ..core.control.common import Reference
+    from ..core.simulation.closed_loop import ControlStack
+
+    stack = ControlStack(scenario, controller)
+    n = stack.model.n
+    q, qd = np.full(n, 0.01), np.zeros(n)
+    terms = stack.model.terms(q, qd)
+    obs, _ = stack.observer.step(stack.obs_state, dt=scenario.dt, qd=qd.copy(),
+                                 F=terms.F, u=np.zeros(n))
+    reference = Reference(np.zeros(n), np.zeros(n), np.zeros(n))
+    stack.law.step(stack.law_state, dt=scenario.dt, q=q.copy(), qd=qd.copy(),
+                   reference=reference, terms=terms, d_hat=np.array(obs.d_hat))
 
 
 def _velocity_estimators() -> None:
