@@ -24,7 +24,7 @@ ACTUATORS = 4
 FRAMES = 20
 PERIOD_NS = 10_000_000
 BASE_NS = 1_000 * 1_000_000_000
-TIMEOUT_S = 10.0
+TIMEOUT_S = 45.0        # a bound on waiting for a condition, not a wait: CI shares 2 cores
 
 
 def stamp_ns(msg) -> int:
@@ -87,7 +87,7 @@ def test_each_mocap_frame_gives_one_pressure_command(start_node, listener, layou
     # first ones may be lost while the readers match), then the controller must hold its
     # tick: it reports it as before_required, and no command exists.
     stamp = BASE_NS
-    for _ in range(60):
+    for _ in range(300):                   # up to 60 s for the readers to match on a loaded host
         stamp += PERIOD_NS
         send(stamp, (0, 1))
         try:
@@ -97,7 +97,7 @@ def test_each_mocap_frame_gives_one_pressure_command(start_node, listener, layou
         except TimeoutError:
             continue
     else:
-        pytest.fail("no joint_states from the empty ik node after 59 frames")
+        pytest.fail("no joint_states from the empty ik node after 300 frames")
     relay_report(listener, "empty_controller_node",
                  lambda values, _: int(values["before_required"]) >= 1)
     assert listener.count(commands) == 0
