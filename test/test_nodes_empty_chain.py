@@ -31,7 +31,7 @@ def stamp_ns(msg) -> int:
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
-def relay_report(listener, name: str, predicate):
+def relay_report(listener, name: str, predicate, timeout: float = TIMEOUT_S):
     """The first /diagnostics status of relay ``name`` satisfying ``predicate(values, status)``."""
     from diagnostic_msgs.msg import DiagnosticArray
 
@@ -42,7 +42,7 @@ def relay_report(listener, name: str, predicate):
                 return True
         return False
 
-    return listener.wait_for("/diagnostics", DiagnosticArray, match, timeout=TIMEOUT_S)
+    return listener.wait_for("/diagnostics", DiagnosticArray, match, timeout=timeout)
 
 
 @pytest.mark.parametrize("layout", ["separate", "container"])
@@ -98,8 +98,19 @@ def test_each_mocap_frame_gives_one_pressure_command(start_node, listener, layou
             continue
     else:
         pytest.fail("no joint_states from the empty ik node after 300 frames")
-    relay_report(listener, "empty_controller_node",
-                 lambda values, _: int(values["before_required"]) >= 1)
+    # Frames keep coming until the controller has held one: the ik -> observer and
+    # observer -> controller links may still be matching when joint_states first arrives here
+    # (a held tick needs joint_states and disturbance_estimate of one stamp).
+    for _ in range(300):
+        try:
+            relay_report(listener, "empty_controller_node",
+                         lambda values, _: int(values["before_required"]) >= 1, timeout=0.2)
+            break
+        except TimeoutError:
+            stamp += PERIOD_NS
+            send(stamp, (0, 1))
+    else:
+        pytest.fail("the empty controller held no tick before the reference after 300 frames")
     assert listener.count(commands) == 0
 
     listener.publish("/soft_arm/reference", joint_state(CONTROLLED, 0, position=[0.0, 0.0]))
