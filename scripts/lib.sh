@@ -42,7 +42,8 @@
 #                            SIGKILL. Signals go to the process group because `ros2 run`
 #                            does not forward SIGTERM to the node. Exit codes land in
 #                            SDR_STATUS[NAME]; status 1 if any process needed escalation or
-#                            exited non-zero. Idempotent (the table is cleared).
+#                            exited non-zero (its log's last lines to stderr). Idempotent
+#                            (the table is cleared).
 
 if [[ -z "${SDR_LIB_LOADED:-}" ]]; then
 SDR_LIB_LOADED=1
@@ -258,7 +259,8 @@ sdr_check_alive() {
     local name rc=0
     for name in "${SDR_ORDER[@]}"; do
         if ! kill -0 "${SDR_PIDS[$name]}" 2>/dev/null; then
-            sdr_log "$name (pid ${SDR_PIDS[$name]}) is not running; see ${SDR_LOGS[$name]}"
+            sdr_log "$name (pid ${SDR_PIDS[$name]}) is not running; last lines of ${SDR_LOGS[$name]}:"
+            tail -n 15 "${SDR_LOGS[$name]}" >&2 2>/dev/null || true
             rc=1
         fi
     done
@@ -310,7 +312,8 @@ sdr_stop_all() {
         wait "${SDR_PIDS[$name]}" 2>/dev/null || status=$?
         SDR_STATUS[$name]=$status
         if [[ "$status" != 0 ]]; then
-            sdr_log "$name exited with status $status (log ${SDR_LOGS[$name]})"
+            sdr_log "$name exited with status $status; last lines of ${SDR_LOGS[$name]}:"
+            tail -n 15 "${SDR_LOGS[$name]}" >&2 2>/dev/null || true
             rc=1
         fi
     done
