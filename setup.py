@@ -40,11 +40,15 @@ setup(
     ],
     python_requires=">=3.10",
     install_requires=["numpy>=1.24", "scipy>=1.10", "numba>=0.59", "pyyaml>=6.0", "rosbags>=0.10", "mcap>=1.1",
-                      "matplotlib>=3.6"],
+                      "matplotlib>=3.6", "tqdm>=4.60"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
-        "test": ["pytest>=7", "hypothesis>=6.80", "colcon-common-extensions", "pymodbus>=3.6,<4"],
+        # the test extra carries dask's scheduler too: the sweep's tests run a LocalCluster
+        "test": ["pytest>=7", "hypothesis>=6.80", "colcon-common-extensions", "pymodbus>=3.6,<4",
+                 "distributed>=2023.1"],
         "hardware": ["pymodbus>=3.6,<4"],
+        # `soft-dosmc sweep --scheduler tcp://HOST:PORT`; every dask worker needs it too
+        "sweep": ["distributed>=2023.1"],
     },
     # numba reads the kernels' source files (cache stamps, the dependency digest of
     # core/jit.py), so the package must be installed as plain files, never as a zipped egg

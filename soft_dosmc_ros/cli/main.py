@@ -4,6 +4,7 @@
     soft-dosmc compare  --scenario FILE --out DIR [--controllers a,b,...] [--overwrite]
     soft-dosmc bag-info BAG
     soft-dosmc warmup [SCENARIO ...] [--duration S] [--strict]
+    soft-dosmc sweep    --scenario FILE --out DIR [--samples N] [--vary KEY=SPEC ...] [--resume]
 
 Each subcommand is a function ``command(...) -> int``; errors are one line on stderr.
 Building the parser imports no model code: ``bag-info`` and the other bag readers never load
@@ -35,29 +36,23 @@ def _controller_name(value: str) -> str:
 
 
 class Progress:
-    """A one-line progress bar on stderr (only when stderr is a terminal, or forced)."""
+    """A tqdm bar on stderr for one run, called as ``progress(done, total)``; quiet unless
+    stderr is a terminal (or ``enabled`` forces it either way)."""
 
-    def __init__(self, label: str, enabled: bool | None = None, width: int = 30) -> None:
-        self.label = label
+    def __init__(self, label: str, enabled: bool | None = None) -> None:
+        from tqdm import tqdm
         self.enabled = sys.stderr.isatty() if enabled is None else enabled
-        self.width = width
-        self.start = time.perf_counter()
-        self._last = -1
+        self._bar = tqdm(desc=label, total=None, unit="tick", file=sys.stderr,
+                         disable=not self.enabled, dynamic_ncols=True, leave=True)
 
     def __call__(self, done: int, total: int) -> None:
         if not self.enabled:
             return
-        pct = int(100 * done / max(total, 1))
-        if pct == self._last and done != total:
-            return
-        self._last = pct
-        filled = int(self.width * done / max(total, 1))
-        elapsed = time.perf_counter() - self.start
-        sys.stderr.write(f"\r{self.label:<24} [{'#' * filled}{'.' * (self.width - filled)}] "
-                         f"{pct:3d}% {elapsed:5.1f}s")
-        if done == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        if self._bar.total != total:
+            self._bar.total = total
+        self._bar.update(done - self._bar.n)
+        if done >= total:
+            self._bar.close()
 
 
 def _run_one(scenario, controller: str, progress: bool | None):
@@ -148,6 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bag_commands(sub)
     from .warmup import add_parser as add_warmup
     add_warmup(sub)
+    from .sweep import add_parser as add_sweep
+    add_sweep(sub)
     return parser
 
 

@@ -116,3 +116,82 @@ def plot_comparison(path: Path, runs: dict, names, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- sweeps
+def plot_sweep_boxes(path: Path, rows, controllers, metrics) -> None:
+    """One box plot per metric over the sweep's samples, a box per controller (finished,
+    bounded runs with a value; the count of the others is written under each box)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 4.2), squeeze=False)
+    for ax, metric in zip(axes[0], metrics):
+        data, labels = [], []
+        for controller in controllers:
+            mine = [r for r in rows if r["controller"] == controller]
+            values = [r[metric] for r in mine if r["status"] == "ok" and r["bounded"]
+                      and r.get(metric) is not None]
+            data.append(values or [np.nan])
+            labels.append(f"{controller}\n({len(mine) - len(values)} none)")
+        ax.boxplot(data, showfliers=True)
+        ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=7)
+        ax.set_title(metric, fontsize=9)
+    fig.suptitle("sweep: per controller (none: failed, unbounded or never settled)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_sweep_influence(path: Path, rows, key_x: str, key_y: str, controller: str) -> None:
+    """``controller``'s RMSE over the two most influential varied parameters: successful runs
+    coloured by RMSE, the others as red crosses."""
+    plt = _pyplot()
+    from ..core.sweep.stats import succeeded
+    mine = [r for r in rows if r["controller"] == controller]
+    good = [r for r in mine if succeeded(r) and r.get("rmse") is not None]
+    bad = [r for r in mine if r not in good]
+    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    if good:
+        points = ax.scatter([r[key_x] for r in good], [r[key_y] for r in good],
+                            c=[r["rmse"] for r in good], cmap="viridis", s=22)
+        fig.colorbar(points, ax=ax, label="rmse")
+    if bad:
+        ax.scatter([r[key_x] for r in bad], [r[key_y] for r in bad], marker="x", color="red",
+                   label="failed, unbounded or not settled")
+        ax.legend(loc="best", fontsize=8)
+    ax.set_xlabel(key_x, fontsize=8)
+    ax.set_ylabel(key_y, fontsize=8)
+    ax.set_title(f"{controller}: rmse over the two most influential parameters", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_gain_grid(path: Path, points, keys, controller: str) -> None:
+    """Medians over a gain grid of one or two keys: settling time (5 % band) and saturation
+    fraction, as heat maps (two keys) or curves (one)."""
+    plt = _pyplot()
+    metrics = ("settling_5pct_s", "saturation_fraction", "rmse")
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.6 * len(metrics), 4.0), squeeze=False)
+    for ax, metric in zip(axes[0], metrics):
+        values = np.array([p[metric] for p in points], dtype=float)
+        values[~np.isfinite(values)] = np.nan          # never settled: blank cell
+        if len(keys) == 1:
+            ax.plot([p[keys[0]] for p in points], values, "o-")
+            ax.set_xlabel(keys[0], fontsize=8)
+        else:
+            xs = sorted({p[keys[1]] for p in points})
+            ys = sorted({p[keys[0]] for p in points})
+            grid = np.full((len(ys), len(xs)), np.nan)
+            for p, v in zip(points, values):
+                grid[ys.index(p[keys[0]]), xs.index(p[keys[1]])] = v
+            image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+            ax.set_xticks(range(len(xs)), [f"{x:.3g}" for x in xs], fontsize=7)
+            ax.set_yticks(range(len(ys)), [f"{y:.3g}" for y in ys], fontsize=7)
+            ax.set_xlabel(keys[1], fontsize=8)
+            ax.set_ylabel(keys[0], fontsize=8)
+            fig.colorbar(image, ax=ax)
+        ax.set_title(f"{metric} (median; blank: never)", fontsize=9)
+    fig.suptitle(f"{controller} over the gain grid", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

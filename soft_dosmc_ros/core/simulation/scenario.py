@@ -7,7 +7,8 @@ The file has a shared ``/**`` section (``scenario``, ``arm``) and one section pe
     controller_node:  controller (which law), dosmc / gc_pid / ismc gains
     pressure_node:    pressure (base pressure)
     reference_node:   reference schedule
-    sim_plant_node:   plant (true-arm scale factors, integrator, disturbance, regulator, mocap)
+    sim_plant_node:   plant (true-arm scale factors: mass, stiffness, damping, length,
+                      chamber_area; integrator, disturbance, regulator, mocap, initial_q)
 
 Nodes read their own section plus ``/**`` with ``--params-file``; :func:`load_scenario` reads
 all of them, so the offline run and the node graph can never disagree. Sections of other
@@ -115,9 +116,14 @@ def _mocap_input(section: Section) -> MocapInput:
                       str(topics.get("mocap_rigid_bodies", default.rigid_bodies_topic)))
 
 
+#: ``plant.scale`` factors, true arm / nominal model (1.0 when absent)
+PLANT_SCALE_KEYS = ("mass", "stiffness", "damping", "length", "chamber_area")
+
+
 @dataclass
 class PlantConfig:
-    """The simulated plant of a scenario (section ``sim_plant_node: plant``)."""
+    """The simulated plant of a scenario (section ``sim_plant_node: plant``); ``scale`` holds
+    every key of :data:`PLANT_SCALE_KEYS`."""
 
     integrator: str = "semi_implicit_euler"
     internal_dt: float = 1e-3
@@ -160,14 +166,33 @@ class Scenario:
         return 1.0 / self.rate_hz
 
     def true_arm(self) -> Arm:
-        """The plant's arm: the nominal one with the scenario's scale factors applied."""
+        """The plant's arm: the nominal one with the scenario's scale factors applied
+        (``chamber_area`` multiplies the ``area_m2`` of every chambered segment: the true
+        chambers make more or less force than the model's pressure map assumes)."""
         params = ros_parameters(self.document)
-        return arm_from_section(Section(params["arm"], "arm"), scale=self.plant.scale)
+        arm = params["arm"]
+        area = self.plant.scale.get("chamber_area", 1.0)
+        if area != 1.0:
+            arm = _with_chamber_area_scaled(arm, area)
+        return arm_from_section(Section(arm, "arm"), scale=self.plant.scale)
 
     def gains_for(self, controller: str) -> dict:
         if controller not in CONTROLLERS:
             raise ConfigError(f"controller: expected one of {list(CONTROLLERS)}, got {controller!r}")
         return dict(self.gains.get("dosmc" if controller == "dosmc_nosat" else controller, {}))
+
+
+def _with_chamber_area_scaled(arm: dict, factor: float) -> dict:
+    """A copy of the ``arm`` mapping with every ``<segment>.chambers.area_m2`` times
+    ``factor`` (anything malformed is left for the arm loader to name)."""
+    arm = dict(arm)
+    for name in arm.get("segments") or ():
+        segment = arm.get(name)
+        chambers = segment.get("chambers") if isinstance(segment, dict) else None
+        area = chambers.get("area_m2") if isinstance(chambers, dict) else None
+        if isinstance(area, (int, float)) and not isinstance(area, bool):
+            arm[name] = {**segment, "chambers": {**chambers, "area_m2": area * factor}}
+    return arm
 
 
 def _section(document: dict, node: str) -> dict:
@@ -262,8 +287,7 @@ def _plant(section: Section, arm: Arm) -> PlantConfig:
     rate = section.float("internal_rate_hz", 1000.0, min=10.0, max=100000.0)
     disturbance = section.str("disturbance", "none", choices=("none", "paper"))
     scale_section = section.section("scale", optional=True)
-    scale = {key: scale_section.float(key, 1.0, positive=True)
-             for key in ("mass", "stiffness", "damping", "length")}
+    scale = {key: scale_section.float(key, 1.0, positive=True) for key in PLANT_SCALE_KEYS}
     scale_section.finish()
     initial = None
     if section.has("initial_q"):
