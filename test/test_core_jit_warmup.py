@@ -55,3 +55,36 @@ def test_warmup_of_one_scenario_and_a_missing_file():
     assert "circle_tracking" not in one.stdout
     missing = warmup(str(REPO / "config" / "no_such.yaml"))
     assert missing.returncode == 1 and "no such scenario file" in missing.stderr
+
+
+def test_two_lanes_split_the_workload_without_losing_or_repeating_a_step():
+    """--jobs 2: every step but the scenario loads runs in exactly one lane (loads in both,
+    first, since the other steps read what they loaded), lane 0 runs the model steps before
+    the Python loops, lane 1 the laws and estimators before the fused loops."""
+    from soft_dosmc_ros.cli.warmup import lane_steps
+
+    labels = []
+    for name in ("a", "b"):
+        labels.append(f"{name}: load")
+        for controller in ("dosmc", "gc_pid"):
+            labels += [f"{name}: run_closed_loop {controller} (kernel)",
+                       f"{name}: run_closed_loop {controller} (python)",
+                       f"{name}: {controller} on message arrays"]
+        labels.append(f"{name}: Arm API")
+    labels.append("velocity estimators")
+    steps = [(label, object()) for label in labels]
+    lanes = [[label for label, _ in lane_steps(steps, lane)] for lane in (0, 1)]
+    loads = ["a: load", "b: load"]
+    for lane in lanes:
+        assert lane[:2] == loads
+    rest = [sorted(lane[2:]) for lane in lanes]
+    assert sorted(rest[0] + rest[1]) == sorted(set(labels) - set(loads))
+    assert not set(rest[0]) & set(rest[1])
+    zero, one = lanes[0][2:], lanes[1][2:]
+    assert zero[:2] == ["a: Arm API", "b: Arm API"]
+    assert all(label.endswith("(python)") for label in zero[2:])
+    assert all(label.endswith("(kernel)") for label in one[-4:])
+    assert "velocity estimators" in one and "a: dosmc on message arrays" in one
+    # the calls travel with their labels
+    calls = dict(steps)
+    assert all(call is calls[label] for lane in (0, 1) for label, call in lane_steps(steps, lane))

@@ -1,7 +1,7 @@
 """``soft-dosmc warmup``: compile (or load from the cache) every numba kernel of the core.
 
     soft-dosmc warmup [SCENARIO ...] [--duration S] [--strict] [--quiet] [--if-needed]
-                      [--top N]
+                      [--top N] [--jobs N]
 
 Runs a short representative workload in this process: every scenario (default: every
 ``config/*.yaml`` of the package) with every controller through ``run_closed_loop`` for
@@ -18,6 +18,14 @@ compiled anything, the ``--top`` kernels that took longest (``jit.CompileClock``
 status 1 when a workload step failed, or with ``--strict`` when a kernel was never called;
 0 otherwise.
 
+Compiling is single-threaded, so with ``--jobs 2`` (the default on a machine with two or more
+cores) the workload is split in two lanes that compile at the same time: this process takes
+the model (the ``Arm`` API) and then the Python loop, a second process the control laws, the
+velocity estimators and then the fused loop, in an order that lets each lane load from the
+cache what the other already compiled. A final pass in this process then runs the whole
+workload once more (loading everything, compiling whatever a lane missed) and writes the
+report; so the result does not depend on how the lanes raced, only the wall time does.
+
 Run it after installing or changing the core, before starting many processes at once
 (``scripts/test.sh`` and ``scripts/main_job.sh`` do): otherwise each process compiles the
 kernels it meets for itself, at the same time as the others.
@@ -31,8 +39,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import pkgutil
+import subprocess
 import sys
 import time
 import traceback
@@ -171,6 +181,35 @@ def workload(scenario_files: Sequence[Path], duration_s: float):
     return steps
 
 
+#: lane of a workload step when it is split in two (``--jobs 2``): 0 = the model and the
+#: Python loop (this process), 1 = laws, estimators and the fused loop (a second process).
+#: A label ending in one of these goes to lane 1; loading a scenario goes to both.
+_LANE_1_ENDINGS = ("on message arrays", "velocity estimators", "(kernel)")
+
+
+def lane_steps(steps, lane: int):
+    """The steps of ``lane`` (0 or 1) in the order that lane runs them: its scenario loads
+    where they were, then lane 0 runs every ``Arm API`` step before the Python loops and
+    lane 1 the laws and estimators before the fused loops (whose callees the other lane has
+    then mostly compiled)."""
+    def is_load(label):
+        return label.endswith(": load")
+
+    def lane_of(label):
+        return 1 if label.endswith(_LANE_1_ENDINGS) else 0
+
+    def rank(label):
+        if lane == 0:
+            return 0 if label.endswith("Arm API") else 1
+        return 1 if label.endswith("(kernel)") else 0
+
+    mine = [(i, label, call) for i, (label, call) in enumerate(steps)
+            if not is_load(label) and lane_of(label) == lane]
+    loads = [(label, call) for label, call in steps if is_load(label)]
+    ordered = sorted(mine, key=lambda item: (rank(item[1]), item[0]))
+    return loads + [(label, call) for _i, label, call in ordered]
+
+
 def _law_with_message_arrays(scenario, controller: str) -> None:
     """One observer and law step on fresh, writable arrays, as controller_node and
     observer_node pass them (arrays copied out of messages). numba compiles another version
@@ -236,20 +275,76 @@ def scenario_key(path: Path) -> str:
     return "scenario:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
+def default_jobs() -> int:
+    """Lanes of a warm-up: 2 when this process may run on two or more cores, else 1."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return 2 if cores >= 2 else 1
+
+
+def _start_lane(files: Sequence[Path], duration_s: float) -> subprocess.Popen:
+    """Lane 1 in a second process, importing this very copy of the package (the cache key
+    includes the kernels' file paths)."""
+    import soft_dosmc_ros
+    root = str(Path(soft_dosmc_ros.__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    cmd = [sys.executable, "-m", f"{PACKAGE}.cli.warmup", "--lane", "1", "--quiet",
+           "--duration", repr(duration_s), *map(str, files)]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def _lane_report(child: subprocess.Popen) -> tuple[dict[str, float], str | None]:
+    """Wait for lane 1; its compile seconds per kernel, or why there are none."""
+    output, _ = child.communicate()
+    for line in reversed(output.splitlines()):
+        if line.startswith(LANE_REPORT):
+            return json.loads(line[len(LANE_REPORT):]), None
+    tail = output.strip().splitlines()[-1:] or ["no output"]
+    return {}, f"status {child.returncode}: {tail[0]}"
+
+
+#: prefix of the last line a lane process prints: JSON of its compile seconds per kernel
+LANE_REPORT = "warmup lane compiled: "
+
+
+def _run_lane(files: Sequence[Path], duration_s: float, lane: int) -> int:
+    """Body of ``--lane K``: run that lane's steps, print :data:`LANE_REPORT`; no marker and
+    no report (the process that started it runs the final pass)."""
+    from ..core import jit
+    clock = jit.CompileClock().__enter__()
+    import_core()
+    steps: list = []
+    _run_step("building the workload", lambda: steps.extend(workload(files, duration_s)))
+    for _label, call in lane_steps(steps, lane):
+        _run_step(_label, call)
+    clock.__exit__(None, None, None)
+    print(LANE_REPORT + json.dumps(clock.seconds), flush=True)
+    return EXIT_OK
+
+
 def warmup_command(scenarios: Sequence[str] | None = None, *,
                    duration_s: float = DEFAULT_DURATION_S, strict: bool = False,
-                   quiet: bool = False, if_needed: bool = False, top: int = 8) -> int:
+                   quiet: bool = False, if_needed: bool = False, top: int = 8,
+                   jobs: int | None = None, lane: int | None = None) -> int:
     t0 = time.perf_counter()
     files = [Path(s) for s in scenarios] if scenarios else default_scenarios()
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
         print(f"error: no such scenario file: {', '.join(missing)}", file=sys.stderr)
         return EXIT_ERROR
+    if lane is not None:
+        return _run_lane(files, duration_s, lane)
     from ..core import jit              # no numba yet
     keys = [scenario_key(f) for f in files]
     if if_needed and jit.warm_marker() is not None and set(keys) <= jit.warmed_keys():
         print(f"warmup: already done for these sources ({jit.warm_marker()})")
         return EXIT_OK
+    jobs = default_jobs() if jobs is None else jobs
+    child = _start_lane(files, duration_s) if jobs >= 2 and files else None
     clock = jit.CompileClock().__enter__()
     import_failures = import_core()
     t_import = time.perf_counter() - t0
@@ -261,6 +356,22 @@ def warmup_command(scenarios: Sequence[str] | None = None, *,
     steps: list = []
     failures += _run_step("building the workload",
                           lambda: steps.extend(workload(files, duration_s)))
+    lane_seconds: dict[str, float] = {}
+    if child is not None:
+        # lane 0 here while lane 1 runs beside it; their failures are the final pass's too
+        try:
+            for label, call in lane_steps(steps, 0):
+                _run_step(label, call)
+            t_lane0 = time.perf_counter() - t0
+            lane_seconds, lane_error = _lane_report(child)
+        finally:
+            if child.poll() is None:         # interrupted here: never leave the lane running
+                child.kill()
+                child.wait()
+        print(f"lanes: 2 processes compiled side by side ({t_lane0:.1f} s here, "
+              f"{time.perf_counter() - t0:.1f} s until both ended"
+              + (f"; the second lane failed ({lane_error}), this pass compiles its part"
+                 if lane_error else "") + "); final pass:")
     for label, call in steps:
         t_step = time.perf_counter()
         failed = _run_step(label, call)
@@ -286,16 +397,21 @@ def warmup_command(scenarios: Sequence[str] | None = None, *,
               + ", ".join(s.name for s in by_status["unused"]))
     if not_nopython:
         print(f"not in nopython mode: {', '.join(not_nopython)}")
-    if clock.seconds:
-        slow = sorted(clock.seconds.items(), key=lambda item: -item[1])
-        print(f"compiling took {sum(clock.seconds.values()):.1f} s; slowest (s, without the "
-              f"kernels compiled inside them): "
+    seconds = dict(clock.seconds)
+    for name, sec in lane_seconds.items():
+        seconds[name] = seconds.get(name, 0.0) + sec
+    if seconds:
+        slow = sorted(seconds.items(), key=lambda item: -item[1])
+        print(f"compiling took {sum(seconds.values()):.1f} s"
+              + (" of both lanes together" if lane_seconds else "")
+              + "; slowest (s, without the kernels compiled inside them): "
               + ", ".join(f"{name.removeprefix('soft_dosmc_ros.core.')} {sec:.1f}"
                           for name, sec in slow[:top]))
     for label, message in failures:
         print(f"failed: {label}: {message}", file=sys.stderr)
     print(f"warmup took {wall:.1f} s ({t_import:.1f} s importing the core; "
-          f"{len(files)} scenarios x {_n_controllers()} controllers, {duration_s:g} s each"
+          f"{len(files)} scenarios x {_n_controllers()} controllers, {duration_s:g} s each; "
+          f"{2 if child is not None else 1} lane{'s' if child is not None else ''}"
           f"{'; ' + str(len(failures)) + ' steps failed' if failures else ''})")
     if failures or not_nopython:
         return EXIT_ERROR
@@ -326,9 +442,14 @@ def add_parser(sub) -> None:
                     help="name this many of the slowest kernels to compile (8)")
     wp.add_argument("--if-needed", action="store_true", dest="if_needed",
                     help="do nothing when a warm-up of these sources and scenarios already ran")
+    wp.add_argument("--jobs", type=int, default=None, choices=(1, 2),
+                    help="compile in 1 or 2 processes side by side (default: 2 on a machine "
+                         "with two or more cores)")
+    wp.add_argument("--lane", type=int, default=None, choices=(0, 1), help=argparse.SUPPRESS)
     wp.set_defaults(handler=lambda a: warmup_command(a.scenarios, duration_s=a.duration,
                                                      strict=a.strict, quiet=a.quiet,
-                                                     if_needed=a.if_needed, top=a.top))
+                                                     if_needed=a.if_needed, top=a.top,
+                                                     jobs=a.jobs, lane=a.lane))
 
 
 def main(argv=None) -> int:
