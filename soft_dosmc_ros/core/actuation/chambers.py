@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from typing import Sequence, Union
 
 import numpy as np
-from scipy.optimize import lsq_linear
 
 from ..errors import ConfigError, DimensionError
 from ..jit import kernel
@@ -367,6 +366,10 @@ class _BoundedSolver:
         p = self.fixed_value.copy()
         if self.mf == 0:
             return p
+        # imported here: scipy.optimize costs every node 0.3 s and 20 MB at start-up, and no
+        # shipped scenario has a polytope map
+        from scipy.optimize import lsq_linear
+
         rhs = np.concatenate([tau - self.tau_fixed, self.eta * base[self.free] / self.scale])
         res = lsq_linear(self.M, rhs, bounds=(self.lb, self.ub), method="bvls")
         x = np.clip(res.x, self.lb, self.ub)

@@ -83,7 +83,6 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 from ..errors import ConfigError, DimensionError
 from ..params import ParamSpec, parse_params
@@ -337,6 +336,8 @@ class KalmanVelocity(VelocityEstimator):
         posterior = np.empty((m, 3, 3))
         closed_loop = np.empty((m, 3, 3))
         b = np.array([[1.0], [0.0], [0.0]])
+        from scipy.linalg import solve_discrete_are   # construction only: not at import
+
         for i in range(m):  # construction only: one Riccati solution per distinct tuning
             prior = solve_discrete_are(f_unit.T, b, self._lambda2[i] * _JERK_Q, np.eye(1))
             k = prior[:, 0] / (prior[0, 0] + 1.0)
@@ -409,6 +410,8 @@ class KalmanVelocity(VelocityEstimator):
     def noise_gain(self, index: int = 0) -> float:
         a = self._closed_loop[index]
         k = self._scaled_gain[index]
+        from scipy.linalg import solve_discrete_lyapunov
+
         covariance = solve_discrete_lyapunov(a, np.outer(k, k))
         return float(np.sqrt(covariance[1, 1])) / self.nominal_dt
 
