@@ -1,5 +1,6 @@
 """numba (LLVM, about 100 MB resident per process) stays out of the processes that need no
-kernel: the recorder, the bag replay, the VTEM driver and its emulator, started for real,
+kernel: the recorder, the bag replay, the reference (it reads the arm's coordinate names from
+its specification, not from a model), the VTEM driver and its emulator, started for real,
 and the bag-reading commands of ``soft-dosmc`` (bag-info, analyze without a scenario,
 compare-runs).
 
@@ -51,9 +52,11 @@ def test_nodes_without_kernels_never_map_llvm(start_node, ros_env, tmp_path):
         replay = start_node("bag_replay_node", name="bag_replay_node", params={
             "bag_replay_node": {"ros__parameters": {"replay": {
                 "bag": str(BAG), "min_subscribers": 1, "wait_for_subscribers_s": 60.0}}}})
+        reference = start_node("reference_node", name="reference_node", params=SCENARIO)
         controller = start_node("controller_node", name="controller_node", params=SCENARIO)
         without = {"vtem_emulator": emulator, "vtem_driver_node": driver,
-                   "recorder_node": recorder, "bag_replay_node": replay}
+                   "recorder_node": recorder, "bag_replay_node": replay,
+                   "reference_node": reference}
         for name, process in {**without, "controller_node": controller}.items():
             assert process.alive(), f"{name} died:\n{process.tail()}"
             print(f"{name}: VmRSS {vm_rss_mb(process.proc.pid):.1f} MB, LLVM "

@@ -4,6 +4,8 @@ Tolerances are named where they are used; finite differences use central steps `
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -354,3 +356,27 @@ def test_solve_square_matches_numpy_and_refuses_a_singular_matrix():
         np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-13, atol=1e-15)
     with pytest.raises(np.linalg.LinAlgError):
         solve_square(np.ones((3, 3)), np.ones(3))
+
+
+def test_arm_spec_names_the_coordinates_as_the_built_arm_does():
+    """ArmSpec.coordinate_names (what reference_node reads, without numba) equals the names
+    of Arm.subarm for every shipped scenario and every choice of segments, and an unknown
+    segment is refused by both."""
+    import itertools
+
+    from soft_dosmc_ros.core.config import Section, read_yaml, ros_parameters
+    from soft_dosmc_ros.core.model import arm_from_section, arm_spec_from_section
+
+    for path in sorted((Path(__file__).resolve().parents[1] / "config").glob("*.yaml")):
+        arm_params = ros_parameters(read_yaml(path))["arm"]
+        spec = arm_spec_from_section(Section(arm_params, "arm"))
+        arm = arm_from_section(Section(arm_params, "arm"))
+        assert spec.coordinate_names() == arm.coordinate_names, path.name
+        names = arm.segment_names
+        for r in range(1, len(names) + 1):
+            for subset in itertools.combinations(names, r):
+                assert spec.coordinate_names(subset) == arm.subarm(subset).coordinate_names
+        with pytest.raises(ValueError, match="no_such"):
+            spec.coordinate_names(["no_such"])
+        with pytest.raises(ValueError, match="no_such"):
+            arm.subarm(["no_such"])

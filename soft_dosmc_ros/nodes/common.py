@@ -673,6 +673,18 @@ class SoftArmNode(Node):
         segments = scenario.str_list("controlled_segments", list(arm.segment_names))
         return arm, rate_hz, arm.subarm(segments)
 
+    def scenario_coordinates(self) -> tuple[float, tuple[str, ...]]:
+        """``(rate_hz, controlled coordinate names)`` from the shared ``/**`` section, as
+        :meth:`scenario_arm` gives them, without building the model (no numba in a node
+        that needs only the names)."""
+        from ..core.config import Section
+        from ..core.model import arm_spec_from_section
+        spec = arm_spec_from_section(Section(self.param_tree("arm"), "arm"))
+        scenario = Section(self.param_tree("scenario"), "scenario")
+        rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
+        segments = scenario.str_list("controlled_segments", list(spec.segment_names))
+        return rate_hz, spec.coordinate_names(segments)
+
     def params(self, prefix: str) -> dict:
         """The currently applied values of a ``declare_specs`` group."""
         return dict(self._groups[prefix].values)

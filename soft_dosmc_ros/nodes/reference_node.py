@@ -61,8 +61,8 @@ class ReferenceNode(SoftArmNode):
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
         reject_unknown_groups(self, GROUPS)
-        arm, self.rate_hz, controlled = self.scenario_arm()
-        controlled = list(controlled.coordinate_names)
+        self.rate_hz, controlled = self.scenario_coordinates()      # no model, no numba
+        controlled = list(controlled)
         self.schedule = load_reference(Section(self.param_tree("reference"), "reference"))
         if list(self.schedule.coordinates) != controlled:
             raise ConfigError(f"reference.coordinates: expected {controlled} (the controlled "

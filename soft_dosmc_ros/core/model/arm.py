@@ -25,7 +25,6 @@ arrays that describe the arm.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -34,49 +33,10 @@ from numpy.polynomial.legendre import leggauss
 from ..errors import DimensionError
 from . import ik as _ik
 from . import kernels as _k
+from .spec import ChamberSpec, SegmentSpec, rigid_inverse, rotation_rpy  # noqa: F401 (API)
 from .terms import ModelTerms
 
 _TRACKED_ALL = [0, 1, 3]   # columns of the 4x4 transform: R e_x, R e_y, position
-
-
-@dataclass(frozen=True)
-class ChamberSpec:
-    """Chamber layout of a pneumatically actuated segment (SI units)."""
-
-    count: int
-    radius_m: float
-    azimuths_rad: np.ndarray
-    area_m2: float
-    p_max_pa: np.ndarray
-    p_min_pa: np.ndarray
-
-
-@dataclass(frozen=True)
-class SegmentSpec:
-    """One PCC segment. ``stiffness``/``damping`` are per coordinate, shape (k,)."""
-
-    name: str
-    length_m: float
-    reference_radius_m: float
-    mass_kg: float
-    cross_section_radius_m: float
-    extensible: bool
-    stiffness: np.ndarray
-    damping: np.ndarray
-    actuation: str = "passive"                   # "direct" | "chambers" | "passive"
-    tau_max: np.ndarray | None = None            # direct actuation limits, (k,)
-    chambers: ChamberSpec | None = None
-    rigid_body: str = ""
-    marker_in_tip: np.ndarray = field(default_factory=lambda: np.eye(4))
-
-    @property
-    def k(self) -> int:
-        return 3 if self.extensible else 2
-
-    @property
-    def coordinate_names(self) -> tuple[str, ...]:
-        suffix = ("dx", "dy", "dl")[: self.k]
-        return tuple(f"{self.name}_{s}" for s in suffix)
 
 
 class NodeKinematics(NamedTuple):
@@ -99,25 +59,6 @@ class IKResult(NamedTuple):
 
     q: np.ndarray
     residual: np.ndarray
-
-
-def rotation_rpy(rpy) -> np.ndarray:
-    """Rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` from roll, pitch, yaw in rad."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def rigid_inverse(T: np.ndarray) -> np.ndarray:
-    """Inverse of homogeneous transforms ``(..., 4, 4)`` (rotation transposed)."""
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
 
 
 class Arm:

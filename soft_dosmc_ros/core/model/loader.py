@@ -40,7 +40,7 @@ import numpy as np
 
 from ..config import Section, read_yaml, ros_parameters
 from ..errors import ConfigError
-from .arm import Arm, ChamberSpec, SegmentSpec, rotation_rpy
+from .spec import ArmSpec, ChamberSpec, SegmentSpec, rotation_rpy
 
 BAR = 1.0e5
 
@@ -121,9 +121,20 @@ def _segment(name: str, section: Section) -> SegmentSpec:
     return spec
 
 
-def arm_from_section(section: Section, *, scale: Mapping[str, float] | None = None) -> Arm:
+def arm_from_section(section: Section, *, scale: Mapping[str, float] | None = None) -> "Arm":
     """Build an arm from the ``arm`` section. ``scale`` multiplies physical parameters
     (keys ``mass``, ``stiffness``, ``damping``, ``length``) to make a perturbed "true" plant."""
+    from .arm import Arm
+
+    spec = arm_spec_from_section(section, scale=scale)
+    return Arm(list(spec.segments), gravity_base=spec.gravity_base,
+               base_in_world=spec.base_in_world, quadrature_points=spec.quadrature_points)
+
+
+def arm_spec_from_section(section: Section, *,
+                          scale: Mapping[str, float] | None = None) -> ArmSpec:
+    """The validated ``arm`` section as an :class:`~.spec.ArmSpec`, without building the
+    model (no kernel, no numba): what :func:`arm_from_section` builds the arm from."""
     names = section.str_list("segments")
     if not names:
         raise ConfigError(f"{section.key('segments')}: expected at least one segment name, got []")
@@ -137,7 +148,8 @@ def arm_from_section(section: Section, *, scale: Mapping[str, float] | None = No
     if scale:
         segments = [_scaled(s, scale) for s in segments]
     gravity_base = base[:3, :3].T @ g_world
-    return Arm(segments, gravity_base=gravity_base, base_in_world=base, quadrature_points=n_quad)
+    return ArmSpec(tuple(segments), gravity_base=gravity_base, base_in_world=base,
+                   quadrature_points=n_quad)
 
 
 def _scaled(seg: SegmentSpec, scale: Mapping[str, float]) -> SegmentSpec:
@@ -149,7 +161,7 @@ def _scaled(seg: SegmentSpec, scale: Mapping[str, float]) -> SegmentSpec:
                    length_m=seg.length_m * scale.get("length", 1.0))
 
 
-def load_arm(source, *, key: str = "arm", node_name: str | None = None) -> Arm:
+def load_arm(source, *, key: str = "arm", node_name: str | None = None) -> "Arm":
     """An :class:`Arm` from a YAML path or a mapping.
 
     ``source`` may be a full ROS 2 parameter file (``/**: ros__parameters: arm: ...``), a
