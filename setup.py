@@ -26,6 +26,7 @@ EXECUTABLES = {
     "bag_replay_node": "soft_dosmc_ros.nodes.bag_replay_node:main",
     "vtem_driver_node": "soft_dosmc_ros.nodes.vtem_driver_node:main",
     "vtem_emulator": "soft_dosmc_ros.drivers.vtem.emulator:main",
+    "shape_viz_node": "soft_dosmc_ros.nodes.shape_viz_node:main",
 }
 
 setup(
@@ -36,6 +37,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/config/rviz", sorted(glob("config/rviz/*"))),
         (f"share/{PACKAGE}/scripts", sorted(glob("scripts/*.sh"))),
     ],
     python_requires=">=3.10",

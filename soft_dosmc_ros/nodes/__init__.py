@@ -38,6 +38,7 @@ NODE_MODULES: dict[str, str] = {
     "chain_container": "soft_dosmc_ros.nodes.chain_container",
     "reference_node": "soft_dosmc_ros.nodes.reference_node",
     "sim_plant_node": "soft_dosmc_ros.nodes.sim_plant_node",
+    "shape_viz_node": "soft_dosmc_ros.nodes.shape_viz_node",
 }
 
 
