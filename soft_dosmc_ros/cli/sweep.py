@@ -26,6 +26,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -72,12 +73,20 @@ def run_sample(base: dict, plan, index: int, bound: float) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------- engines
+def _ignore_interrupts() -> None:
+    """In a pool worker: Ctrl-C reaches the whole process group, but only the parent acts on
+    it (it stops submitting and waits for the samples running), so a worker never dies
+    half-way and the pool stays usable for the shutdown."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class LocalPool:
     """``workers`` processes of this machine (``spawn``); tasks as they finish."""
 
     def __init__(self, workers: int) -> None:
         self.pool = ProcessPoolExecutor(max_workers=workers,
-                                        mp_context=multiprocessing.get_context("spawn"))
+                                        mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=_ignore_interrupts)
         self.name = f"local pool of {workers} worker(s)"
 
     def run(self, tasks):
@@ -392,8 +401,8 @@ def _json_safe(value):
 
 
 def _fmt(value) -> str:
-    if value is None:
-        return "never"
+    if value is None:                    # inf: a failed or unbounded run, or never settled
+        return "inf"
     return f"{value:.4g}"
 
 
@@ -402,7 +411,8 @@ TABLE_METRICS = ("rmse", "settling_5pct_s", "overshoot_pct", "saturation_fractio
 
 def summary_table(summary: dict) -> str:
     """Markdown: per controller the success rate, median / p90 / worst of the main metrics
-    (``never``: a failed or never-settled run in that quantile) and DOSMC's win rate."""
+    (``inf``: a failed or unbounded run, or one that never settled, in that quantile) and
+    DOSMC's paired win rate (a tie, e.g. dosmc_nosat's identical run, counts one half)."""
     cols = ["controller", "runs", "failed", "success"] + \
         [f"{m} med / p90 / worst" for m in TABLE_METRICS] + \
         [f"{summary['reference']} wins ({summary['win_metric']})"]
