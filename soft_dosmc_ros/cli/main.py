@@ -5,6 +5,7 @@
     soft-dosmc bag-info BAG
     soft-dosmc warmup [SCENARIO ...] [--duration S] [--strict]
     soft-dosmc sweep    --scenario FILE --out DIR [--samples N] [--vary KEY=SPEC ...] [--resume]
+    soft-dosmc render   BAG_OR_RUN_DIR --scenario FILE --out DIR [--times ... | --every S] [--compare ...]
 
 Each subcommand is a function ``command(...) -> int``; errors are one line on stderr.
 Building the parser imports no model code: ``bag-info`` and the other bag readers never load
@@ -145,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_warmup(sub)
     from .sweep import add_parser as add_sweep
     add_sweep(sub)
+    from .render import add_parser as add_render
+    add_render(sub)
     return parser
 
 
