@@ -364,6 +364,10 @@ def finish_sweep(out_dir: Path, plan, header, *, figures: bool = True) -> int:
     table = summary_table(summary)
     if grid_keys:
         table += "\n\n" + grid_table(summary["grid"][reference], grid_keys, reference)
+    ranked = summary["influence"]["rmse"][:3]
+    if ranked:
+        table += (f"\n\nmost influential on {reference}'s rmse (|Spearman rho|): "
+                  + ", ".join(f"{key} {rho:.2f}" for key, rho in ranked))
     (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
     print(table)
     written = ["samples.csv", "summary.json", "table.md"]
