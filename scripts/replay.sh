@@ -2,7 +2,7 @@
 # scripts/replay.sh - run the estimation/control chain on a bag's mocap over DDS, without launch.
 #
 # Usage
-#   scripts/replay.sh BAG SCENARIO [--controller NAME] [--lockstep] [--rate R] [--record DIR]
+#   scripts/replay.sh BAG SCENARIO [--controller NAME] [--lockstep] [--rate R] [--record DIR] [--viz]
 #                     [--log-dir DIR] [--ready-timeout S] [--wall-timeout S] [--drain S]
 #                     [--start-delay S]
 #
@@ -54,6 +54,8 @@
 #     pressure_command, /diagnostics, and the /soft_arm/reference the controller used (so
 #     `soft-dosmc analyze DIR` works; the replay waits until the recorder has subscribed to
 #     a replayed reference too). DIR must not exist.
+#   * --viz: also shape_viz_node on the bag's time (markers, TF when tf2_msgs exists); with
+#     --record the new bag also gets /soft_arm/markers, /tf and /tf_static.
 #   * Waits until every node logged READY (--ready-timeout, default 30 s each), then until the
 #     replay node logs REPLAY DONE and exits (--wall-timeout, default bag length / R + 60 s,
 #     with --lockstep 4 x bag length + 60 s,
@@ -87,6 +89,7 @@ CONTROLLER=""
 RATE=""
 LOCKSTEP=0
 RECORD=""
+VIZ=0
 LOG_DIR=""
 READY_TIMEOUT=30
 WALL_TIMEOUT=""
@@ -101,6 +104,7 @@ while [[ $# -gt 0 ]]; do
         --rate) [[ $# -ge 2 ]] || die_usage "--rate needs a number"; RATE="$2"; shift 2 ;;
         --lockstep) LOCKSTEP=1; shift ;;
         --record) [[ $# -ge 2 ]] || die_usage "--record needs a DIR"; RECORD="$2"; shift 2 ;;
+        --viz) VIZ=1; shift ;;
         --log-dir) [[ $# -ge 2 ]] || die_usage "--log-dir needs a DIR"; LOG_DIR="$2"; shift 2 ;;
         --ready-timeout) [[ $# -ge 2 ]] || die_usage "--ready-timeout needs seconds"; READY_TIMEOUT="$2"; shift 2 ;;
         --wall-timeout) [[ $# -ge 2 ]] || die_usage "--wall-timeout needs seconds"; WALL_TIMEOUT="$2"; shift 2 ;;
@@ -191,11 +195,13 @@ CHAIN=(pressure_node controller_node observer_node ik_node)
 if [[ "$BAG_HAS_REFERENCE" == 0 ]]; then CHAIN=(reference_node "${CHAIN[@]}"); fi
 NODES=("${CHAIN[@]}")
 if [[ -n "$RECORD" ]]; then NODES=(recorder_node "${NODES[@]}"); fi
+if [[ "$VIZ" == 1 ]]; then NODES+=(shape_viz_node); fi
 REPLAY_TOPICS="$MOCAP_TOPICS"
 if [[ "$BAG_HAS_REFERENCE" == 1 ]]; then REPLAY_TOPICS+=",/soft_arm/reference"; fi
 RECORD_TOPICS="/soft_arm/joint_states,/soft_arm/disturbance_estimate,/soft_arm/control_input"
 RECORD_TOPICS+=",/soft_arm/generalized_forces,/soft_arm/saturation_law"
 RECORD_TOPICS+=",/soft_arm/pressure_command,/soft_arm/reference,/diagnostics"
+if [[ "$VIZ" == 1 ]]; then RECORD_TOPICS+=",/soft_arm/markers,/tf,/tf_static"; fi
 
 declare -A COMMANDS=()
 for node in "${NODES[@]}" bag_replay_node; do

@@ -4,7 +4,7 @@
 #
 # Usage
 #   scripts/run_hardware.sh SCENARIO --vtem HOST[:PORT] [--controller NAME] [--record DIR]
-#                           [--duration S] [--log-dir DIR] [--mocap-timeout S] [--container]
+#                           [--duration S] [--log-dir DIR] [--mocap-timeout S] [--container] [--viz]
 #   scripts/run_hardware.sh SCENARIO --emulate [--controller NAME] [--record DIR] ...
 #
 # Contract
@@ -27,6 +27,8 @@
 #     difference was within the spread of its load.
 #   * --emulate also gives pressure_node's stale-input vent and the driver's watchdog 0.5 s
 #     (80 / 100 ms on the arm): a loaded 2-core machine running the whole loop stalls longer.
+#   * --viz: also shape_viz_node (markers, TF when tf2_msgs exists), started before
+#     reference_node; with --record the bag also gets /soft_arm/markers, /tf, /tf_static.
 #   * Runs for --duration seconds (default: until Ctrl-C). On Ctrl-C, SIGTERM or when any
 #     node dies it stops everything; the driver's shutdown vents all chambers, waits for
 #     them to exhaust and switches regulation off before it exits.
@@ -39,7 +41,7 @@ SCRIPT_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 
 usage() { sed -n '5,7p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
 SCENARIO="" VTEM="" EMULATE=0 CONTROLLER="" RECORD="" DURATION="" LOG_DIR="" MOCAP_TIMEOUT=5
-CONTAINER=0
+CONTAINER=0 VIZ=0
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --vtem) VTEM="${2:?--vtem needs HOST[:PORT]}"; shift 2 ;;
@@ -50,6 +52,7 @@ while [[ $# -gt 0 ]]; do
         --log-dir) LOG_DIR="${2:?}"; shift 2 ;;
         --mocap-timeout) MOCAP_TIMEOUT="${2:?}"; shift 2 ;;
         --container) CONTAINER=1; shift ;;
+        --viz) VIZ=1; shift ;;
         -h|--help) usage ;;
         -*) sdr_log "unknown option: $1"; usage ;;
         *) SCENARIO="$1"; shift ;;
@@ -157,6 +160,7 @@ if [[ -n "$RECORD" ]]; then
     topics="/diagnostics,/soft_arm/joint_states,/soft_arm/reference,/soft_arm/disturbance_estimate"
     topics+=",/soft_arm/control_input,/soft_arm/generalized_forces,/soft_arm/saturation_law"
     topics+=",/soft_arm/pressure_command,/soft_arm/pressure_measured,$MOCAP_TOPICS"
+    if [[ "$VIZ" == 1 ]]; then topics+=",/soft_arm/markers,/tf,/tf_static"; fi
     start recorder_node --ros-args -p "recorder.output:=$RECORD" -p "recorder.topics:=[$topics]"
 fi
 start vtem_driver_node --ros-args --params-file "$SCENARIO" --params-file \
@@ -178,6 +182,7 @@ else
 fi
 # Last: the schedule starts at the reference's first tick, i.e. once the loop is running
 # (node start-up takes seconds; started first, an 8 s step could pass before the controller).
+if [[ "$VIZ" == 1 ]]; then start shape_viz_node --ros-args --params-file "$SCENARIO"; fi
 start reference_node --ros-args --params-file "$SCENARIO"
 sdr_log "running on VTEM $HOST:$PORT; Ctrl-C stops and vents"
 deadline=""

@@ -3,7 +3,7 @@
 #
 # Usage
 #   scripts/run_sim.sh SCENARIO [--controller NAME] [--duration S] [--lockstep] [--container]
-#                      [--record DIR] [--log-dir DIR] [--ready-timeout S] [--wall-timeout S]
+#                      [--record DIR] [--viz] [--log-dir DIR] [--ready-timeout S] [--wall-timeout S]
 #
 # Contract
 #   * First `soft-dosmc warmup --if-needed SCENARIO` (scripts/lib.sh::sdr_warmup, log
@@ -28,6 +28,9 @@
 #     SIM DONE and exits (or after --wall-timeout, default 600 s, which is a failure).
 #     Realtime (default): the run lasts --duration wall seconds (default scenario.duration_s).
 #     --duration is passed to the plant as plant.duration_s in both modes.
+#   * --viz: also shape_viz_node (markers on /soft_arm/markers, TF when tf2_msgs exists),
+#     started with the first group; with --record the bag also gets /soft_arm/markers, /tf
+#     and /tf_static, so Foxglove shows the arm moving.
 #   * Waits until every node logged READY (--ready-timeout, default 30 s, counted for each
 #     group of nodes started together).
 #   * Ctrl-C / SIGTERM stop the run early (exit status 130 / 143 unless a node failed).
@@ -57,6 +60,7 @@ DURATION=""
 LOCKSTEP=0
 CONTAINER=0
 RECORD=""
+VIZ=0
 LOG_DIR=""
 READY_TIMEOUT=30
 WALL_TIMEOUT=600
@@ -69,6 +73,7 @@ while [[ $# -gt 0 ]]; do
         --duration) [[ $# -ge 2 ]] || die_usage "--duration needs seconds"; DURATION="$2"; shift 2 ;;
         --lockstep) LOCKSTEP=1; shift ;;
         --container) CONTAINER=1; shift ;;
+        --viz) VIZ=1; shift ;;
         --record) [[ $# -ge 2 ]] || die_usage "--record needs a DIR"; RECORD="$2"; shift 2 ;;
         --log-dir) [[ $# -ge 2 ]] || die_usage "--log-dir needs a DIR"; LOG_DIR="$2"; shift 2 ;;
         --ready-timeout) [[ $# -ge 2 ]] || die_usage "--ready-timeout needs seconds"; READY_TIMEOUT="$2"; shift 2 ;;
@@ -116,6 +121,7 @@ else
     NODES=(reference_node pressure_node controller_node observer_node ik_node sim_plant_node)
 fi
 if [[ -n "$RECORD" ]]; then NODES=(recorder_node "${NODES[@]}"); fi
+if [[ "$VIZ" == 1 ]]; then NODES+=(shape_viz_node); fi
 
 declare -A COMMANDS=()
 for node in "${NODES[@]}"; do
@@ -198,6 +204,7 @@ node_overrides() {   # NAME:=VALUE parameter overrides of one node, one per line
             topics+=",/soft_arm/pressure_command,/soft_arm/pressure_measured"
             topics+=",/soft_arm/ground_truth/joint_states,/soft_arm/ground_truth/disturbance"
             if [[ "$MOCAP_TOPICS" != "-" ]]; then topics+=",$MOCAP_TOPICS"; fi
+            if [[ "$VIZ" == 1 ]]; then topics+=",/soft_arm/markers,/tf,/tf_static"; fi
             set+=("recorder.output:=\"$RECORD\"" "recorder.topics:=[${topics}]") ;;
     esac
     if (( ${#set[@]} )); then printf '%s\n' "${set[@]}"; fi

@@ -204,9 +204,20 @@ def analyze_command(bag: str, out: str, *, scenario: str | None = None,
     write_timeseries_csv(out_dir / "timeseries.csv",
                          {k: v for k, v in s.items() if k in ("time", "q", "q_d", "tau", "d",
                                                              "d_hat")}, run["names"], 0)
-    plot_series = {k: v for k, v in s.items() if k != "pressure_cmd"}
-    plot_run(out_dir / "run.png", plot_series, run["names"], f"{Path(bag).name}",
-             is_pressure=False)
+    # Title: what ran and where the figure comes from (not the bag directory's name, "bag").
+    plot_series, limits, is_pressure, scenario_name = dict(s), None, False, "scenario not given"
+    if scenario is not None:
+        from ..core.simulation.scenario import load_scenario
+        loaded = load_scenario(scenario)
+        scenario_name = loaded.name
+        is_pressure = any(seg.actuation == "chambers" for seg in loaded.arm.segments)
+        limits = (loaded.arm.actuation.input_lower, loaded.arm.actuation.input_upper)
+    if "pressure_time" in plot_series:
+        plot_series["pressure_time"] = plot_series["pressure_time"] - t0
+    q_source = "ground truth" if run["q_topic"] == TOPICS["truth"] else "estimate"
+    plot_run(out_dir / "run.png", plot_series, run["names"],
+             f"{scenario_name}: {metrics['controller']} (bag {bag}, q from the {q_source})",
+             is_pressure=is_pressure, pressure_limits=limits, steps=steps)
     print(markdown_table([summary_row(metrics)]))
     if lat.size:
         print(f"latency mocap stamp -> pressure command: p50 {metrics['latency_ms']['p50']:.2f} ms, "

@@ -69,6 +69,12 @@ def _run_one(scenario, controller: str, progress: bool | None):
     return result, metrics
 
 
+def _input_limits(scenario):
+    """``(lower, upper)`` of every actuator input of the scenario's arm (Pa for chambers)."""
+    act = scenario.arm.actuation
+    return act.input_lower, act.input_upper
+
+
 def simulate_command(scenario_path: str, controller: str | None, out: str, *,
                      overwrite: bool = False, progress: bool | None = None) -> int:
     from ..core.simulation.metrics import markdown_table, summary_row
@@ -83,7 +89,8 @@ def simulate_command(scenario_path: str, controller: str | None, out: str, *,
     write_json(out_dir / "metrics.json", metrics)
     is_pressure = any(s.actuation == "chambers" for s in scenario.arm.segments)
     plot_run(out_dir / "run.png", result.series, names,
-             f"{scenario.name}: {controller}", is_pressure=is_pressure)
+             f"{scenario.name}: {controller} (offline simulation)", is_pressure=is_pressure,
+             pressure_limits=_input_limits(scenario))
     print(markdown_table([summary_row(metrics)]))
     print(f"wrote {out_dir}/timeseries.csv, metrics.json, run.png "
           f"({metrics['wall_time_s']:.2f} s wall, {metrics['real_time_factor']:.1f}x real time)")
@@ -94,25 +101,34 @@ def compare_command(scenario_path: str, out: str, *, controllers=None, overwrite
                     progress: bool | None = None) -> int:
     from ..core.simulation.metrics import markdown_table, summary_row
     from ..core.simulation.scenario import load_scenario
+    from ..viz.strobe import windows
+    from .render import plot_strobe, shape_run_from_series
     from .report import plot_comparison, plot_run, prepare_out_dir, write_json
     scenario = load_scenario(scenario_path)
     controllers = list(controllers or _controllers())
     out_dir = prepare_out_dir(out, overwrite)
-    all_metrics, series = {}, {}
+    all_metrics, series, shapes = {}, {}, []
     is_pressure = any(s.actuation == "chambers" for s in scenario.arm.segments)
     for controller in controllers:
         result, metrics = _run_one(scenario, controller, progress)
         all_metrics[controller] = metrics
         series[controller] = result.series
         plot_run(out_dir / f"run_{controller}.png", result.series, result.coordinate_names,
-                 f"{scenario.name}: {controller}", is_pressure=is_pressure)
+                 f"{scenario.name}: {controller} (offline simulation)", is_pressure=is_pressure,
+                 pressure_limits=_input_limits(scenario))
+        shapes.append(shape_run_from_series(controller, result.series, result.full_names,
+                                            result.coordinate_names))
     write_json(out_dir / "metrics.json", all_metrics)
     plot_comparison(out_dir / "comparison.png", series, scenario.controlled.coordinate_names,
                     f"{scenario.name}: controllers compared")
+    # the arm's shape, one row per controller (soft-dosmc render's figure)
+    plot_strobe(out_dir / "strobe.png", shapes, scenario.arm,
+                windows(shapes[0].time, shapes[0].q_d), title=f"{scenario.name}: offline")
     table = markdown_table([summary_row(m) for m in all_metrics.values()])
     (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
     print(table)
-    print(f"wrote {out_dir}/metrics.json, table.md, comparison.png, run_<controller>.png")
+    print(f"wrote {out_dir}/metrics.json, table.md, comparison.png, strobe.png, "
+          "run_<controller>.png")
     return EXIT_OK
 
 

@@ -59,11 +59,20 @@ def _pyplot():
 
 
 def plot_run(path: Path, series: dict, names, title: str, *, pressure_unit: str = "bar",
-             is_pressure: bool = True) -> None:
-    """Configuration vs reference, inputs, observer error and saturation law (paper figs 2-4, 10)."""
+             is_pressure: bool = True, pressure_limits=None, steps=None) -> None:
+    """Configuration vs reference, inputs, disturbance and its estimate, saturation law
+    (paper figs 2-4, 10).
+
+    ``pressure_limits``: ``(lower, upper)`` per chamber (Pa), drawn dashed in each chamber's
+    colour; ``series["pressure_time"]``, when present, is the time axis of
+    ``pressure_cmd`` (a bag's commands have their own). ``steps``: reference step times (s),
+    marked on every panel; by default found in ``q_d`` (isolated jumps only)."""
+    from ..viz.strobe import reference_steps
     plt = _pyplot()
     t = series["time"]
-    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    if steps is None:
+        steps = reference_steps(t, series["q_d"])
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10.5), sharex=True)
     for i, n in enumerate(names):
         line, = axes[0].plot(t, series["q"][:, i], label=n)
         axes[0].plot(t, series["q_d"][:, i], "--", color=line.get_color(), lw=1)
@@ -71,23 +80,47 @@ def plot_run(path: Path, series: dict, names, title: str, *, pressure_unit: str 
     axes[0].legend(loc="best", fontsize=8)
     if is_pressure and "pressure_cmd" in series:
         scale = 1e-5 if pressure_unit == "bar" else 1.0
+        tp = series.get("pressure_time", t)
         for j in range(series["pressure_cmd"].shape[1]):
-            axes[1].plot(t, series["pressure_cmd"][:, j] * scale, label=f"p{j + 1}")
-        axes[1].set_ylabel(f"pressure command ({pressure_unit})")
+            line, = axes[1].plot(tp, series["pressure_cmd"][:, j] * scale, lw=1.1,
+                                 label=f"p{j + 1}")
+            if pressure_limits is not None:
+                for bound in (pressure_limits[0][j], pressure_limits[1][j]):
+                    axes[1].axhline(bound * scale, ls=(0, (4, 3)), lw=0.8,
+                                    color=line.get_color())
+        axes[1].set_ylabel(f"pressure command ({pressure_unit})"
+                           + ("\ndashed: limits" if pressure_limits is not None else ""))
     else:
         for i, n in enumerate(names):
             axes[1].plot(t, series["tau"][:, i], label=n)
         axes[1].set_ylabel("tau (N m)")
-    axes[1].legend(loc="best", fontsize=8)
-    if "d" in series and "d_hat" in series:
+    axes[1].legend(loc="best", fontsize=8, ncol=2)
+    if "d_hat" in series:
         for i, n in enumerate(names):
-            axes[2].plot(t, series["d"][:, i] - series["d_hat"][:, i], label=n)
-        axes[2].set_ylabel("d - d_hat")
-        axes[2].set_yscale("symlog", linthresh=1.0)
+            color = f"C{i}"
+            if "d" in series:
+                axes[2].plot(t, series["d"][:, i], color=color, lw=1.4, label=f"d {n}")
+            axes[2].plot(t, series["d_hat"][:, i], "--", color=color, lw=1.0,
+                         label=f"d_hat {n}")
+        if "d" in series:
+            err = axes[2].twinx()
+            for i, n in enumerate(names):
+                err.plot(t, series["d"][:, i] - series["d_hat"][:, i], color=f"C{i}", lw=0.5,
+                         alpha=0.5)
+            err.set_ylabel("d - d_hat (thin, right)", fontsize=8)
+            err.tick_params(labelsize=7)
+        axes[2].set_ylabel("d (solid), d_hat (dashed)")
+        axes[2].legend(loc="best", fontsize=7, ncol=2)
     for i, n in enumerate(names):
         axes[3].plot(t, series["zeta"][:, i], label=n)
     axes[3].set_ylabel("zeta (16)")
     axes[3].set_xlabel("time (s)")
+    for ax in axes:
+        for step in steps:
+            ax.axvline(step, color="0.35", ls=":", lw=1.0)
+    if steps:
+        axes[0].text(steps[0], 1.0, " reference step", transform=axes[0].get_xaxis_transform(),
+                     va="bottom", fontsize=7, color="0.35")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
