@@ -38,6 +38,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
         (f"share/{PACKAGE}/config/rviz", sorted(glob("config/rviz/*"))),
+        (f"share/{PACKAGE}/config/foxglove", sorted(glob("config/foxglove/*"))),
         (f"share/{PACKAGE}/scripts", sorted(glob("scripts/*.sh"))),
     ],
     python_requires=">=3.10",
