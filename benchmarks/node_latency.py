@@ -294,7 +294,7 @@ class Window:
 
 
 def processes(chain: str, container: bool, scenario_file: str, overrides: Path,
-              empty_params: Path) -> list[tuple[str, list[str]]]:
+              empty_params: Path, viz: bool = False) -> list[tuple[str, list[str]]]:
     """(role, command) of every process of a chain's graph, in start order."""
     real_args = ["--ros-args", "--params-file", scenario_file, "--params-file", str(overrides)]
     relay = resolve_executable("demo_echo_node")
@@ -309,6 +309,8 @@ def processes(chain: str, container: bool, scenario_file: str, overrides: Path,
     else:
         out += [(ROLES[EMPTY_CHAIN[name]], relay + ["--relay", name] + relay_args)
                 for name in EMPTY_CHAIN]
+    if viz:   # the marker node (issue 15) beside either chain, at its default 30 Hz
+        out.append(("shape viz", resolve_executable("shape_viz_node") + real_args))
     out.append(("plant", resolve_executable("sim_plant_node") + real_args))
     return out
 
@@ -337,7 +339,7 @@ def run_window(chain: str, index: int, args, probe: Probe, env: dict, logs: Path
         while probe.others() and time.time() < deadline:   # the previous graph has gone
             time.sleep(0.1)
         for role, cmd in processes(chain, args.container, args.scenario, overrides,
-                                   empty_params):
+                                   empty_params, viz=args.viz):
             log = log_path(role).open("w")
             files.append(log)
             procs[role] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
@@ -548,7 +550,8 @@ def print_tables(args, scenario, nominal_hz: float, figures: dict, stall_header:
     row("second commands before the next frame (late answers)",
         {c: f[c].extra for c in chains}, str)
     roles = ["plant", "reference"] + [r for r in ("ik", "observer", "controller", "pressure",
-                                                  "chain container") if r in f[chains[0]].cpu]
+                                                  "chain container", "shape viz")
+                                      if r in f[chains[0]].cpu]
     for role in roles:
         row(f"CPU {role}", {c: f[c].cpu[role] / f[c].seconds * 100.0 for c in chains}, core)
     row("CPU chain nodes", {c: sum(v for r, v in f[c].cpu.items() if r in CHAIN_ROLES)
@@ -594,6 +597,8 @@ def main(argv=None) -> int:
                         help="windows per chain, alternating which chain goes first")
     parser.add_argument("--host-stalls", action=argparse.BooleanOptionalAction, default=True,
                         help="run host_stalls.py --method wakeup alongside (default on)")
+    parser.add_argument("--viz", action="store_true",
+                        help="also run shape_viz_node (30 Hz markers) and print its CPU")
     parser.add_argument("--start-timeout", type=float, default=120.0,
                         help="longest wait for a graph's first commands, s")
     args = parser.parse_args(argv)
