@@ -7,7 +7,8 @@
 # --if-needed: once per machine and core version), starts every node with scripts/run_sim.sh
 # in lockstep (deterministic, faster than real time; --realtime: on the wall clock), records
 # the run to an MCAP bag, then prints the metrics table and writes the figures computed from
-# the bag alone (soft-dosmc analyze). Each controller's run goes to RUNS/NAME (default
+# the bag alone (soft-dosmc analyze, and the stroboscopic view of the arm, soft-dosmc render,
+# to RUNS/NAME/strobe). Each controller's run goes to RUNS/NAME (default
 # runs/dosmc); when runs of other controllers exist, a comparison table of all of them follows.
 # Exit status: non-zero if a node failed, the run did not finish, or the analysis failed.
 set -o errexit -o nounset -o pipefail
@@ -44,6 +45,8 @@ bash "$root/scripts/run_sim.sh" "$scenario" --controller "$controller" $mode \
   --record "$out/bag" --log-dir "$out/logs"
 echo "== metrics computed from the bag $out/bag"
 soft-dosmc analyze "$out/bag" --scenario "$scenario" --out "$out/analysis" --overwrite
+echo "== the arm's shape over the run (stroboscopic figure, from the bag)"
+soft-dosmc render "$out/bag" --scenario "$scenario" --out "$out/strobe" --overwrite
 mapfile -t others < <(find "$runs" -mindepth 3 -maxdepth 3 -path '*/analysis/metrics.json' | sort)
 if [ "${#others[@]}" -gt 1 ]; then
   echo "== all runs in $runs"
