@@ -447,3 +447,50 @@ def test_flow_control_configuration_errors_exit_2(tmp_path, start_node):
                           ["replay.confirm_topics", re.escape("'/x:many'")]),
     }
     assert_exit_2(start_node, cases)
+
+
+def test_stop_records_what_dds_delivered_but_the_executor_had_not_run(tmp_path, ros_domain):
+    """A recorder that fell behind (here: never spun while 300 messages arrived) records
+    them all when it stops: on_shutdown drains the subscriptions before closing the bag.
+    In-process over real DDS, so the recorder's executor is held still deterministically."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+    from sensor_msgs.msg import JointState
+
+    from soft_dosmc_ros.nodes.common import OUTPUT_QOS
+    from soft_dosmc_ros.nodes.recorder_node import RecorderNode
+
+    context = Context()
+    rclpy.init(context=context, domain_id=ros_domain, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        out = tmp_path / "bag"
+        recorder = RecorderNode(context=context, parameter_overrides=[
+            Parameter("recorder.output", value=str(out)),
+            Parameter("recorder.topics", value=[JOINTS]),
+            Parameter("recorder.discover_period_s", value=0.05)])
+        source = rclpy.create_node("drain_source", context=context)
+        pub = source.create_publisher(JointState, JOINTS, OUTPUT_QOS)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(recorder)
+        deadline = time.monotonic() + 20.0
+        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)             # discovery, then the subscription
+        assert pub.get_subscription_count() == 1, "the recorder never subscribed"
+        n = 150                                              # below both queue depths (200)
+        for i in range(n):
+            msg = JointState(name=["seg1_dx"], position=[float(i)])
+            msg.header.stamp.sec, msg.header.stamp.nanosec = 1_700_000_000, i * MS
+            pub.publish(msg)
+        assert pub.wait_for_all_acked(Duration(seconds=10)), "DDS did not deliver the burst"
+        recorder.on_shutdown()                               # no spin in between
+        source.destroy_node()
+        recorder.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    with quiet_open(out) as bag:
+        values = [m for m in bag.messages() if m.topic == JOINTS]
+    assert len(values) == n

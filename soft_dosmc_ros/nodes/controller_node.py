@@ -56,7 +56,7 @@ from sensor_msgs.msg import JointState
 from ..core.control.common import Reference
 from ..core.control.factory import GAIN_SECTIONS, LAWS, make_gains, make_law
 from ..core.errors import ConfigError
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
+from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
 from .conversions import from_joint_state, joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "controller_node"
@@ -106,12 +106,12 @@ class ControllerNode(SoftArmNode):
                               f"{self.reference_timeout_s!r}")
 
         self.pub_u = self.create_publisher(
-            JointState, self.declare_topic("control_input", "/soft_arm/control_input"), CONTROL_QOS)
+            JointState, self.declare_topic("control_input", "/soft_arm/control_input"), OUTPUT_QOS)
         self.pub_tau = self.create_publisher(
             JointState, self.declare_topic("generalized_forces", "/soft_arm/generalized_forces"),
-            CONTROL_QOS)
+            OUTPUT_QOS)
         self.pub_zeta = self.create_publisher(
-            JointState, self.declare_topic("saturation_law", "/soft_arm/saturation_law"), CONTROL_QOS)
+            JointState, self.declare_topic("saturation_law", "/soft_arm/saturation_law"), OUTPUT_QOS)
         self.subscribe(JointState, self.declare_topic("reference", "/soft_arm/reference"),
                        self._on_reference, watch_timeout_s=1.0, watch_name="reference")
         self.subscribe(JointState, self.declare_topic("disturbance_estimate",

@@ -58,7 +58,7 @@ from ..core.errors import ConfigError
 from ..core.estimation.configuration import ConfigurationEstimator
 from ..core.model import arm_from_section
 from ..core.simulation.scenario import MOCAP_INPUT_TYPES, MocapInput
-from .common import CONTROL_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
+from .common import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
 from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns, transform_to_matrix
 
 NODE_NAME = "ik_node"
@@ -195,7 +195,7 @@ class IkNode(SoftArmNode):
         msg_type = _import_message(self.mocap_input) if shared is not None else None
 
         self.pub = self.create_publisher(
-            JointState, self.declare_topic("joint_states", "/soft_arm/joint_states"), CONTROL_QOS)
+            JointState, self.declare_topic("joint_states", "/soft_arm/joint_states"), OUTPUT_QOS)
         self.diagnostics = Diagnostics(self)
         self.frames: dict[int, _Frame] = {}
         self.newest_ns = None

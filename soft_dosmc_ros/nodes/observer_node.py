@@ -50,7 +50,7 @@ from sensor_msgs.msg import JointState
 
 from ..core.errors import ConfigError
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
+from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
 from .conversions import from_joint_state, joint_state, stamp_to_ns
 
 NODE_NAME = "observer_node"
@@ -105,7 +105,7 @@ class ObserverNode(SoftArmNode):
 
         self.pub = self.create_publisher(
             JointState, self.declare_topic("disturbance_estimate", "/soft_arm/disturbance_estimate"),
-            CONTROL_QOS)
+            OUTPUT_QOS)
         # control_input first: when both are ready, the previous tick's u is taken first
         self.subscribe(JointState, self.declare_topic("control_input", "/soft_arm/control_input"),
                        self._on_input, watch_timeout_s=0.5, watch_name="control_input")

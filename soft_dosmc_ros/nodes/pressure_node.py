@@ -42,7 +42,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ..core.actuation.mapper import PressureMapper
 from ..core.params import ParamSpec
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
+from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
 from .conversions import float_array, from_joint_state, stamp_to_ns
 
 NODE_NAME = "pressure_node"
@@ -78,7 +78,7 @@ class PressureNode(SoftArmNode):
 
         self.pub = self.create_publisher(
             Float64MultiArray, self.declare_topic("pressure_command", "/soft_arm/pressure_command"),
-            CONTROL_QOS)
+            OUTPUT_QOS)
         self.subscribe(JointState, self.declare_topic("generalized_forces",
                                                       "/soft_arm/generalized_forces"),
                        self._on_tau, watch_timeout_s=cfg["watchdog_timeout_s"],

@@ -26,7 +26,9 @@ Subscriptions are ``raw=True``: the serialized CDR bytes go straight into
 
 The bag is flushed every ``recorder.flush_period_s`` (a killed recorder loses at most that
 much; ``open_bag`` then reports the bag "not closed cleanly" and recovers the rest) and closed
-cleanly on SIGINT/SIGTERM (``on_shutdown``).
+cleanly on SIGINT/SIGTERM (``on_shutdown``), after recording what DDS already delivered to its
+subscriptions (``drain``: until nothing new arrived for 0.1 s, at most 3 s), so a recorder
+that fell behind a fast lockstep graph loses nothing at the stop.
 
 Parameters (``recorder_node`` section or ``/**``):
 
@@ -36,7 +38,9 @@ Parameters (``recorder_node`` section or ``/**``):
                                  /rosout and /parameter_events
     recorder.discover_period_s   0.2   graph polling period
     recorder.flush_period_s      0.5   bound on what a killed recorder loses
-    recorder.queue_depth         100   KEEP_LAST depth of each subscription
+    recorder.queue_depth         1000  KEEP_LAST depth of each subscription: how far (in
+                                       messages per topic) the recorder may fall behind
+                                       before DDS drops the oldest (10 s at 100 Hz)
     recorder.chunk_size_kib      256   MCAP chunk size (a chunk is also closed at each flush)
 
 Diagnostics (``/diagnostics``, 1 Hz): ``<topic>.messages``, ``<topic>.bytes``, totals,
@@ -68,13 +72,15 @@ SPECS = (
     ParamSpec("discover_period_s", "float", 0.2, "graph polling period [s]", positive=True,
               high=60.0),
     ParamSpec("flush_period_s", "float", 0.5, "flush period [s]", positive=True, high=60.0),
-    ParamSpec("queue_depth", "int", 100, "KEEP_LAST depth of each subscription", low=1,
+    ParamSpec("queue_depth", "int", 1000, "KEEP_LAST depth of each subscription", low=1,
               high=100000),
     ParamSpec("chunk_size_kib", "int", 256, "MCAP chunk size [KiB]", low=1, high=1 << 20),
 )
 LISTS = ("topics",)
 
 #: topics left out when ``recorder.topics`` is empty (record them by listing them)
+#: shutdown drain (:meth:`RecorderNode.drain`): longest wait, and the silence that ends it, s
+DRAIN_MAX_S, DRAIN_QUIET_S = 3.0, 0.1
 INFRASTRUCTURE_TOPICS = frozenset({"/rosout", "/parameter_events"})
 
 
@@ -325,7 +331,34 @@ class RecorderNode(SoftArmNode):
         per_topic = ", ".join(f"{t}={s.messages}" for t, s in self._stats.items()) or "none"
         self.get_logger().info(f"RECORDER CLOSED {self._output}: {count} messages ({per_topic})")
 
+    def drain(self, max_s: float = DRAIN_MAX_S, quiet_s: float = DRAIN_QUIET_S) -> int:
+        """Record what already arrived before closing: messages DDS holds for our
+        subscriptions that the executor has not handed over yet (a recorder that fell behind
+        a fast lockstep graph on a loaded machine). Spins until nothing new was recorded for
+        ``quiet_s`` or ``max_s`` passed; returns the messages recorded meanwhile."""
+        executor = self.executor
+        if executor is None or self._closed:
+            return 0
+        start = time.monotonic()
+        total = sum(s.messages for s in self._stats.values())
+        before, quiet_since = total, start
+        while time.monotonic() - start < max_s:
+            executor.spin_once(timeout_sec=0.01)
+            now_total = sum(s.messages for s in self._stats.values())
+            now = time.monotonic()
+            if now_total != total:
+                total, quiet_since = now_total, now
+            elif now - quiet_since >= quiet_s:
+                break
+        if total > before:
+            self.get_logger().info(f"recorded {total - before} queued messages before closing")
+        return total - before
+
     def on_shutdown(self) -> None:
+        try:
+            self.drain()
+        except Exception as error:  # noqa: BLE001 - closing the bag matters more
+            self.get_logger().error(f"draining the queues failed: {type(error).__name__}: {error}")
         self.close_bag()
 
     def destroy_node(self):

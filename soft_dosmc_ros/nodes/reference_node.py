@@ -38,7 +38,7 @@ from sensor_msgs.msg import JointState
 from ..core.config import Section
 from ..core.errors import ConfigError
 from ..core.simulation.reference import load_reference
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
+from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "reference_node"
@@ -77,7 +77,7 @@ class ReferenceNode(SoftArmNode):
         self.mode = ("clock" if sim else "timer") if mode == "auto" else mode
         self.absolute = sim if origin == "auto" else origin == "absolute"
         self.pub = self.create_publisher(
-            JointState, self.declare_topic("reference", "/soft_arm/reference"), CONTROL_QOS)
+            JointState, self.declare_topic("reference", "/soft_arm/reference"), OUTPUT_QOS)
         self.origin_ns = None
         self.last_ns = None
         self.count = 0

@@ -103,7 +103,7 @@ from ..core.params import ParamSpec
 from ..core.simulation.closed_loop import make_plant
 from ..core.simulation.mocap import MocapEmulator
 from ..core.simulation.scenario import load_scenario
-from .common import CONTROL_QOS, SENSOR_QOS, Diagnostics, MatchGate, SoftArmNode, run_node
+from .common import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS, Diagnostics, MatchGate, SoftArmNode, run_node
 from .conversions import float_array, joint_state, matrix_to_pose, ns_to_stamp, stamp_to_ns
 
 NODE_SPECS = (
@@ -220,13 +220,13 @@ class SimPlantNode(SoftArmNode):
             self.pose_msgs.append(msg)
         self.pressure_pub = self.create_publisher(
             Float64MultiArray, self.declare_topic("pressure_measured", "/soft_arm/pressure_measured"),
-            CONTROL_QOS)
+            OUTPUT_QOS)
         self.truth_pub = self.create_publisher(
             JointState, self.declare_topic("ground_truth_joint_states",
-                                           "/soft_arm/ground_truth/joint_states"), CONTROL_QOS)
+                                           "/soft_arm/ground_truth/joint_states"), OUTPUT_QOS)
         self.disturbance_pub = self.create_publisher(
             JointState, self.declare_topic("ground_truth_disturbance",
-                                           "/soft_arm/ground_truth/disturbance"), CONTROL_QOS)
+                                           "/soft_arm/ground_truth/disturbance"), OUTPUT_QOS)
         self.command_topic = self.declare_topic("pressure_command", "/soft_arm/pressure_command")
         self.reference_topic = self.declare_topic("reference", "/soft_arm/reference")
         self.command_sub = self.subscribe(Float64MultiArray, self.command_topic,

@@ -64,7 +64,7 @@ from std_srvs.srv import Trigger
 
 from ..core.errors import ConfigError
 from ..core.params import ParamSpec
-from .common import CONTROL_QOS, Diagnostics, SoftArmNode, run_node
+from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node
 from .conversions import float_array
 
 NODE_NAME = "vtem_driver_node"
@@ -164,7 +164,7 @@ class VtemDriverNode(SoftArmNode):
         self.shutdown_failed: Optional[str] = None
         self._last_state: Optional[tuple] = None
 
-        self.pub_measured = self.create_publisher(Float64MultiArray, measured_topic, CONTROL_QOS)
+        self.pub_measured = self.create_publisher(Float64MultiArray, measured_topic, OUTPUT_QOS)
         self.subscribe(Float64MultiArray, command_topic, self._on_command,
                        watch_timeout_s=cfg["watchdog_timeout_s"], watch_name="pressure_command")
         self.every(1.0 / cfg["poll_rate_hz"], self._on_poll, steady=True, name="poll")
