@@ -1,0 +1,285 @@
+"""The node base class (part of :mod:`soft_dosmc_ros.nodes.common`)."""
+from __future__ import annotations
+
+import functools
+import threading
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.duration import Duration
+from rclpy.exceptions import ParameterException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile
+
+from ...core.config import nest_dotted
+from ...core.errors import ConfigError
+from ...core.params import ParamSpec, parse_params
+from .callbacks import CallbackStats, guarded
+from .parameters import _STRICT_HINT, _ParamGroup, _descriptor, _plain, _ros_default
+from .qos import _STEADY, CONTROL_QOS
+from .watch import InputWatch
+
+
+class SoftArmNode(Node):
+    """Base class of every node of this package.
+
+    * parameters from ``--params-file`` are declared automatically
+      (``automatically_declare_parameters_from_overrides=True``), so ``param_tree("arm")``
+      returns the ``arm.*`` group as nested dicts without declaring each key;
+    * explicitly declared parameters (``declare_specs``, ``declare_topic``, ``declare_value``)
+      re-declare an auto-declared name with a proper descriptor, keeping the file's value
+      (rclpy would otherwise raise ``ParameterAlreadyDeclaredException``);
+    * ``subscribe``/``every`` wrap callbacks with :func:`guarded`;
+    * ``on_shutdown()`` is the safe-state hook called by :func:`run_node` before the context
+      is shut down; ``publish_final`` publishes and waits for reliable delivery.
+    """
+
+    def __init__(self, node_name: str, **kwargs) -> None:
+        kwargs.setdefault("automatically_declare_parameters_from_overrides", True)
+        super().__init__(node_name, **kwargs)
+        self.callback_stats = CallbackStats()
+        self._groups: dict[str, _ParamGroup] = {}
+        self._watches: dict[str, InputWatch] = {}
+        self._shutdown_requested = threading.Event()
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._store_parameters)
+
+    # ----------------------------------------------------------------- parameters
+
+    def _redeclare(self, name: str, default: Any, descriptor: ParameterDescriptor) -> Any:
+        """Declare ``name`` with ``descriptor``; the override from the file (if any) wins."""
+        override = None
+        if self.has_parameter(name):
+            override = self.get_parameter(name).value
+            self.undeclare_parameter(name)
+        try:
+            parameter = self.declare_parameter(name, default if override is None else override,
+                                               descriptor)
+        except ParameterException as error:
+            shown = override if override is not None else default
+            raise ConfigError(f"{name}: invalid value {shown!r}: {error}") from None
+        return parameter.value
+
+    def declare_value(self, name: str, default: Any, description: str = "") -> Any:
+        """Declare one plain, statically typed parameter (type from ``default``).
+
+        A file value of another type is a ``ConfigError`` naming the parameter (for instance a
+        YAML ``5`` where the default is ``5.0``: rclpy parameters are strictly typed).
+        """
+        if self.has_parameter(name):
+            current = self.get_parameter(name)
+            expected = Parameter.Type.from_parameter_value(default)
+            if current.type_ != expected:
+                hint = (f"; {_STRICT_HINT}, write {current.value}.0"
+                        if expected == Parameter.Type.DOUBLE and current.type_ == Parameter.Type.INTEGER
+                        else "")
+                raise ConfigError(f"{name}: expected {expected.name.lower()}, got "
+                                  f"{_plain(current.value)!r} ({current.type_.name.lower()}){hint}")
+        return _plain(self._redeclare(name, default, ParameterDescriptor(description=description)))
+
+    def declare_topic(self, name: str, default: str) -> str:
+        """Topic name as the parameter ``topics.<name>``; returns the configured name."""
+        value = self.declare_value(f"topics.{name}", default, f"topic name ({name})")
+        if not isinstance(value, str) or not value:
+            raise ConfigError(f"topics.{name}: expected a topic name, got {value!r}")
+        return value
+
+    def declare_specs(self, prefix: str, specs: Sequence[ParamSpec], size: Optional[int] = None,
+                      *, strict: bool = True) -> dict:
+        """Declare ``<prefix>.<spec.name>`` for every spec, validate, enable live updates.
+
+        Returns the validated dict (vectors as float arrays of length ``size``). Raises
+        ``ConfigError`` naming the parameter and value. With ``strict``, any other parameter
+        under ``<prefix>.`` in the file is an error (a typo must not pass silently).
+
+        The parameters use ``dynamic_typing`` so a vector gain may be given as one float
+        (broadcast to ``size``) or as a list; the strict rclpy typing is re-applied by our
+        validator (an integer where a float is expected is rejected, with a hint), which also
+        lets every rejection reason name the parameter.
+        """
+        if prefix in self._groups:
+            raise ConfigError(f"{prefix}: parameter group declared twice")
+        group = _ParamGroup(prefix, specs, size, {})
+        if strict:
+            known = set(group.specs)
+            extra = sorted(k for k in self.get_parameters_by_prefix(prefix) if k not in known)
+            if extra and prefix:
+                raise ConfigError("unknown key(s): " + ", ".join(group.full_name(k) for k in extra))
+        raw = {}
+        for spec in specs:
+            name = group.full_name(spec.name)
+            if self.has_parameter(name):  # validate the file value before rclpy sees a range
+                group.parse(spec.name, self.get_parameter(name).value)
+            raw[spec.name] = _plain(self._redeclare(name, _ros_default(spec, size), _descriptor(spec)))
+        values = {}
+        for spec in specs:
+            values[spec.name] = group.parse(spec.name, raw[spec.name])
+        # cross-check the whole set (defaults, unknown keys) the same way the offline tools do
+        parse_params(specs, values, size=size, prefix=(prefix + ".") if prefix else "")
+        group.values = values
+        self._groups[prefix] = group
+        return dict(values)
+
+    def scenario_arm(self):
+        """``(arm, rate_hz, controlled)`` from the shared ``/**`` section: the nominal arm,
+        the scenario rate and the sub-arm of ``scenario.controlled_segments``."""
+        from ..core.config import Section
+        from ..core.model import arm_from_section
+        arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
+        scenario = Section(self.param_tree("scenario"), "scenario")
+        rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
+        segments = scenario.str_list("controlled_segments", list(arm.segment_names))
+        return arm, rate_hz, arm.subarm(segments)
+
+    def scenario_coordinates(self) -> tuple[float, tuple[str, ...]]:
+        """``(rate_hz, controlled coordinate names)`` from the shared ``/**`` section, as
+        :meth:`scenario_arm` gives them, without building the model (no numba in a node
+        that needs only the names)."""
+        from ..core.config import Section
+        from ..core.model import arm_spec_from_section
+        spec = arm_spec_from_section(Section(self.param_tree("arm"), "arm"))
+        scenario = Section(self.param_tree("scenario"), "scenario")
+        rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
+        segments = scenario.str_list("controlled_segments", list(spec.segment_names))
+        return rate_hz, spec.coordinate_names(segments)
+
+    def params(self, prefix: str) -> dict:
+        """The currently applied values of a ``declare_specs`` group."""
+        return dict(self._groups[prefix].values)
+
+    def take_pending_params(self, prefix: str) -> Optional[dict]:
+        """Validated values accepted since the last call (whole group), or ``None``.
+
+        Call it at the start of a tick: a live change takes effect at the next tick, never in
+        the middle of one.
+        """
+        group = self._groups[prefix]
+        with group.lock:
+            pending, group.pending = group.pending, None
+            if pending is not None:
+                group.values = pending
+        return None if pending is None else dict(pending)
+
+    def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        for parameter in parameters:
+            for group in self._groups.values():
+                local = group.local_name(parameter.name)
+                if local is None:
+                    continue
+                try:
+                    group.parse(local, parameter.value)
+                except ValueError as error:
+                    return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _store_parameters(self, parameters: list[Parameter]) -> None:
+        for group in self._groups.values():
+            updates = {}
+            for parameter in parameters:
+                local = group.local_name(parameter.name)
+                if local is not None:
+                    updates[local] = group.parse(local, parameter.value)
+            if updates:
+                with group.lock:
+                    merged = dict(group.values if group.pending is None else group.pending)
+                    merged.update(updates)
+                    group.pending = merged
+                self.get_logger().info("parameter update accepted: " + ", ".join(
+                    f"{group.full_name(k)}={_plain(v)!r}" for k, v in
+                    ((group.local_name(p.name), p.value) for p in parameters) if k in updates))
+
+    def param_tree(self, prefix: str = "") -> dict:
+        """All parameters under ``prefix`` (e.g. ``"arm"``) as nested dicts (plain values)."""
+        flat = {name: _plain(p.value) for name, p in self.get_parameters_by_prefix(prefix).items()}
+        return nest_dotted(flat)
+
+    # ----------------------------------------------------------------- callbacks
+
+    #: exception types that end the node (:meth:`fail`, exit status 1) instead of being
+    #: logged and counted by the guard: conditions that every later callback would hit again
+    FATAL_ERRORS: tuple = ()
+
+    def guard(self, callback: Callable, name: Optional[str] = None) -> Callable:
+        """``callback`` wrapped by :func:`guarded`; one of :attr:`FATAL_ERRORS` makes the node
+        :meth:`fail` (with :meth:`fatal_message`), and once it has failed no callback runs."""
+        if self.FATAL_ERRORS:
+            callback = self._ends_on_fatal(callback)
+        return guarded(callback, logger=self.get_logger(), stats=self.callback_stats, name=name)
+
+    def _ends_on_fatal(self, callback: Callable) -> Callable:
+        fatal = self.FATAL_ERRORS
+
+        @functools.wraps(callback)
+        def run(*args, **kwargs):
+            if self.exit_code:
+                return None
+            try:
+                return callback(*args, **kwargs)
+            except fatal as error:
+                self.fail(self.fatal_message(error))
+                return None
+        return run
+
+    def fatal_message(self, error: BaseException) -> str:
+        """The log line of a fatal error (override for context)."""
+        return f"stopping: {type(error).__name__}: {error}"
+
+    def watch(self, name: str, timeout_s: Optional[float] = None) -> InputWatch:
+        """Get or create the :class:`InputWatch` called ``name``."""
+        if name not in self._watches:
+            self._watches[name] = InputWatch(name, timeout_s)
+        return self._watches[name]
+
+    @property
+    def watches(self) -> Mapping[str, InputWatch]:
+        return self._watches
+
+    def subscribe(self, msg_type, topic: str, callback: Callable, qos: QoSProfile = CONTROL_QOS,
+                  *, watch_timeout_s: Optional[float] = None, watch_name: Optional[str] = None):
+        """Guarded subscription; an :class:`InputWatch` (``watches[watch_name or topic]``) is
+        ticked at every arrival before the callback runs."""
+        watch = self.watch(watch_name or topic, watch_timeout_s)
+        inner = self.guard(callback, name=f"subscription {topic}")
+
+        def on_message(msg):
+            watch.tick()
+            inner(msg)
+
+        return self.create_subscription(msg_type, topic, on_message, qos)
+
+    def every(self, period_s: float, callback: Callable, *, steady: bool = False,
+              name: Optional[str] = None):
+        """Guarded timer; ``steady=True`` runs on the steady clock regardless of use_sim_time."""
+        clock = _STEADY if steady else None
+        return self.create_timer(period_s, self.guard(callback, name=name or f"timer {period_s}s"),
+                                 clock=clock)
+
+    # ----------------------------------------------------------------- shutdown
+
+    def on_shutdown(self) -> None:
+        """Hook: publish the safe state. The context is still valid here. Default: nothing."""
+
+    def publish_final(self, publisher, msg, timeout_s: float = 0.5) -> bool:
+        """Publish ``msg`` and wait (up to ``timeout_s``) until reliable readers acknowledged it,
+        so the message is not lost when the process exits right after."""
+        publisher.publish(msg)
+        return publisher.wait_for_all_acked(Duration(nanoseconds=int(timeout_s * 1e9)))
+
+    def request_shutdown(self) -> None:
+        """Ask :func:`run_node` to stop spinning (e.g. after a fatal condition)."""
+        self._shutdown_requested.set()
+
+    #: process exit status :func:`run_node` returns for this node (set by :meth:`fail`)
+    exit_code = 0
+
+    def fail(self, message: str, code: int = 1) -> None:
+        """A fatal condition: log ``message`` once, stop spinning, exit with ``code``."""
+        if not self.exit_code:
+            self.exit_code = code
+            self.get_logger().fatal(message)
+        self.request_shutdown()
+
+    @property
+    def shutdown_requested(self) -> bool:
+        return self._shutdown_requested.is_set()
