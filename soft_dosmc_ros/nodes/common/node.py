@@ -124,8 +124,8 @@ class SoftArmNode(Node):
     def scenario_arm(self):
         """``(arm, rate_hz, controlled)`` from the shared ``/**`` section: the nominal arm,
         the scenario rate and the sub-arm of ``scenario.controlled_segments``."""
-        from ..core.config import Section
-        from ..core.model import arm_from_section
+        from ...core.config import Section
+        from ...core.model import arm_from_section
         arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
         scenario = Section(self.param_tree("scenario"), "scenario")
         rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
@@ -136,8 +136,8 @@ class SoftArmNode(Node):
         """``(rate_hz, controlled coordinate names)`` from the shared ``/**`` section, as
         :meth:`scenario_arm` gives them, without building the model (no numba in a node
         that needs only the names)."""
-        from ..core.config import Section
-        from ..core.model import arm_spec_from_section
+        from ...core.config import Section
+        from ...core.model import arm_spec_from_section
         spec = arm_spec_from_section(Section(self.param_tree("arm"), "arm"))
         scenario = Section(self.param_tree("scenario"), "scenario")
         rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
