@@ -267,22 +267,12 @@ def test_shared_topic_dispatch_joins_frames(ros_domain, monkeypatch, store, pose
 
 
 def _transform_msg(stamp: int, child: str, matrix):
-    from geometry_msgs.msg import TransformStamped
-    from soft_dosmc_ros.nodes.conversions import matrix_to_quaternion, ns_to_stamp
+    from soft_dosmc_ros.nodes.conversions import ns_to_stamp, transform_stamped
 
-    msg = TransformStamped()
-    msg.header.stamp = ns_to_stamp(stamp)
-    msg.header.frame_id = "world"
-    msg.child_frame_id = child
-    t = msg.transform.translation
-    t.x, t.y, t.z = (float(v) for v in matrix[:3, 3])
-    r = msg.transform.rotation
-    r.x, r.y, r.z, r.w = matrix_to_quaternion(matrix[:3, :3])
-    return msg
+    return transform_stamped(ns_to_stamp(stamp), "world", child, matrix)
 
 
 def test_transform_input_over_dds(start_node, listener, scenario, poses):
-    import time
 
     from geometry_msgs.msg import TransformStamped
     from sensor_msgs.msg import JointState

@@ -254,3 +254,16 @@ def float_array(values) -> Float64MultiArray:
 def from_float_array(msg: Float64MultiArray) -> np.ndarray:
     """``Float64MultiArray`` -> fresh float64 array."""
     return np.array(msg.data, dtype=float)
+
+
+def transform_stamped(stamp, parent: str, child: str, matrix: np.ndarray) -> TransformStamped:
+    """One ``TransformStamped``: ``child`` in ``parent`` from a (4, 4) matrix."""
+    msg = TransformStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = parent
+    msg.child_frame_id = child
+    t = msg.transform.translation
+    t.x, t.y, t.z = (float(v) for v in matrix[:3, 3])
+    r = msg.transform.rotation
+    r.x, r.y, r.z, r.w = matrix_to_quaternion(matrix[:3, :3])
+    return msg

@@ -58,7 +58,7 @@ from ..core.errors import ConfigError
 from ..core.params import ParamSpec
 from ..viz import ArmShapes, compose_configuration, pressure_rgba, relative_tip_transforms
 from .common import Diagnostics, SoftArmNode, read_only_except, reject_unknown_groups, run_node
-from .conversions import from_joint_state, matrix_to_quaternion, stamp_to_ns
+from .conversions import from_joint_state, stamp_to_ns, transform_stamped
 
 NODE_NAME = "shape_viz_node"
 GROUPS = {"scenario", "arm", "viz", "topics", "use_sim_time", "qos_overrides",
@@ -106,32 +106,19 @@ def _rgba(rgb, alpha: float) -> ColorRGBA:
     return ColorRGBA(r=float(rgb[0]), g=float(rgb[1]), b=float(rgb[2]), a=float(alpha))
 
 
-def transform_msg(stamp, parent: str, child: str, matrix: np.ndarray) -> TransformStamped:
-    """One ``TransformStamped``: ``child`` in ``parent`` from a (4, 4) matrix."""
-    msg = TransformStamped()
-    msg.header.stamp = stamp
-    msg.header.frame_id = parent
-    msg.child_frame_id = child
-    t = msg.transform.translation
-    t.x, t.y, t.z = (float(v) for v in matrix[:3, 3])
-    r = msg.transform.rotation
-    r.x, r.y, r.z, r.w = matrix_to_quaternion(matrix[:3, :3])
-    return msg
-
-
 def tip_transforms(stamp, base_frame: str, tip_frames: Sequence[str],
                    tips: np.ndarray) -> list[TransformStamped]:
     """The TF chain ``base -> tip 1 -> tip 2 ...`` of tip frames ``(S, 4, 4)`` in the base."""
     relative = relative_tip_transforms(tips)
     parents = [base_frame, *tip_frames[:-1]]
-    return [transform_msg(stamp, parent, child, T)
+    return [transform_stamped(stamp, parent, child, T)
             for parent, child, T in zip(parents, tip_frames, relative)]
 
 
 def base_transform(stamp, world_frame: str, base_frame: str,
                    base_in_world: np.ndarray) -> TransformStamped:
     """The static ``world -> base`` transform (the scenario's ``arm.base``)."""
-    return transform_msg(stamp, world_frame, base_frame, np.asarray(base_in_world, float))
+    return transform_stamped(stamp, world_frame, base_frame, np.asarray(base_in_world, float))
 
 
 class MarkerBuilder:
