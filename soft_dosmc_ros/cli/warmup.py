@@ -20,9 +20,10 @@ status 1 when a workload step failed, or with ``--strict`` when a kernel was nev
 
 Compiling is single-threaded, so with ``--jobs 2`` (the default on a machine with two or more
 cores) the workload is split in two lanes that compile at the same time: this process takes
-the model (the ``Arm`` API) and then the Python loop, a second process the control laws, the
-velocity estimators and then the fused loop, in an order that lets each lane load from the
-cache what the other already compiled. A final pass in this process then runs the whole
+the model (the ``Arm`` API) and then the Python loop (plant, mocap, IK), a second process the
+control laws and the velocity estimators, and then, once this process is done, the fused
+loop, which links all of them and so loads them from the cache instead of compiling them a
+second time. A final pass in this process then runs the whole
 workload once more (loading everything, compiling whatever a lane missed) and writes the
 report; so the result does not depend on how the lanes raced, only the wall time does.
 
@@ -293,8 +294,19 @@ def _start_lane(files: Sequence[Path], duration_s: float) -> subprocess.Popen:
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     cmd = [sys.executable, "-m", f"{PACKAGE}.cli.warmup", "--lane", "1", "--quiet",
            "--duration", repr(duration_s), *map(str, files)]
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    return subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _release(child: subprocess.Popen) -> None:
+    """Tell lane 1 that lane 0's kernels are in the cache (EOF on its stdin)."""
+    if child.stdin is None:
+        return
+    try:
+        child.stdin.close()
+    except OSError:                 # it ended already
+        pass
+    child.stdin = None              # communicate() must not flush it again
 
 
 def _lane_report(child: subprocess.Popen) -> tuple[dict[str, float], str | None]:
@@ -319,8 +331,15 @@ def _run_lane(files: Sequence[Path], duration_s: float, lane: int) -> int:
     import_core()
     steps: list = []
     _run_step("building the workload", lambda: steps.extend(workload(files, duration_s)))
-    for _label, call in lane_steps(steps, lane):
-        _run_step(_label, call)
+    waited = False
+    for label, call in lane_steps(steps, lane):
+        if label.endswith("(kernel)") and not waited:
+            # the fused loop links the model, plant and stage kernels that lane 0 compiles:
+            # wait until it is done (a line or EOF on stdin) and load them from the cache,
+            # rather than compiling them a second time beside it
+            waited = True
+            sys.stdin.readline()
+        _run_step(label, call)
     clock.__exit__(None, None, None)
     print(LANE_REPORT + json.dumps(clock.seconds), flush=True)
     return EXIT_OK
@@ -363,6 +382,7 @@ def warmup_command(scenarios: Sequence[str] | None = None, *,
             for label, call in lane_steps(steps, 0):
                 _run_step(label, call)
             t_lane0 = time.perf_counter() - t0
+            _release(child)                  # lane 1 may compile the fused loop now
             lane_seconds, lane_error = _lane_report(child)
         finally:
             if child.poll() is None:         # interrupted here: never leave the lane running
