@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from ..core.errors import DimensionError
-from ..core.model.arm import rigid_inverse
+from ..core.model.spec import rigid_inverse   # no kernel: the bag tools stay without numba
 
 
 @dataclass(frozen=True)
