@@ -4,7 +4,8 @@
                                  [--skip-graph] [--script PATH ...] [--duration S]
 
 1. Cold compile of the whole core: ``soft-dosmc warmup`` (every scenario x controller, the
-   Arm API) in a fresh process with an empty ``NUMBA_CACHE_DIR``; then the same warm (a
+   Arm API) in a fresh process with an empty ``NUMBA_CACHE_DIR``, once with ``--jobs 1`` and
+   once with the default two lanes side by side; then the same warm (a
    second process on that cache), the warm import of every core module alone, and the graph
    on that cache, which says whether the nodes still had to compile a kernel the warm-up
    did not reach (a kernel called from Python has other signatures than inside another).
@@ -79,15 +80,25 @@ def warmup(env: dict, *args: str) -> tuple[float, str]:
 
 def summary_lines(text: str) -> str:
     keep = [line for line in text.splitlines()
-            if line.startswith(("kernels:", "never called", "compiling took", "warmup took"))]
+            if line.startswith(("lanes:", "kernels:", "never called", "compiling took",
+                                "warmup took"))]
     return "\n".join("    " + line for line in keep)
 
 
 def cold_and_warm() -> dict:
     figures = {}
+    # one lane (one process compiles everything), then the default two lanes side by side,
+    # each on an empty cache of its own, one after the other in this sitting
+    with tempfile.TemporaryDirectory(prefix="sdr_startup_cache_1_") as cache:
+        print(f"cold compile of the whole core, one lane (soft-dosmc warmup --jobs 1, empty "
+              f"NUMBA_CACHE_DIR), {load()}")
+        wall, out = warmup(base_env(NUMBA_CACHE_DIR=cache), "--jobs", "1")
+        figures["cold_1"] = wall
+        print(f"  {wall:.1f} s wall\n{summary_lines(out)}")
     with tempfile.TemporaryDirectory(prefix="sdr_startup_cache_") as cache:
         env = base_env(NUMBA_CACHE_DIR=cache)
-        print(f"cold compile of the whole core (soft-dosmc warmup, empty NUMBA_CACHE_DIR), {load()}")
+        print(f"cold compile of the whole core, default lanes (soft-dosmc warmup, empty "
+              f"NUMBA_CACHE_DIR), {load()}")
         wall, out = warmup(env)
         figures["cold"] = wall
         print(f"  {wall:.1f} s wall\n{summary_lines(out)}")
