@@ -21,9 +21,9 @@ status 1 when a workload step failed, or with ``--strict`` when a kernel was nev
 Compiling is single-threaded, so with ``--jobs 2`` (the default on a machine with two or more
 cores) the workload is split in two lanes that compile at the same time: this process takes
 the model (the ``Arm`` API) and then the Python loop (plant, mocap, IK), a second process the
-control laws and the velocity estimators, and then, once this process is done, the fused
-loop, which links all of them and so loads them from the cache instead of compiling them a
-second time. A final pass in this process then runs the whole
+control laws and the velocity estimators (on terms of the model's types, not evaluated), and
+then, once this process has cached the model kernels, the fused loop, which links them and
+so loads them from the cache instead of compiling them a second time. A final pass in this process then runs the whole
 workload once more (loading everything, compiling whatever a lane missed) and writes the
 report; so the result does not depend on how the lanes raced, only the wall time does.
 
@@ -221,10 +221,16 @@ def _law_with_message_arrays(scenario, controller: str) -> None:
     from ..core.control.common import Reference
     from ..core.simulation.closed_loop import ControlStack
 
+    from ..core.model import ModelTerms
+
     stack = ControlStack(scenario, controller)
     n = stack.model.n
     q, qd = np.full(n, 0.01), np.zeros(n)
-    terms = stack.model.terms(q, qd)
+    # terms of the same types as Arm.terms returns (fresh C-contiguous float64 arrays), not
+    # evaluated: this step warms the observer and the law, and leaves the model kernels to
+    # the other lane (--jobs 2) instead of compiling them a second time beside it
+    terms = ModelTerms(B=np.eye(n), Cqd=np.zeros(n), G=np.zeros(n), Kq=np.zeros(n),
+                       Dqd=np.zeros(n), F=np.zeros(n))
     obs, _ = stack.observer.step(stack.obs_state, dt=scenario.dt, qd=qd.copy(),
                                  F=terms.F, u=np.zeros(n))
     reference = Reference(np.zeros(n), np.zeros(n), np.zeros(n))
@@ -334,9 +340,9 @@ def _run_lane(files: Sequence[Path], duration_s: float, lane: int) -> int:
     waited = False
     for label, call in lane_steps(steps, lane):
         if label.endswith("(kernel)") and not waited:
-            # the fused loop links the model, plant and stage kernels that lane 0 compiles:
-            # wait until it is done (a line or EOF on stdin) and load them from the cache,
-            # rather than compiling them a second time beside it
+            # the fused loop links the model kernels that lane 0 compiles first: wait until
+            # they are cached (EOF on stdin) and load them rather than compiling them a
+            # second time beside it (the plant's, it compiles at the same time as lane 0)
             waited = True
             sys.stdin.readline()
         _run_step(label, call)
@@ -379,10 +385,15 @@ def warmup_command(scenarios: Sequence[str] | None = None, *,
     if child is not None:
         # lane 0 here while lane 1 runs beside it; their failures are the final pass's too
         try:
-            for label, call in lane_steps(steps, 0):
+            mine = lane_steps(steps, 0)
+            last_model = max((i for i, (label, _) in enumerate(mine)
+                              if label.endswith("Arm API")), default=-1)
+            for i, (label, call) in enumerate(mine):
                 _run_step(label, call)
+                if i == last_model:
+                    _release(child)          # the model is cached: lane 1 may link it now
+            _release(child)
             t_lane0 = time.perf_counter() - t0
-            _release(child)                  # lane 1 may compile the fused loop now
             lane_seconds, lane_error = _lane_report(child)
         finally:
             if child.poll() is None:         # interrupted here: never leave the lane running
