@@ -179,7 +179,26 @@ def workload(scenario_files: Sequence[Path], duration_s: float):
 
         steps.append((f"{name}: Arm API", arm_api))
     steps.append(("velocity estimators", _velocity_estimators))
+    if scenario_files:
+        first = Path(scenario_files[0])
+        steps.append(("parallel batch kernels", lambda: _parallel_batches(first)))
     return steps
+
+
+def _parallel_batches(scenario_file: Path) -> None:
+    """``Arm.terms_batch`` and ``dynamics_batch`` from 32 states on, where they run the
+    ``prange`` kernels (slow to compile; the sweeps and fits call them). The kernels' types do
+    not depend on the arm, so the first scenario's arm warms them for every arm."""
+    import numpy as np
+
+    from ..core.model import load_arm
+
+    arm = load_arm(scenario_file)
+    rng = np.random.default_rng(1)
+    q = 0.1 * rng.standard_normal((40, arm.n))
+    qd = 0.1 * rng.standard_normal((40, arm.n))
+    arm.terms_batch(q, qd)
+    arm.dynamics_batch(q, qd)
 
 
 #: lane of a workload step when it is split in two (``--jobs 2``): 0 = the model and the
