@@ -21,7 +21,8 @@
 #                            spaces (paths with spaces are not supported). Status 1 if none.
 #   sdr_start NAME LOGDIR CMD...
 #                            start CMD in its own session/process group (setsid), stdout and
-#                            stderr to LOGDIR/NAME.log; records pid and process group.
+#                            stderr to LOGDIR/NAME.log; records pid and process group. The
+#                            node gets SDR_PARENT_PID=$$: it stops when this shell dies.
 #   sdr_wait_ready NAME TIMEOUT [PATTERN]
 #                            wait until the log shows READY (or PATTERN, an ERE); status 1 if
 #                            the process died or TIMEOUT seconds passed (log tail to stderr).
@@ -37,9 +38,10 @@
 #                            sdr_warmup into LOGDIR/warmup.log, one line here if it compiled
 #                            anything or failed; always status 0.
 #   sdr_check_alive          status 1 (and a message per process) if any recorded process died.
-#   sdr_stop_all [TIMEOUT]   SIGINT to every recorded process group, wait up to TIMEOUT
-#                            (default $SDR_STOP_TIMEOUT, 10 s), then SIGTERM, wait, then
-#                            SIGKILL. Signals go to the process group because `ros2 run`
+#   sdr_stop_all [TIMEOUT]   SIGTERM to every recorded process group, wait up to TIMEOUT
+#                            (default $SDR_STOP_TIMEOUT, 10 s), then SIGKILL. SIGTERM because
+#                            a background process has SIGINT ignored until its handler is
+#                            installed. Signals go to the process group because `ros2 run`
 #                            does not forward SIGTERM to the node. Exit codes land in
 #                            SDR_STATUS[NAME]; status 1 if any process needed escalation or
 #                            exited non-zero (its log's last lines to stderr). Idempotent
@@ -158,7 +160,9 @@ sdr_start() {
     local log="$logdir/$name.log"
     # From a non-interactive script the background job is not a group leader, so setsid does
     # not fork and $! is the node itself, leader of its own process group.
-    setsid "$@" >"$log" 2>&1 </dev/null &
+    # SDR_PARENT_PID: the node stops (SIGTERM to itself, prctl PR_SET_PDEATHSIG) when this
+    # shell dies, even by SIGKILL, instead of living on in its own session
+    SDR_PARENT_PID=$$ setsid "$@" >"$log" 2>&1 </dev/null &
     local pid=$! pgid="" child i
     for (( i = 0; i < 200; i++ )); do   # until setsid() has run (at most ~2 s)
         pgid="$(sdr_pgid_of "$pid")"
@@ -296,16 +300,15 @@ sdr_wait_gone() {
 sdr_stop_all() {
     local timeout="${1:-$SDR_STOP_TIMEOUT}" rc=0 name status
     if [[ ${#SDR_ORDER[@]} -eq 0 ]]; then return 0; fi
-    sdr_signal_all INT
+    # SIGTERM, not SIGINT: a process started in the background by a script has SIGINT
+    # ignored until it installs its own handler (POSIX), so a node still starting would miss
+    # it; SIGTERM is handled like SIGINT once the node runs and ends it before that
+    sdr_signal_all TERM
     if ! sdr_wait_gone "$timeout"; then
         rc=1
-        sdr_log "some processes ignored SIGINT for ${timeout} s; sending SIGTERM"
-        sdr_signal_all TERM
-        if ! sdr_wait_gone "$timeout"; then
-            sdr_log "sending SIGKILL"
-            sdr_signal_all KILL
-            sdr_wait_gone 5 || true
-        fi
+        sdr_log "some processes ignored SIGTERM for ${timeout} s; sending SIGKILL"
+        sdr_signal_all KILL
+        sdr_wait_gone 5 || true
     fi
     for name in "${SDR_ORDER[@]}"; do
         status=0
@@ -330,7 +333,7 @@ fi
 # if RECORD is set) are, and exit non-zero when a node failed. Uses LOG_DIR and RECORD.
 sdr_finish() {
     local status=$? stop_rc=0
-    trap - EXIT INT TERM
+    trap - EXIT INT TERM HUP
     sdr_stop_all || stop_rc=$?
     if [[ "$status" == 0 && "$stop_rc" != 0 ]]; then status=1; fi
     sdr_log "logs: $LOG_DIR ($(cd "$LOG_DIR" && ls -- *.log 2>/dev/null | tr '\n' ' '))"

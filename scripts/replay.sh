@@ -60,9 +60,14 @@
 #     replay node logs REPLAY DONE and exits (--wall-timeout, default bag length / R + 60 s,
 #     with --lockstep 4 x bag length + 60 s,
 #     which is a failure), then lets the chain drain (--drain, default 1.0 s: the last frame's
-#     commands reach the recorder), then stops everything (SIGINT to each process group, then
-#     SIGTERM, then SIGKILL), one log per node in the log directory (--log-dir, default a new
+#     commands reach the recorder), then stops everything (SIGTERM to each process group, then
+#     SIGKILL), one log per node in the log directory (--log-dir, default a new
 #     /tmp/replay.XXXXXX), and prints where the logs and the bag are.
+#   * Stopping: Ctrl-C at a terminal, SIGTERM or SIGHUP stop the run (exit 130 / 143 / 129
+#     unless a node failed). Started in the background by another script or a supervisor,
+#     this script has SIGINT ignored (POSIX: a non-interactive shell starts background jobs
+#     so, and a trap cannot undo it): stop it with SIGTERM. SIGKILL of the script stops the
+#     nodes too: each gets SIGTERM when the script dies (SDR_PARENT_PID, prctl).
 #   * Exit status: 0 when every node started, the replay ran to its end and every node exited
 #     0; 1 when a node died, failed to start, exited non-zero, or the replay did not finish;
 #     2 for a usage error (missing bag or scenario, mocap topic not in the bag, bad option);
@@ -317,6 +322,7 @@ INTERRUPTED=""
 trap sdr_finish EXIT
 trap 'INTERRUPTED=130' INT
 trap 'INTERRUPTED=143' TERM
+trap 'INTERRUPTED=129' HUP
 
 sdr_log "replay $BAG (${BAG_LENGTH} s) with $SCENARIO $([[ "$LOCKSTEP" == 1 ]] && echo "in lockstep (rate cap $RATE)" || echo "at rate $RATE"), reference from $([[ "$BAG_HAS_REFERENCE" == 1 ]] && echo "the bag" || echo reference_node), ROS_DOMAIN_ID=$ROS_DOMAIN_ID, logs in $LOG_DIR"
 # the numba kernels compile once per machine and core version, not in every node at once

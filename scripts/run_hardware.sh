@@ -29,9 +29,14 @@
 #     (80 / 100 ms on the arm): a loaded 2-core machine running the whole loop stalls longer.
 #   * --viz: also shape_viz_node (markers, TF when tf2_msgs exists), started before
 #     reference_node; with --record the bag also gets /soft_arm/markers, /tf, /tf_static.
-#   * Runs for --duration seconds (default: until Ctrl-C). On Ctrl-C, SIGTERM or when any
-#     node dies it stops everything; the driver's shutdown vents all chambers, waits for
-#     them to exhaust and switches regulation off before it exits.
+#   * Runs for --duration seconds (default: until Ctrl-C). On Ctrl-C, SIGTERM, SIGHUP or
+#     when any node dies it stops everything; the driver's shutdown vents all chambers,
+#     waits for them to exhaust and switches regulation off before it exits.
+#   * Stopping: Ctrl-C at a terminal, SIGTERM or SIGHUP stop the run (exit 130 / 143 / 129
+#     unless a node failed). Started in the background by another script or a supervisor,
+#     this script has SIGINT ignored (POSIX: a non-interactive shell starts background jobs
+#     so, and a trap cannot undo it): stop it with SIGTERM. SIGKILL of the script stops the
+#     nodes too: each gets SIGTERM when the script dies (SDR_PARENT_PID, prctl).
 #   * Exit status: 0 clean stop, 1 a node died or failed to start, 2 usage, 3 no mocap.
 set -o errexit -o nounset -o pipefail
 
@@ -84,12 +89,12 @@ read -r MOCAP_TOPICS MOCAP_TYPE <<< "$MOCAP_FACTS"
 
 finish() {
     local status=$? stop_rc=0 pid
-    trap - EXIT INT TERM
+    trap - EXIT INT TERM HUP
     # The driver first and alone: it vents, waits for the chambers to exhaust and switches
     # regulation off while the link (and, with --emulate, the emulator) is still up.
     pid="${SDR_PIDS[vtem_driver_node]:-}"
     if [[ -n "$pid" ]] && kill -0 "$pid" 2>/dev/null; then
-        kill -INT -- "-${SDR_PGIDS[vtem_driver_node]}" 2>/dev/null || true
+        kill -TERM -- "-${SDR_PGIDS[vtem_driver_node]}" 2>/dev/null || true
         for (( i = 0; i < 200; i++ )); do kill -0 "$pid" 2>/dev/null || break; sleep 0.05; done
     fi
     sdr_stop_all 15 || stop_rc=$?
@@ -101,6 +106,7 @@ trap finish EXIT
 INTERRUPTED=""
 trap 'INTERRUPTED=130' INT
 trap 'INTERRUPTED=143' TERM
+trap 'INTERRUPTED=129' HUP
 
 start() {   # start NAME [args...]: resolve, start, wait READY
     local name="$1"; shift

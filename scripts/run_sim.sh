@@ -33,9 +33,13 @@
 #     and /tf_static, so Foxglove shows the arm moving.
 #   * Waits until every node logged READY (--ready-timeout, default 30 s, counted for each
 #     group of nodes started together).
-#   * Ctrl-C / SIGTERM stop the run early (exit status 130 / 143 unless a node failed).
-#   * Always stops every process it started (SIGINT to each process group, then SIGTERM, then
-#     SIGKILL; `ros2 run` does not forward SIGTERM), one log per node in the log directory
+#   * Stopping: Ctrl-C at a terminal, SIGTERM or SIGHUP stop the run (exit 130 / 143 / 129
+#     unless a node failed). Started in the background by another script or a supervisor,
+#     this script has SIGINT ignored (POSIX: a non-interactive shell starts background jobs
+#     so, and a trap cannot undo it): stop it with SIGTERM. SIGKILL of the script stops the
+#     nodes too: each gets SIGTERM when the script dies (SDR_PARENT_PID, prctl).
+#   * Always stops every process it started (SIGTERM to each process group, then SIGKILL;
+#     `ros2 run` does not forward SIGTERM to its node), one log per node in the log directory
 #     (--log-dir, default a new /tmp/run_sim.XXXXXX), and prints where the logs and the bag are.
 #   * Exit status: 0 when every node started, ran to the end and exited 0; 1 when a node died,
 #     failed to start or exited non-zero; 2 for a usage error.
@@ -215,6 +219,7 @@ RC=0
 trap sdr_finish EXIT
 trap 'INTERRUPTED=130' INT
 trap 'INTERRUPTED=143' TERM
+trap 'INTERRUPTED=129' HUP
 
 sdr_log "scenario $SCENARIO, $([[ "$LOCKSTEP" == 1 ]] && echo lockstep || echo realtime), ROS_DOMAIN_ID=$ROS_DOMAIN_ID, logs in $LOG_DIR"
 

@@ -109,8 +109,75 @@ def test_realtime_ctrl_c_stops_every_node(script_env, tmp_path):
     assert len(pids) == len(GRAPH)
     for pid in pids:
         assert not os.path.exists(f"/proc/{pid}"), f"pid {pid} still running"
+    for node in GRAPH:       # the script stops its nodes with SIGTERM (lib.sh: sdr_stop_all)
+        assert "shutdown requested by SIGTERM" in (logs / f"{node}.log").read_text(), node
+
+
+def _start_realtime(script_env, logs):
+    """run_sim.sh in realtime for 60 s, its stderr in a file read while it runs; returns the
+    process and name -> pid of every node once the plant is READY."""
+    logs.mkdir(parents=True, exist_ok=True)
+    err_path = logs.parent / "script.err"
+    err = open(err_path, "w")
+    proc = subprocess.Popen(["bash", str(SCRIPT), str(SCENARIO), "--duration", "60",
+                             "--log-dir", str(logs)], env=script_env, cwd=str(REPO),
+                            stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    err.close()
+
+    def started():
+        return {m[0]: int(m[1]) for m in
+                re.findall(r"started (\w+) \(pid (\d+)", err_path.read_text())}
+
+    ros_harness.wait_until(lambda: (logs / "sim_plant_node.log").is_file()
+                           and "READY sim_plant_node" in (logs / "sim_plant_node.log").read_text(),
+                           60.0, interval=0.1, message="the plant READY")
+    pids = started()
+    assert set(pids) == set(GRAPH), err_path.read_text()[-2000:]
+    return proc, pids, err_path
+
+
+def test_killed_script_leaves_no_node_running(script_env, tmp_path):
+    """SIGKILL of the script (no trap runs): every node still gets SIGTERM, from the kernel
+    when its parent dies (SDR_PARENT_PID, prctl PR_SET_PDEATHSIG), and stops cleanly."""
+    logs = tmp_path / "logs"
+    proc, started, _err = _start_realtime(script_env, logs)
+    try:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        gone = ros_harness.wait_until(
+            lambda: not [p for p in started.values() if os.path.exists(f"/proc/{p}")
+                         and _state(p) != "Z"], 30.0, interval=0.1, message="nodes stopped")
+        assert gone
+    finally:
+        for pid in started.values():
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except OSError:
+                pass
     for node in GRAPH:
-        assert "shutdown requested by SIGINT" in (logs / f"{node}.log").read_text(), node
+        assert "shutdown requested by SIGTERM" in (logs / f"{node}.log").read_text(), node
+
+
+def _state(pid: int) -> str:
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "gone"
+
+
+def test_hangup_stops_the_graph_with_status_129(script_env, tmp_path):
+    logs = tmp_path / "logs"
+    proc, started, err_path = _start_realtime(script_env, logs)
+    try:
+        os.kill(proc.pid, signal.SIGHUP)
+        proc.wait(40)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+    assert proc.returncode == 129, err_path.read_text()[-3000:]
+    for pid in started.values():
+        assert not os.path.exists(f"/proc/{pid}"), f"pid {pid} still running"
 
 
 def test_usage_errors(script_env, tmp_path):

@@ -1,9 +1,11 @@
 """Process main: run_node / run_nodes (part of :mod:`soft_dosmc_ros.nodes.common`)."""
 from __future__ import annotations
 
+import ctypes
 import faulthandler
 import os
 import signal
+import sys
 import traceback
 from typing import Any, Callable, Optional, Sequence
 
@@ -13,6 +15,32 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+
+
+#: environment variable naming the process whose death must stop this one (scripts/lib.sh)
+PARENT_ENV = "SDR_PARENT_PID"
+_PR_SET_PDEATHSIG = 1
+
+
+def follow_parent() -> bool:
+    """Stop (SIGTERM, handled like any other) when the process named by ``SDR_PARENT_PID``
+    dies, even by SIGKILL: the orchestration scripts start every node in a session of its own
+    (so that no signal meant for the script reaches it unasked), and without this a killed
+    script would leave its nodes, and the valves they drive, running. Linux only (``prctl
+    PR_SET_PDEATHSIG``); when the parent is already gone, the SIGTERM is sent at once.
+    Returns whether the process follows a parent."""
+    parent = os.environ.get(PARENT_ENV, "")
+    if not parent.isdigit() or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+            return False
+    except (OSError, AttributeError):
+        return False
+    if os.getppid() != int(parent):      # it died before the prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+    return True
 
 
 def make_executor(context=None):
@@ -28,15 +56,17 @@ def make_executor(context=None):
 
 
 class _SignalLatch:
-    """Our SIGINT/SIGTERM handlers: the first signal requests shutdown, a second one raises
-    KeyboardInterrupt (escape hatch if shutdown itself hangs in Python code)."""
+    """Our SIGINT/SIGTERM/SIGHUP handlers: the first signal requests shutdown; a second
+    SIGINT raises KeyboardInterrupt (a second Ctrl-C escapes a shutdown hung in Python code).
+    A repeated SIGTERM or SIGHUP (a supervisor stopping again, the parent's death signal, a
+    hangup) changes nothing: it must not cut the safe-state publication short."""
 
     def __init__(self) -> None:
         self.signum: Optional[int] = None
         self._previous: dict[int, Any] = {}
 
     def install(self) -> None:
-        for signum in (signal.SIGINT, signal.SIGTERM):
+        for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             self._previous[signum] = signal.signal(signum, self._handle)
 
     def restore(self) -> None:
@@ -46,7 +76,9 @@ class _SignalLatch:
 
     def _handle(self, signum, frame) -> None:
         if self.signum is not None:
-            raise KeyboardInterrupt
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
         self.signum = signum
 
 
@@ -76,6 +108,7 @@ def run_nodes(node_classes: Sequence[Callable[..., Node]], args: Optional[Sequen
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     latch = _SignalLatch()
     latch.install()
+    follow_parent()
     nodes: list = []
     executor = None
     code = 0
