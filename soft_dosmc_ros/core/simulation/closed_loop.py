@@ -54,10 +54,15 @@ class RunResult:
 
 
 class ControlStack:
-    """Observer + law + pressure mapping for the controlled coordinates of a scenario."""
+    """Observer + law + pressure mapping for the controlled coordinates of a scenario.
 
-    def __init__(self, scenario: Scenario, controller: str) -> None:
+    ``use_observer=False`` (a study switch, see :func:`run_closed_loop`) skips the observer:
+    the law gets no ``d_hat`` (zeros), ``step`` returns ``obs = None`` and the state's
+    ``d_hat`` stays 0."""
+
+    def __init__(self, scenario: Scenario, controller: str, *, use_observer: bool = True) -> None:
         self.model = scenario.controlled
+        self.use_observer = bool(use_observer)
         n = self.model.n
         self.observer = SlidingModeObserver(ObserverGains.from_mapping(scenario.observer, n))
         gains = make_gains(controller, scenario.gains_for(controller), n)
@@ -70,10 +75,13 @@ class ControlStack:
 
     def step(self, dt: float, q: np.ndarray, qd: np.ndarray, reference: Reference):
         terms = self.model.terms(q, qd)
-        obs, self.obs_state = self.observer.step(self.obs_state, dt=dt, qd=qd, F=terms.F,
-                                                 u=self.u_applied)
+        obs = None
+        if self.use_observer:
+            obs, self.obs_state = self.observer.step(self.obs_state, dt=dt, qd=qd, F=terms.F,
+                                                     u=self.u_applied)
         out, self.law_state = self.law.step(self.law_state, dt=dt, q=q, qd=qd,
-                                            reference=reference, terms=terms, d_hat=obs.d_hat)
+                                            reference=reference, terms=terms,
+                                            d_hat=None if obs is None else obs.d_hat)
         self.u_applied = out.u
         return terms, obs, out
 
@@ -90,6 +98,8 @@ def make_plant(scenario: Scenario) -> SimulatedPlant:
 
 
 ENGINES = ("auto", "kernel", "python")
+#: where the chain's velocity comes from (``run_closed_loop(..., velocity_source=)``)
+VELOCITY_SOURCES = ("estimator", "true")
 
 
 def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
@@ -97,7 +107,8 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
                     progress: Callable[[int, int], None] | None = None,
                     record_frames: bool = False,
                     fault: Callable[[float, np.ndarray], np.ndarray] | None = None,
-                    engine: str = "auto") -> RunResult:
+                    engine: str = "auto", velocity_source: str = "estimator",
+                    use_observer: bool = True) -> RunResult:
     """Run a scenario offline with one controller; returns the recorded time series.
 
     ``record_frames`` also keeps every mocap frame (``mocap_poses (K, n_seg, 4, 4)``,
@@ -112,11 +123,22 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
     (:func:`kernel_unsupported`), else the Python loop. With the kernel, ``progress`` is
     called once, at the end. A stage that fails in the kernel makes the Python loop run the
     scenario again, so the error raised is the Python loop's own.
+
+    Two study switches (``benchmarks/experiment_study.py``; the defaults are the chain the
+    nodes run, and no scenario file can set them): ``velocity_source="true"`` feeds the
+    observer and the law the plant's true velocity at the capture instant instead of the
+    estimator's (the estimator still runs and ``qd_est`` records it): a bound on what a better
+    estimator could give; ``use_observer=False`` runs the law with ``d_hat = 0``. Both run the
+    Python loop (``engine="kernel"`` refuses them).
     """
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
+    if velocity_source not in VELOCITY_SOURCES:
+        raise ValueError(f"velocity_source: expected one of {list(VELOCITY_SOURCES)}, got "
+                         f"{velocity_source!r}")
     controller = controller or scenario.controller
-    setup = _Setup(scenario, controller, duration_s)
+    options = {"velocity_source": velocity_source, "use_observer": bool(use_observer)}
+    setup = _Setup(scenario, controller, duration_s, **options)
     if engine != "python":
         reason = kernel_unsupported(setup, fault=fault)
         if reason is None:
@@ -126,7 +148,7 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
                     progress(setup.n_ticks, setup.n_ticks)
                 return result
             # a stage failed inside the kernel: the Python loop raises its own error
-            setup = _Setup(scenario, controller, duration_s)
+            setup = _Setup(scenario, controller, duration_s, **options)
         elif engine == "kernel":
             raise ValueError(f"engine='kernel': this run cannot use the fused kernel: {reason}")
     return _run_python(setup, progress, record_frames, fault)
@@ -135,9 +157,11 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
 class _Setup:
     """The stage objects of one run, built in the order the loop always built them."""
 
-    def __init__(self, scenario: Scenario, controller: str, duration_s: float | None) -> None:
+    def __init__(self, scenario: Scenario, controller: str, duration_s: float | None, *,
+                 velocity_source: str = "estimator", use_observer: bool = True) -> None:
         self.scenario = scenario
         self.controller = controller
+        self.true_velocity = velocity_source == "true"
         self.rng = np.random.default_rng(scenario.seed)
         self.plant = plant = make_plant(scenario)
         self.mocap = mocap = MocapEmulator(plant.arm, scenario.plant.mocap)
@@ -146,7 +170,7 @@ class _Setup:
                              f"({scenario.rate_hz}) offline: the chain is event-driven by mocap")
         self.estimator = ConfigurationEstimator(scenario.arm, scenario.velocity,
                                                 scenario.ik_iterations)
-        self.stack = ControlStack(scenario, controller)
+        self.stack = ControlStack(scenario, controller, use_observer=use_observer)
         duration = scenario.duration_s if duration_s is None else duration_s
         self.n_ticks = int(round(duration * scenario.rate_hz))
 
@@ -185,7 +209,8 @@ def _run_python(setup: _Setup, progress, record_frames: bool, fault) -> RunResul
             skipped += 1
             out = None
         else:
-            q_c, qd_c = est.q[idx], est.qd[idx]
+            q_c = est.q[idx]
+            qd_c = qd_k[idx] if setup.true_velocity else est.qd[idx]
             ctl_dt = dt if last_control_t is None else t - last_control_t
             last_control_t = t
             terms, obs, out = stack.step(ctl_dt, q_c, qd_c, Reference(q_d, qd_d, qdd_d))
@@ -264,6 +289,10 @@ def kernel_unsupported(setup: "_Setup", *, fault=None) -> str | None:
     (The stage objects' packed kernel arrays are read here and in :func:`_kernel_arguments`.)"""
     if fault is not None:
         return "a fault callable replaces the controller output in Python"
+    if getattr(setup, "true_velocity", False):
+        return "velocity_source='true' (a study switch of the Python loop)"
+    if not setup.stack.use_observer:
+        return "use_observer=False (a study switch of the Python loop)"
     try:
         return _unsupported_stage(setup)
     except AttributeError as err:         # a stage object without the packed arrays read here
