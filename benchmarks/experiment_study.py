@@ -155,7 +155,7 @@ STUDY = [
     ("hold (diagnostic)", "F at mid-hold, all four ideal", IDEAL, ("dosmc",),
      {"hold_midpoint": True}),
     ("hold (diagnostic)", "F at mid-hold, shipped", {}, ("dosmc",), {"hold_midpoint": True}),
-    ("hold (diagnostic)", "F at mid-hold, ideal but regulator lag 30 ms",
+    ("hold (diagnostic)", "F at mid-hold, ideal mocap, shipped regulator",
      IDEAL_MOCAP, ("dosmc",), {"hold_midpoint": True}),
     ("(16) readings", "1x CAD, sigma 1 (sigma x c)", {**area(1.0),
                                                       "controller_node.dosmc.sigma": 1.0},
@@ -273,7 +273,8 @@ def table_line(row) -> str:
     d_hat = float(np.nanmax(np.abs(row["result"].series["d_hat"])))
     zeta = float(np.nanmax(np.abs(row["result"].series["zeta"])))
     cells = [row["group"], row["label"], row["controller"],
-             fmt(settling(m, "settling_time_5pct_s", 0)), fmt(settling(m, "settling_time_5pct_s", 1)),
+             fmt(settling(m, "settling_time_5pct_s", 0)),
+             fmt(settling(m, "settling_time_5pct_s", 1)),
              fmt(settling(m, "settling_time_s", 0)), fmt(settling(m, "settling_time_s", 1)),
              over, f"{m['rmse']:.4f}", f"{m['saturation_fraction']:.3f}",
              f"{m['max_abs_tau']:.3f}", f"{d_hat:.3g}", f"{zeta:.3g}", f"{row['wn_h']:.2f}"]
