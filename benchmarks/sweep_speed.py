@@ -1,8 +1,8 @@
 """Samples per second of ``soft-dosmc sweep`` on the paper's experiment (16 s, all four
 controllers per sample): a local pool of 1 and of 2 workers, and a 2-worker Dask
-LocalCluster on loopback. Each figure is the wall time of the whole ``sweep_command``,
-worker start-up (spawn, imports, loading the numba cache) included, and of the cluster's
-connection for Dask (the cluster itself is started before the clock starts).
+LocalCluster on loopback. Each figure is the wall time of a whole ``soft-dosmc sweep``
+process, worker start-up (spawn, imports, loading the numba cache) included, and of the
+cluster's connection for Dask (the cluster itself is started before the clock starts).
 
     python benchmarks/sweep_speed.py [--samples N]
 
@@ -12,17 +12,13 @@ local pool; 2 workers >= 1.8x one worker; Dask within 15 % of the local pool.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from soft_dosmc_ros.cli.sweep import sweep_command  # noqa: E402
 
 STUDY = """sweep:
   scenario: {scenario}
@@ -36,12 +32,16 @@ STUDY = """sweep:
 """
 
 
-def timed(study: Path, out: Path, **engine) -> float:
+def timed(study: Path, out: Path, *engine: str) -> float:
+    """Wall time of ``soft-dosmc sweep`` as a user runs it: a process of its own (the pool's
+    workers, spawned, inherit a fresh environment; timed in-process, a parent that already ran
+    a pool measured its 2 workers no faster than 1)."""
+    cmd = [sys.executable, "-m", "soft_dosmc_ros.cli.main", "sweep", "--scenario", str(study),
+           "--out", str(out), "--no-progress", *engine]
     start = time.perf_counter()
-    with contextlib.redirect_stdout(io.StringIO()):
-        code = sweep_command(str(study), str(out), progress=False, figures=False, **engine)
-    if code != 0:
-        raise SystemExit(f"sweep failed with exit status {code}")
+    done = subprocess.run(cmd, cwd=str(ROOT), capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"sweep failed with exit status {done.returncode}: {done.stderr[-2000:]}")
     return time.perf_counter() - start
 
 
@@ -55,13 +55,13 @@ def main() -> int:
         study.write_text(STUDY.format(scenario=ROOT / "config" / "paper_experiment.yaml",
                                       samples=args.samples))
         results = {}
-        results["local pool, 1 worker"] = timed(study, tmp / "w1", workers=1)
-        results["local pool, 2 workers"] = timed(study, tmp / "w2", workers=2)
+        results["local pool, 1 worker"] = timed(study, tmp / "w1", "--workers", "1")
+        results["local pool, 2 workers"] = timed(study, tmp / "w2", "--workers", "2")
         from distributed import LocalCluster
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                           dashboard_address=None) as cluster:
             results["Dask LocalCluster, 2 workers"] = timed(
-                study, tmp / "dask", scheduler=cluster.scheduler_address)
+                study, tmp / "dask", "--scheduler", cluster.scheduler_address)
     n = args.samples
     print(f"{n} samples x 4 controllers of the 16 s experiment, wall time incl. start-up")
     print("| engine | wall time | samples/s | runs/s | 200 samples at this rate |")

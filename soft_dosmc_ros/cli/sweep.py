@@ -83,7 +83,15 @@ def _ignore_interrupts() -> None:
 class LocalPool:
     """``workers`` processes of this machine (``spawn``); tasks as they finish."""
 
+    #: one BLAS thread per worker: the workers already fill the cores, and OpenBLAS threads
+    #: of their own spin beside the other workers' runs (measured here with 2 workers: 0.21 s
+    #: a run of the experiment with one BLAS thread, 0.25-0.35 s with the default). Dask's
+    #: workers get the same from its nanny. A value the user set is kept.
+    BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
     def __init__(self, workers: int) -> None:
+        for name, value in self.BLAS_THREADS.items():
+            os.environ.setdefault(name, value)       # read by the spawned workers
         self.pool = ProcessPoolExecutor(max_workers=workers,
                                         mp_context=multiprocessing.get_context("spawn"),
                                         initializer=_ignore_interrupts)
