@@ -193,3 +193,45 @@ def test_a_failing_stage_raises_the_python_loops_error(scenarios, monkeypatch):
     assert kernel_results == [None]                # the kernel ran and stopped at the failure
     assert errors[0] == errors[1]
     assert "simulated arm" in errors[0][1]
+
+
+def _with_plant(name: str, **plant) -> object:
+    """Scenario ``name`` with ``sim_plant_node.plant`` keys changed."""
+    from soft_dosmc_ros.core.config import read_yaml
+
+    document = read_yaml(CONFIG / name)
+    document["sim_plant_node"]["ros__parameters"]["plant"].update(plant)
+    return load_scenario(document)
+
+
+def test_disturbance_scale_multiplies_the_paper_disturbance_in_both_engines():
+    """plant.disturbance_scale (a sweep's disturbance amplitude): 2 doubles the true d(t)
+    exactly, 0 runs as without a disturbance, and both engines agree at every scale."""
+    name = "paper_sim_1seg.yaml"
+    base = _with_plant(name)
+    assert base.plant.disturbance == "paper" and base.plant.disturbance_scale == 1.0
+    runs = {}
+    for scale in (0.0, 2.0):
+        sc = _with_plant(name, disturbance_scale=scale)
+        kernel = run_closed_loop(sc, "dosmc", duration_s=0.5, engine="kernel")
+        python = run_closed_loop(sc, "dosmc", duration_s=0.5, engine="python")
+        assert_same_runs(kernel, python)
+        runs[scale] = kernel
+    one = run_closed_loop(base, "dosmc", duration_s=0.5, engine="kernel")
+    plant_one = closed_loop.make_plant(base)
+    plant_two = closed_loop.make_plant(_with_plant(name, disturbance_scale=2.0))
+    for t in (0.3, 15.0):                           # outside and inside the offsets' window
+        np.testing.assert_array_equal(plant_two.disturbance_at(t), 2.0 * plant_one.disturbance_at(t))
+    none = run_closed_loop(_with_plant(name, disturbance="none"), "dosmc", duration_s=0.5,
+                           engine="kernel")
+    np.testing.assert_array_equal(runs[0.0].series["q"], none.series["q"])
+    assert not np.array_equal(one.series["q"], runs[2.0].series["q"])
+
+
+def test_disturbance_scale_is_refused_without_a_disturbance_and_below_zero():
+    from soft_dosmc_ros.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="plant.disturbance_scale.*'none'"):
+        _with_plant("paper_experiment.yaml", disturbance_scale=2.0)
+    with pytest.raises(ConfigError, match="disturbance_scale"):
+        _with_plant("paper_sim_1seg.yaml", disturbance_scale=-1.0)

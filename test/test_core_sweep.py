@@ -267,3 +267,11 @@ def test_influence_ranks_the_parameter_that_moves_the_metric_first():
         rows.append({**_row(i, "dosmc", 0.1 + a + 0.01 * rng.normal()), "a": a, "b": b})
     ranked = stats.influence(rows, ["b", "a"], "dosmc")
     assert [k for k, _ in ranked] == ["a", "b"] and ranked[0][1] > 0.9 > ranked[1][1]
+
+
+def test_the_disturbance_amplitude_is_a_sweep_key_on_a_scenario_with_a_disturbance():
+    """sim_plant_node.plant.disturbance_scale is not in the file but has a loader default
+    (1), so a sweep may vary it; the scenario refuses it where there is no disturbance."""
+    from soft_dosmc_ros.core.sweep.plan import optional_default
+
+    assert optional_default("sim_plant_node", ("plant", "disturbance_scale"), 6, 6) == 1.0

@@ -92,7 +92,8 @@ def make_plant(scenario: Scenario) -> SimulatedPlant:
     lower, upper = arm.actuation.input_lower, arm.actuation.input_upper
     regulator = RegulatorParams.from_config(cfg.regulator, p_min_pa=lower, p_max_pa=upper,
                                             prefix="plant.regulator.") if cfg.regulator else None
-    disturbance = paper_disturbance(len(arm.segments)) if cfg.disturbance == "paper" else None
+    disturbance = (paper_disturbance(len(arm.segments), cfg.disturbance_scale)
+                   if cfg.disturbance == "paper" else None)
     return SimulatedPlant(arm, regulator=regulator, disturbance=disturbance,
                           internal_dt=cfg.internal_dt, integrator=cfg.integrator)
 

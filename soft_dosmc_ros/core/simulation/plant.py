@@ -29,6 +29,8 @@ saying when and how the arm left the range, instead of integrating NaN.
 """
 from __future__ import annotations
 
+import math
+
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -266,14 +268,17 @@ class _ConstantDisturbance(KernelDisturbance):
         return self.value
 
 
-def paper_disturbance(n_segments: int) -> KernelDisturbance:
+def paper_disturbance(n_segments: int, scale: float = 1.0) -> KernelDisturbance:
     """The lumped uncertainty ``d(t)`` of the paper's simulation (section IV), for one or two
     extensible segments: ``[sin t, cos t, sin t/2]`` per segment, plus the offsets
-    ``[4, 4, 3 | 3, 5, 3]`` on ``t in [14, 20)`` s."""
+    ``[4, 4, 3 | 3, 5, 3]`` on ``t in [14, 20)`` s, all multiplied by ``scale`` (a sweep's
+    disturbance amplitude; 1 is the paper's, exactly)."""
     if n_segments not in (1, 2):
         raise ValueError(f"paper disturbance: defined for 1 or 2 segments, got {n_segments}")
+    if not (math.isfinite(scale) and scale >= 0.0):
+        raise ValueError(f"paper disturbance: scale must be finite and >= 0, got {scale!r}")
     offsets = np.array([4.0, 4.0, 3.0, 3.0, 5.0, 3.0])[: 3 * n_segments]
-    return KernelDisturbance(_pk.DIST_PAPER, np.concatenate([[14.0, 20.0], offsets]),
+    return KernelDisturbance(_pk.DIST_PAPER, np.concatenate([[14.0, 20.0, scale], offsets]),
                              3 * n_segments)
 
 

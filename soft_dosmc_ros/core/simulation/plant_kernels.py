@@ -7,8 +7,8 @@ at every stage time without calling back into Python:
 
 =================  =========================================================================
 ``DIST_NONE``      ``d = 0``
-``DIST_PAPER``     params ``[t_on, t_off, o_0 .. o_{n-1}]``: ``d_i = (sin t, cos t,
-                   sin t/2)[i mod 3] + (o_i if t_on <= t < t_off else 0)``
+``DIST_PAPER``     params ``[t_on, t_off, a, o_0 .. o_{n-1}]``: ``d_i = a ((sin t, cos t,
+                   sin t/2)[i mod 3] + (o_i if t_on <= t < t_off else 0))``
 ``DIST_CONSTANT``  params ``d`` (n,)
 ``DIST_TABLE``     values tabulated by the caller, ``table[s, stage]`` (n,) for substep ``s``
                    and stage ``0: t, 1: t + h/2, 2: t + h`` (an arbitrary Python callable:
@@ -52,6 +52,7 @@ def add_disturbance(kind, params, table, s, stage, t, out):
     n = out.shape[0]
     if kind == DIST_PAPER:
         inside = params[0] <= t < params[1]
+        gain = params[2]
         st = math.sin(t)
         ct = math.cos(t)
         sh = math.sin(0.5 * t)
@@ -59,8 +60,8 @@ def add_disturbance(kind, params, table, s, stage, t, out):
             r = i % 3
             base = st if r == 0 else (ct if r == 1 else sh)
             if inside:
-                base = base + params[2 + i]
-            out[i] += base
+                base = base + params[3 + i]
+            out[i] += gain * base
     elif kind == DIST_CONSTANT:
         for i in range(n):
             out[i] += params[i]

@@ -8,7 +8,8 @@ The file has a shared ``/**`` section (``scenario``, ``arm``) and one section pe
     pressure_node:    pressure (base pressure)
     reference_node:   reference schedule
     sim_plant_node:   plant (true-arm scale factors: mass, stiffness, damping, length,
-                      chamber_area; integrator, disturbance, regulator, mocap, initial_q)
+                      chamber_area; integrator, disturbance and disturbance_scale (its amplitude),
+                      regulator, mocap, initial_q)
 
 Nodes read their own section plus ``/**`` with ``--params-file``; :func:`load_scenario` reads
 all of them, so the offline run and the node graph can never disagree. Sections of other
@@ -128,6 +129,7 @@ class PlantConfig:
     integrator: str = "semi_implicit_euler"
     internal_dt: float = 1e-3
     disturbance: str = "none"
+    disturbance_scale: float = 1.0
     scale: dict = field(default_factory=dict)
     initial_q: np.ndarray | None = None
     regulator: dict = field(default_factory=dict)
@@ -286,6 +288,7 @@ def _plant(section: Section, arm: Arm) -> PlantConfig:
                              choices=("semi_implicit_euler", "rk4"))
     rate = section.float("internal_rate_hz", 1000.0, min=10.0, max=100000.0)
     disturbance = section.str("disturbance", "none", choices=("none", "paper"))
+    disturbance_scale = section.float("disturbance_scale", 1.0, min=0.0)
     scale_section = section.section("scale", optional=True)
     scale = {key: scale_section.float(key, 1.0, positive=True) for key in PLANT_SCALE_KEYS}
     scale_section.finish()
@@ -300,5 +303,8 @@ def _plant(section: Section, arm: Arm) -> PlantConfig:
     if disturbance == "paper" and not all(s.extensible for s in arm.segments):
         raise ConfigError("plant.disturbance: 'paper' is defined for the paper's extensible "
                           "1- or 2-segment simulation")
+    if disturbance == "none" and disturbance_scale != 1.0:
+        raise ConfigError(f"plant.disturbance_scale: scales the plant's disturbance, but "
+                          f"plant.disturbance is 'none'; got {disturbance_scale!r}")
     return PlantConfig(integrator=integrator, internal_dt=1.0 / rate, disturbance=disturbance,
-                       scale=scale, initial_q=initial, regulator=regulator, mocap=mocap)
+                       disturbance_scale=disturbance_scale, scale=scale, initial_q=initial, regulator=regulator, mocap=mocap)

@@ -113,6 +113,8 @@ def optional_default(section: str, path: tuple[str, ...], n_model: int, n_arm: i
             return from_table(MOCAP, path[2])
     if section == "sim_plant_node" and path == ("plant", "initial_q"):
         return [0.0] * n_arm
+    if section == "sim_plant_node" and path == ("plant", "disturbance_scale"):
+        return 1.0
     if section == "controller_node" and len(path) == 2:
         table = {"dosmc": DOSMC, "gc_pid": GC_PID, "ismc": ISMC}.get(path[0])
         return None if table is None else from_table(table, path[1])
