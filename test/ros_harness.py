@@ -391,6 +391,29 @@ class Listener:
             "/" + node_name.strip("/") + "/set_parameters"
         return self.call(SetParameters, service, request, timeout).results
 
+    def set_parameters_atomically(self, node_name: str, values: Mapping[str, Any],
+                                  timeout: float = 10.0):
+        """Real ``rcl_interfaces/srv/SetParametersAtomically``: all of ``values`` or none."""
+        from rcl_interfaces.msg import Parameter as ParameterMsg
+        from rcl_interfaces.srv import SetParametersAtomically
+
+        request = SetParametersAtomically.Request()
+        request.parameters = [ParameterMsg(name=name, value=parameter_value(value))
+                              for name, value in values.items()]
+        service = "/" + node_name.strip("/") + "/set_parameters_atomically"
+        return self.call(SetParametersAtomically, service, request, timeout).result
+
+    def get_parameters(self, node_name: str, names, timeout: float = 10.0) -> list:
+        """Real ``rcl_interfaces/srv/GetParameters``: the plain values (None if unset)."""
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
+
+        request = GetParameters.Request()
+        request.names = list(names)
+        service = "/" + node_name.strip("/") + "/get_parameters"
+        values = self.call(GetParameters, service, request, timeout).values
+        return [parameter_value_to_python(v) for v in values]
+
     # ---------------------------------------------------------------- teardown
 
     def close(self) -> None:

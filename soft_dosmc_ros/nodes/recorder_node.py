@@ -64,7 +64,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ..bags import BagError, BagWriter
 from ..core.errors import ConfigError
 from ..core.params import ParamSpec
-from .common import Diagnostics, SoftArmNode, run_node
+from .common import Diagnostics, SoftArmNode, read_only_except, run_node
 
 SPECS = (
     ParamSpec("output", "str", "", "bag directory to create"),
@@ -178,6 +178,10 @@ class RecorderNode(SoftArmNode):
         what = ", ".join(self._topics) if self._topics else "all topics"
         self.get_logger().info(f"recording {what} into {self._output}")
         self.diagnostics = Diagnostics(self)
+        # nothing here is applied live: a change is refused with the reason, never accepted
+        # and silently ignored
+        self.add_on_set_parameters_callback(read_only_except(self.NODE_NAME,
+                                                             declared=self.has_parameter))
         self.diagnostics.add_task(self._diagnose)
         self._discover()
         self.every(p["discover_period_s"], self._discover, steady=True, name="discover")

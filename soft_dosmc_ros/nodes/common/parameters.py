@@ -135,11 +135,17 @@ def reject_unknown_groups(node: Node, allowed: set) -> None:
                           + ", ".join(extra) + f" (expected {sorted(allowed)})")
 
 
-def read_only_except(node_name: str, live_prefixes: tuple = ()) -> Callable:
+def read_only_except(node_name: str, live_prefixes: tuple = (),
+                     declared: Optional[Callable[[str], bool]] = None) -> Callable:
     """A set-parameters callback that rejects every change except ``use_sim_time`` and
-    names starting with ``live_prefixes`` (those are validated elsewhere)."""
+    names starting with ``live_prefixes`` (those are validated elsewhere). rclpy also runs
+    the callback when a parameter is declared: with ``declared`` (the node's
+    ``has_parameter``) a name not declared yet passes, so the callback may be installed
+    before the node's last declaration."""
     def callback(parameters) -> SetParametersResult:
         for p in parameters:
+            if declared is not None and not declared(p.name):
+                continue                      # being declared, not changed
             if p.name != "use_sim_time" and not (live_prefixes and p.name.startswith(live_prefixes)):
                 return SetParametersResult(successful=False, reason=(
                     f"{p.name}: read at start-up only; restart {node_name} to change it"))
