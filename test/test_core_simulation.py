@@ -196,6 +196,11 @@ def test_plant_refuses_to_integrate_past_zero_segment_length(integrator):
         for k in range(1, 1001):
             _, state = plant.advance(state, compress, k * 0.002)
     assert state.q[2] > -1.0 and np.isfinite(state.q).all()     # the last state returned
+    # one long advance (a real-time plant after a stall): the shortened segment keeps a
+    # positive definite inertia and, checked only at the end, ran on until the inertia went
+    # singular at q ~ 1e91; checked every substep, the cause is named
+    with pytest.raises(SimulationError, match=r"seg1 length .* positive length"):
+        plant.advance(plant.initial_state(), compress, 2.0)
 
 
 def test_plant_accelerations_reuse_the_state_terms_only_for_the_same_state():

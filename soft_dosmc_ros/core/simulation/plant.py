@@ -219,8 +219,8 @@ class SimulatedPlant:
 
     def _check_range(self, t: float, q: np.ndarray, qd: np.ndarray) -> None:
         """Raise SimulationError unless the state is finite and every segment is longer than
-        zero (checked once per :meth:`advance`: a state that left the range turns non-finite
-        within a few substeps, so nothing is lost by not checking each one)."""
+        zero (the advance kernel checks it after every substep and stops at the first state
+        outside the range, which this then names)."""
         lengths = self._rest_length + q[self._dl_index]
         if all_finite(q) and all_finite(qd) and not (lengths <= 0.0).any():
             return

@@ -201,6 +201,11 @@ def advance(model, A, t, until, internal_dt, rk4, q, qd, p, pending, cmd, bounds
             for i in range(n):
                 qd[i] = qd[i] + h * k1v[i]
                 q[i] = q[i] + h * qd[i]
+        # every substep: a segment shortened through zero length keeps a positive definite
+        # inertia and may run on for many substeps (a long advance after a stall) until the
+        # state is huge, and the cause would be reported as a singular inertia
+        if status == OK and not in_range(q, qd, dl_index, rest_length):
+            status = OUT_OF_RANGE
         if status != OK:
             info[INFO_T] = t
             info[INFO_SUBSTEPS] = s
