@@ -267,6 +267,9 @@ def test_configuration_errors_exit_2(tmp_path, start_node):
     existing.mkdir()
     (existing / "keep.txt").write_text("precious")
     missing = tmp_path / "no_such_bag"
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a directory")
+    unwritable = a_file / "bag"               # its parent is a file: cannot be created
 
     cases = {
         "missing": (PLAY, play_params(missing), [re.escape(str(missing)), "does not exist"]),
@@ -277,6 +280,8 @@ def test_configuration_errors_exit_2(tmp_path, start_node):
         "exists": (REC, rec_params(existing, [MOCAP]),
                    [re.escape(str(existing)), "exists already", "recorder.overwrite"]),
         "no_output": (REC, rec_params("", [MOCAP]), ["recorder.output: a bag directory path"]),
+        "unwritable": (REC, rec_params(unwritable, [MOCAP]),
+                       [re.escape(str(unwritable)), "cannot create bag"]),
     }
     assert_exit_2(start_node, cases)
     assert (existing / "keep.txt").read_text() == "precious"
