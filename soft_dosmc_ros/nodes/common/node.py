@@ -121,15 +121,21 @@ class SoftArmNode(Node):
         self._groups[prefix] = group
         return dict(values)
 
+    def _scenario_rate_and_segments(self, segment_names) -> tuple[float, list[str]]:
+        """``scenario.rate_hz`` and ``scenario.controlled_segments`` (default: all of
+        ``segment_names``) from the shared ``/**`` section."""
+        from ...core.config import Section
+        scenario = Section(self.param_tree("scenario"), "scenario")
+        rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
+        return rate_hz, scenario.str_list("controlled_segments", list(segment_names))
+
     def scenario_arm(self):
         """``(arm, rate_hz, controlled)`` from the shared ``/**`` section: the nominal arm,
         the scenario rate and the sub-arm of ``scenario.controlled_segments``."""
         from ...core.config import Section
         from ...core.model import arm_from_section
         arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
-        scenario = Section(self.param_tree("scenario"), "scenario")
-        rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
-        segments = scenario.str_list("controlled_segments", list(arm.segment_names))
+        rate_hz, segments = self._scenario_rate_and_segments(arm.segment_names)
         return arm, rate_hz, arm.subarm(segments)
 
     def scenario_coordinates(self) -> tuple[float, tuple[str, ...]]:
@@ -139,9 +145,7 @@ class SoftArmNode(Node):
         from ...core.config import Section
         from ...core.model import arm_spec_from_section
         spec = arm_spec_from_section(Section(self.param_tree("arm"), "arm"))
-        scenario = Section(self.param_tree("scenario"), "scenario")
-        rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
-        segments = scenario.str_list("controlled_segments", list(spec.segment_names))
+        rate_hz, segments = self._scenario_rate_and_segments(spec.segment_names)
         return rate_hz, spec.coordinate_names(segments)
 
     def params(self, prefix: str) -> dict:
