@@ -10,7 +10,12 @@ Behaviour (see :mod:`.registers` for the map and the address conventions):
   pressures through a first-order lag (``time_constant_s``) integrated by a background thread
   at ``rate_hz``; slots not running (or in error) exhaust towards 0.
 * :meth:`VtemModel.inject_error` puts a slot in error state 3 (vented) until acknowledged.
-* every write is logged with a ``time.monotonic()`` stamp (:meth:`VtemModel.writes`).
+* :meth:`VtemModel.fail_next` (fault injection for tests): the next N read or write requests
+  are answered with a Modbus exception reply (default code 4, device failure); a refused
+  write changes nothing and is not logged.
+* every applied write is logged with a ``time.monotonic()`` stamp (:meth:`VtemModel.writes`);
+  ``on_write`` (``--log-writes`` on the command line: one ``write T ADDRESS V,V..`` line per
+  write on stdout) lets a test follow the writes of an emulator in another process.
 
 Run ``python -m soft_dosmc_ros.drivers.vtem.emulator --port 0`` (or the ``vtem_emulator``
 executable): binds 127.0.0.1 by default and prints ``vtem_emulator listening on HOST:PORT``
@@ -26,8 +31,9 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
+from pymodbus.constants import ExcCodes
 from pymodbus.simulator import DataType, SimData, SimDevice
 from pymodbus.server import ModbusTcpServer
 
@@ -62,7 +68,8 @@ class VtemModel:
     """Register state and dynamics of the emulated terminal; thread-safe."""
 
     def __init__(self, *, time_constant_s: float = 0.05, max_mbar: int = 2000,
-                 enable_delay_s: float = 0.05, convention: R.AddressConvention = R.DEFAULT_CONVENTION):
+                 enable_delay_s: float = 0.05, convention: R.AddressConvention = R.DEFAULT_CONVENTION,
+                 on_write: Callable[[WriteRecord], None] | None = None):
         if not time_constant_s > 0:
             raise ValueError(f"time_constant_s: expected > 0, got {time_constant_s}")
         if not 0 < max_mbar <= R.REGISTER_MAX:
@@ -71,7 +78,9 @@ class VtemModel:
         self.max_mbar = int(max_mbar)
         self.enable_delay_s = float(enable_delay_s)
         self.convention = convention
+        self.on_write = on_write
         self._lock = threading.Lock()
+        self._failing = {"read": [0, 0], "write": [0, 0]}   # kind -> [requests left, code]
         self.reset()
 
     def reset(self) -> None:
@@ -125,6 +134,26 @@ class VtemModel:
             s = self._slots[slot]
             s.error, s.state, s.running_at = True, R.STATE_ERROR, None
 
+    def fail_next(self, kind: str, count: int = 1, code: int = ExcCodes.DEVICE_FAILURE) -> None:
+        """Answer the next ``count`` requests of ``kind`` ('read' or 'write') with Modbus
+        exception ``code`` (1..11); ``count=0`` stops a pending injection."""
+        if kind not in self._failing:
+            raise ValueError(f"kind: expected 'read' or 'write', got {kind!r}")
+        if count < 0:
+            raise ValueError(f"count: expected >= 0, got {count}")
+        code = ExcCodes(code)
+        with self._lock:
+            self._failing[kind] = [int(count), code]
+
+    def take_fault(self, kind: str) -> ExcCodes | None:
+        """The exception code a request of ``kind`` gets now (consumes one), or None."""
+        with self._lock:
+            pending = self._failing[kind]
+            if pending[0] <= 0:
+                return None
+            pending[0] -= 1
+            return pending[1]
+
     # --- internals (lock held) ---------------------------------------------------------
 
     def _running(self, slot: int, now: float) -> bool:
@@ -169,8 +198,9 @@ class VtemModel:
         # Any other word is stored but ignored (the real terminal knows more apps).
 
     def handle_write(self, offset: int, values: Sequence[int], address: int, now: float) -> None:
+        record = WriteRecord(now, address, tuple(int(v) for v in values))
         with self._lock:
-            self._log.append(WriteRecord(now, address, tuple(int(v) for v in values)))
+            self._log.append(record)
             for i, v in enumerate(values):
                 off = offset + i
                 if not 0 <= off < R.OUTPUT_BLOCK_SIZE:
@@ -179,6 +209,8 @@ class VtemModel:
                 rel = off - R.OUTPUT_SLOT0_OFFSET
                 if rel >= 0 and rel % R.WORDS_PER_SLOT == 0:
                     self._control(rel // R.WORDS_PER_SLOT, int(v), now)
+        if self.on_write is not None:
+            self.on_write(record)
 
     def step(self, dt: float, now: float) -> None:
         """Advance the first-order lag by ``dt`` seconds."""
@@ -231,6 +263,9 @@ class EmulatorServer:
         now = time.monotonic()
         conv = self.convention
         in_block = conv.input_base <= address < conv.input_base + R.INPUT_BLOCK_SIZE
+        fault = self.model.take_fault("read" if set_values is None else "write")
+        if fault is not None:
+            return fault
         if set_values is None:
             if in_block and (function_code == FC_READ_INPUT or conv.input_function == "holding"):
                 img = self.model.input_image(now)
@@ -323,7 +358,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PDU address convention (see soft_dosmc_ros.drivers.vtem.registers)")
     p.add_argument("--inject-error", type=int, action="append", default=[], metavar="SLOT",
                    help="start with SLOT in error state (needs acknowledgement); repeatable")
+    p.add_argument("--log-writes", action="store_true",
+                   help="print every applied write as 'write T ADDRESS V,V..' (T: time.monotonic())")
     return p
+
+
+def print_write(record: WriteRecord) -> None:
+    print(f"write {record.t:.6f} {record.address} {','.join(map(str, record.values))}", flush=True)
+
+
+def parse_write(line: str) -> WriteRecord | None:
+    """A ``--log-writes`` line -> :class:`WriteRecord` (None for any other line)."""
+    parts = line.split()
+    if len(parts) != 4 or parts[0] != "write":
+        return None
+    return WriteRecord(float(parts[1]), int(parts[2]), tuple(int(v) for v in parts[3].split(",")))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -334,7 +383,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         model = VtemModel(time_constant_s=args.time_constant, max_mbar=args.max_mbar,
                           enable_delay_s=args.enable_delay,
-                          convention=R.CONVENTIONS[args.address_convention])
+                          convention=R.CONVENTIONS[args.address_convention],
+                          on_write=print_write if args.log_writes else None)
         for slot in args.inject_error:
             model.inject_error(slot)
     except ValueError as err:
