@@ -11,11 +11,12 @@ this node only wires it to ROS:
 * a steady-clock timer at ``vtem.poll_rate_hz`` calls ``driver.poll(t)`` (watchdog on command
   silence > ``vtem.watchdog_timeout_s``, reconnect with backoff, read-back of the actual
   pressures and slot states) and publishes ``topics.pressure_measured`` (Pa, reliable);
-* ``~/rearm`` (``std_srvs/Trigger``) clears a latched fault when it is safe (link up, command
-  stream fresh); pressure then resumes with the next command, never by itself - also after a
-  reconnect;
+* ``~/rearm`` (``std_srvs/Trigger``) clears a latched fault when it is safe (link up, every
+  used slot running, command stream fresh); pressure then resumes with the next command,
+  never by itself - also after a reconnect or a slot recovery;
 * ``/diagnostics``: state (running / latched / disconnected), latched reason, connection,
-  last write age, clamped count; ERROR while latched or disconnected. A state change is
+  last write age, clamped count, latching commands by reason
+  (``rejects.pressure_command.wrong_length`` / ``non_finite``, ``common.rejects``); ERROR while latched or disconnected. A state change is
   published at once, not only at the 1 Hz period.
 
 Every time that matters for safety is ``time.monotonic()``: ``use_sim_time`` changes message
@@ -65,6 +66,7 @@ from std_srvs.srv import Trigger
 from ..core.errors import ConfigError
 from ..core.params import ParamSpec
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node
+from .common import InputRejected, check_command
 from .conversions import float_array
 
 NODE_NAME = "vtem_driver_node"
@@ -264,6 +266,10 @@ class VtemDriverNode(SoftArmNode):
     def _on_command(self, msg: Float64MultiArray) -> None:
         if self._fatal is not None:
             return
+        try:                        # counted by reason here; the guard latches on the same
+            check_command(msg.data, self.driver.channel_map.n)
+        except InputRejected as error:
+            self.reject("pressure_command", error)
         try:
             decision = self.driver.command(time.monotonic(), msg.data)
         except Exception as error:  # noqa: BLE001 - a bug below us: vent, stop, non-zero exit
@@ -321,20 +327,24 @@ class VtemDriverNode(SoftArmNode):
         return "running" if state == "armed" else state
 
     def _note_state(self) -> None:
-        """Log a transition of (state, latched reason) once and publish diagnostics at once."""
+        """Log a transition of (state, latched reason, slot fault) once and publish diagnostics
+        at once."""
         info = self.driver.diagnostics()
-        current = (self.state(info), info["latched_reason"])
+        current = (self.state(info), info["latched_reason"], info["connection"]["slot_fault"])
         if current == self._last_state:
             return
         previous, self._last_state = self._last_state, current
         if previous is None:
             return
-        state, reason = current
+        state, reason, slot_fault = current
         log = self.get_logger()
-        if state == "disconnected":
+        if previous[2] and not slot_fault and state == "latched":
+            log.warning(f"VTEM at {self.endpoint}: {previous[2]}: errors acknowledged, "
+                        f"regulation re-enabled; still latched ({reason}): call ~/rearm")
+        elif state == "disconnected":
             log.error(f"VTEM at {self.endpoint}: link down ({info['connection']['last_error']}); "
                       f"reconnecting with backoff; pressure resumes only after ~/rearm")
-        elif state == "latched":
+        elif state == "latched" and previous[:2] != current[:2]:
             if previous[0] == "disconnected":
                 log.warning(f"VTEM at {self.endpoint}: link restored, regulation re-enabled; "
                             f"still latched ({reason}): call ~/rearm")
@@ -360,6 +370,8 @@ class VtemDriverNode(SoftArmNode):
             "endpoint": connection["endpoint"],
             "connection_failures": connection["failures"],
             "reconnects": connection["reconnects"],
+            "slot_fault": connection["slot_fault"] or "",
+            "slot_recoveries": connection["slot_recoveries"],
             "last_error": connection["last_error"] or "",
             "last_write_age_s": age,
             "last_write_mbar": "" if not last_write else str(last_write["mbar"]),

@@ -11,7 +11,7 @@ Layers (each importable and testable without ROS):
 Only the pure modules are imported eagerly, so that ``safety`` works without pymodbus and
 ``python -m soft_dosmc_ros.drivers.vtem.emulator`` does not import itself twice.
 """
-from .errors import VtemError
+from .errors import VtemDeviceError, VtemError
 from .registers import (
     DEFAULT_CONVENTION,
     LITERAL_CONVENTION,
@@ -24,7 +24,7 @@ from .safety import CommandGuard, GuardDecision, RearmResult
 __all__ = [
     "AddressConvention", "CommandGuard", "DEFAULT_CONVENTION", "GuardDecision",
     "LITERAL_CONVENTION", "OFFSET_CONVENTION", "RearmResult", "SlotStatus", "VtemClient",
-    "VtemDriver", "VtemError", "ChannelMap",
+    "VtemDeviceError", "VtemDriver", "VtemError", "ChannelMap",
 ]
 
 

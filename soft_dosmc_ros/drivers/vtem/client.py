@@ -1,8 +1,9 @@
 """Synchronous Modbus TCP client of the Festo VTEM (pymodbus 3.x ``ModbusTcpClient``).
 
 Every Modbus, socket or exception-response failure is raised as :class:`VtemError` naming the
-operation and the PDU address; after a transport failure the socket is closed so that the next
-call reconnects from scratch. Pressures here are integer mbar, as on the wire.
+operation and the PDU address (an exception reply as its subclass :class:`VtemDeviceError`:
+the link works); after a transport failure the socket is closed so that the next call
+reconnects from scratch. Pressures here are integer mbar, as on the wire.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
 from . import registers as R
-from .errors import VtemError
+from .errors import VtemDeviceError, VtemError
 
 ALL_SLOTS = tuple(range(R.N_SLOTS))
 
@@ -74,9 +75,11 @@ class VtemClient:
         except (ModbusException, OSError) as err:
             self._client.close()
             raise VtemError(f"{what} at address {address} on {self.host}:{self.port} failed: {err}") from err
-        if rr is None or rr.isError():
-            raise VtemError(f"{what} at address {address} on {self.host}:{self.port}: "
-                            f"device answered {rr}")
+        if rr is None:
+            raise VtemError(f"{what} at address {address} on {self.host}:{self.port}: no reply")
+        if rr.isError():
+            raise VtemDeviceError(f"{what} at address {address} on {self.host}:{self.port}: "
+                                  f"device answered {rr}")
         return rr
 
     def write_registers(self, address: int, values: Sequence[int]) -> None:

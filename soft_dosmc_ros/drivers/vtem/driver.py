@@ -10,6 +10,12 @@ latches the guard (``connection lost``). ``command``/``poll`` then retry at most
 backoff interval (``backoff_initial_s`` doubling up to ``backoff_max_s``); a successful
 reconnect writes zero setpoints, acknowledges errors and re-enables regulation, and the guard
 stays latched - pressure resumes only after :meth:`VtemDriver.rearm` and a fresh command.
+An exception reply (:class:`VtemDeviceError`: the link works) first writes zero setpoints on
+the same link, then takes the same path.
+
+A used slot that stops running (error state, regulation off) latches and vents; the driver
+then acknowledges errors and re-enables regulation on the used slots, retried on the same
+backoff, and :meth:`VtemDriver.rearm` is refused until every used slot runs again.
 """
 from __future__ import annotations
 
@@ -21,7 +27,7 @@ import numpy as np
 
 from . import registers as R
 from .client import VtemClient
-from .errors import VtemError
+from .errors import VtemDeviceError, VtemError
 from .safety import CommandGuard, GuardDecision, RearmResult
 
 PA_PER_MBAR = 100.0
@@ -95,14 +101,25 @@ class VtemDriver:
         self._next_retry_t: float | None = None
         self._reconnects = 0
         self._failures = 0
+        self._slot_fault: str | None = None   # a used slot not running; recovery retried
+        self._recoveries = 0
         self._last_error: str | None = None
         self._last_write: dict | None = None
         self._last_written_mbar: np.ndarray | None = None
         self._last_actual_pa: np.ndarray | None = None
         self._last_status: dict = {}
+        self._call_start = (0.0, 0.0)
 
     def _now(self, t):
-        return self._clock() if t is None else float(t)
+        now = self._clock() if t is None else float(t)
+        self._call_start = (now, self._clock())
+        return now
+
+    def _retry_at(self) -> float:
+        """When the next attempt is due: the backoff counts from the end of the failed request
+        (a request that timed out must not use up the backoff and be retried at once)."""
+        now, clock_then = self._call_start
+        return now + max(0.0, self._clock() - clock_then) + self._backoff
 
     # --- lifecycle -----------------------------------------------------------------------
 
@@ -120,6 +137,7 @@ class VtemDriver:
         self._bring_up()
         self._connected = True
         self._started = True
+        self._slot_fault = None
         self._backoff = self.backoff_initial_s
         self.guard.connection_restored(self._now(t))
 
@@ -170,14 +188,22 @@ class VtemDriver:
                 self._lost(now, err)
         if status and self._started:
             bad = [s for s in self.channel_map.slots if not status[s].running]
-            if bad and not self.guard.latched:
+            if bad and self._slot_fault is None:
                 s = bad[0]
-                self.guard.latch(now, f"slot {s} not running ({status[s]})")
+                self._slot_fault = f"slot {s} not running ({status[s]})"
+                self._failures += 1
+                self._last_error = self._slot_fault
+                self._backoff = self.backoff_initial_s
+                self._next_retry_t = self._retry_at()
+                self.guard.latch(now, self._slot_fault)
                 if self._connected:
                     self._send(self.guard.tick(now), now)
         return PollResult(actual, status, self.guard.tick(now))
 
     def rearm(self, t: float | None = None) -> RearmResult:
+        if self._slot_fault is not None:
+            return RearmResult(False, f"{self._slot_fault}: acknowledge and enable are retried "
+                                      f"with backoff")
         return self.guard.rearm(self._now(t))
 
     # --- internals -----------------------------------------------------------------------
@@ -203,18 +229,30 @@ class VtemDriver:
     def _lost(self, now: float, err: Exception) -> None:
         self._failures += 1
         self._last_error = str(err)
+        if self._connected and isinstance(err, VtemDeviceError):
+            # The terminal answered: the link can still carry the vent.
+            self.guard.latch(now, f"device error: {err}")
+            zeros = {v: 0 for v in self.channel_map.valves}
+            try:
+                self.client.write_setpoints_mbar(zeros)
+                self._last_write = {"t": now, "mbar": zeros}
+            except VtemError:
+                pass
         if self._connected:
             self._backoff = self.backoff_initial_s
         self._connected = False
         self._last_written_mbar = None
-        self._next_retry_t = now + self._backoff
+        self._next_retry_t = self._retry_at()
         self.client.close()
         self.guard.connection_lost(now, str(err))
 
     def _maybe_reconnect(self, now: float) -> None:
-        if self._connected or not self._started:
+        if not self._started or (self._connected and self._slot_fault is None):
             return
         if self._next_retry_t is not None and now < self._next_retry_t:
+            return
+        if self._connected:
+            self._recover_slots(now)
             return
         try:
             self._bring_up()
@@ -223,13 +261,34 @@ class VtemDriver:
             self._last_error = str(err)
             self.client.close()
             self._backoff = min(2.0 * self._backoff, self.backoff_max_s)
-            self._next_retry_t = now + self._backoff
+            self._next_retry_t = self._retry_at()
             return
         self._connected = True
         self._reconnects += 1
+        self._slot_fault = None
         self._backoff = self.backoff_initial_s
         self._next_retry_t = None
         self.guard.connection_restored(now)   # stays latched until rearm
+
+    def _recover_slots(self, now: float) -> None:
+        """A used slot stopped running on a live link: acknowledge, re-enable, wait running."""
+        slots = self.channel_map.slots
+        try:
+            self.client.acknowledge_errors(slots)
+            self.client.enable_regulation(slots, timeout_s=self.enable_timeout_s)
+        except VtemError as err:
+            if not self.client.connected or isinstance(err, VtemDeviceError):
+                self._lost(now, err)
+                return
+            self._failures += 1
+            self._last_error = str(err)
+            self._backoff = min(2.0 * self._backoff, self.backoff_max_s)
+            self._next_retry_t = self._retry_at()
+            return
+        self._slot_fault = None
+        self._recoveries += 1
+        self._backoff = self.backoff_initial_s
+        self._next_retry_t = None
 
     # --- diagnostics ---------------------------------------------------------------------
 
@@ -257,6 +316,8 @@ class VtemDriver:
                 "endpoint": f"{getattr(self.client, 'host', '?')}:{getattr(self.client, 'port', '?')}",
                 "failures": self._failures,
                 "reconnects": self._reconnects,
+                "slot_fault": self._slot_fault,
+                "slot_recoveries": self._recoveries,
                 "backoff_s": self._backoff,
                 "next_retry_t": self._next_retry_t,
                 "last_error": self._last_error,

@@ -7,3 +7,7 @@ class VtemError(RuntimeError):
     The message names the operation, the Modbus (PDU) address and what was seen; the original
     pymodbus or socket exception, if any, is chained as ``__cause__``.
     """
+
+
+class VtemDeviceError(VtemError):
+    """The terminal answered a request with a Modbus exception reply: the link itself works."""
