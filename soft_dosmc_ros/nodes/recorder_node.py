@@ -28,7 +28,10 @@ The bag is flushed every ``recorder.flush_period_s`` (a killed recorder loses at
 much; ``open_bag`` then reports the bag "not closed cleanly" and recovers the rest) and closed
 cleanly on SIGINT/SIGTERM (``on_shutdown``), after recording what DDS already delivered to its
 subscriptions (``drain``: until nothing new arrived for 0.1 s, at most 3 s), so a recorder
-that fell behind a fast lockstep graph loses nothing at the stop.
+that fell behind a fast lockstep graph loses nothing at the stop. A bag that cannot be
+written any more (a full disk, a device gone: any ``OSError`` from a write or a flush) stops
+the recorder: it closes the bag as far as the disk allows and exits 1 with one fatal line
+naming the path and the cause; the part flushed before the error stays readable.
 
 Parameters (``recorder_node`` section or ``/**``):
 
@@ -37,7 +40,8 @@ Parameters (``recorder_node`` section or ``/**``):
     recorder.topics              list of topic names; empty or unset = every topic except
                                  /rosout and /parameter_events
     recorder.discover_period_s   0.2   graph polling period
-    recorder.flush_period_s      0.5   bound on what a killed recorder loses
+    recorder.flush_period_s      0.25  bound on what a killed recorder loses (plus the
+                                       executor's lag: benchmarks/recorder_kill.py)
     recorder.queue_depth         1000  KEEP_LAST depth of each subscription: how far (in
                                        messages per topic) the recorder may fall behind
                                        before DDS drops the oldest (10 s at 100 Hz)
@@ -71,7 +75,7 @@ SPECS = (
     ParamSpec("overwrite", "bool", False, "replace an existing bag directory"),
     ParamSpec("discover_period_s", "float", 0.2, "graph polling period [s]", positive=True,
               high=60.0),
-    ParamSpec("flush_period_s", "float", 0.5, "flush period [s]", positive=True, high=60.0),
+    ParamSpec("flush_period_s", "float", 0.25, "flush period [s]", positive=True, high=60.0),
     ParamSpec("queue_depth", "int", 1000, "KEEP_LAST depth of each subscription", low=1,
               high=100000),
     ParamSpec("chunk_size_kib", "int", 256, "MCAP chunk size [KiB]", low=1, high=1 << 20),
@@ -287,6 +291,10 @@ class RecorderNode(SoftArmNode):
         return on_message
 
     def _record_error(self, topic: str, error: BaseException) -> None:
+        cause = storage_error(error)
+        if cause is not None:               # the disk is full, gone or read-only
+            self._storage_failed(cause)
+            return
         count = self.callback_stats.record(f"subscription {topic}", error)
         if count == 1 or count % 100 == 0:
             self.get_logger().error(f"cannot record a message on {topic} (x{count}): "
@@ -297,9 +305,34 @@ class RecorderNode(SoftArmNode):
     def _flush(self) -> None:
         if self._closed:
             return
-        self._writer.flush()
+        try:
+            self._writer.flush()
+        except Exception as error:  # noqa: BLE001 - a storage error stops, others propagate
+            cause = storage_error(error)
+            if cause is None:
+                raise
+            self._storage_failed(cause)
+            return
         self._last_flush = time.monotonic()
         self._flushed_messages = self._writer.message_count
+
+    def _storage_failed(self, error: OSError) -> None:
+        """The bag cannot be written (disk full, device gone): stop recording, close the bag
+        as far as the disk still allows, and exit 1 naming the path and the cause. Never
+        a recorder that stays up writing nothing, or one that hangs."""
+        if self._closed:
+            return
+        flushed = self._flushed_messages
+        try:
+            self.close_bag()
+            closed = "closed"
+        except Exception as again:  # noqa: BLE001 - the disk is still full: say so, exit
+            cause = storage_error(again) or again
+            closed = (f"could not be closed either ({getattr(cause, 'strerror', None) or cause}):"
+                      f" `soft-dosmc bag-info {self._output}` recovers its flushed part")
+        self.fail(f"cannot write the bag {self._output}: {error.strerror or error} "
+                  f"(errno {error.errno}); recording stopped, the bag ({flushed} messages "
+                  f"flushed before the error) {closed}")
 
     def _diagnose(self):
         values: dict[str, Any] = {}
@@ -330,6 +363,7 @@ class RecorderNode(SoftArmNode):
         self._closed = True
         for sub in self._subs.values():
             self.destroy_subscription(sub)
+        self._subs.clear()
         count = self._writer.message_count
         self._writer.close()
         per_topic = ", ".join(f"{t}={s.messages}" for t, s in self._stats.items()) or "none"
@@ -371,6 +405,16 @@ class RecorderNode(SoftArmNode):
         except Exception as error:  # noqa: BLE001
             self.get_logger().error(f"closing the bag failed: {error}")
         return super().destroy_node()
+
+
+def storage_error(error: BaseException) -> Optional[OSError]:
+    """The ``OSError`` behind a failed write (directly, or as the cause of the ``BagError``
+    the writer raises), None for any other failure."""
+    while error is not None:
+        if isinstance(error, OSError):
+            return error
+        error = error.__cause__
+    return None
 
 
 def message_class(msgtype: str):
