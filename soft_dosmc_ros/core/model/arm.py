@@ -33,7 +33,8 @@ from numpy.polynomial.legendre import leggauss
 from ..errors import DimensionError
 from . import ik as _ik
 from . import kernels as _k
-from .spec import ChamberSpec, SegmentSpec, rigid_inverse, rotation_rpy  # noqa: F401 (API)
+from .spec import (ChamberSpec, SegmentSpec, rigid_inverse, rotation_rpy,  # noqa: F401 (API)
+                   select_segments)
 from .terms import ModelTerms
 
 _TRACKED_ALL = [0, 1, 3]   # columns of the 4x4 transform: R e_x, R e_y, position
@@ -134,11 +135,7 @@ class Arm:
     def subarm(self, segment_names) -> "Arm":
         """A standalone arm of some segments (e.g. the actuated one of the experiment), with
         the same base frame and gravity. Coordinate names are kept."""
-        chosen = [s for s in self.segments if s.name in set(segment_names)]
-        missing = set(segment_names) - {s.name for s in chosen}
-        if missing:
-            raise ValueError(f"subarm: unknown segment(s) {sorted(missing)}; "
-                             f"the arm has {list(self.segment_names)}")
+        chosen = list(select_segments(self.segments, segment_names))
         return Arm(chosen, gravity_base=self.gravity_base, base_in_world=self.base_in_world,
                    quadrature_points=self._nq)
 

@@ -69,13 +69,21 @@ class ArmSpec:
     def coordinate_names(self, segment_names=None) -> tuple[str, ...]:
         """Coordinates of the chosen segments (default all), in chain order, as
         ``Arm.subarm(segment_names).coordinate_names`` names them."""
-        chosen = self.segment_names if segment_names is None else tuple(segment_names)
-        missing = sorted(set(chosen) - set(self.segment_names))
-        if missing:
-            raise ValueError(f"subarm: unknown segment(s) {missing}; the arm has "
-                             f"{list(self.segment_names)}")
-        return tuple(name for s in self.segments if s.name in set(chosen)
-                     for name in s.coordinate_names)
+        chosen = self.segments if segment_names is None else select_segments(self.segments,
+                                                                               segment_names)
+        return tuple(name for s in chosen for name in s.coordinate_names)
+
+
+def select_segments(segments, names) -> tuple:
+    """The segments named in ``names``, in chain order; ValueError naming the unknown ones
+    (the one check behind ``Arm.subarm`` and ``ArmSpec.coordinate_names``)."""
+    wanted = set(names)
+    chosen = tuple(s for s in segments if s.name in wanted)
+    missing = sorted(wanted - {s.name for s in chosen})
+    if missing:
+        raise ValueError(f"subarm: unknown segment(s) {missing}; the arm has "
+                         f"{[s.name for s in segments]}")
+    return chosen
 
 
 def rotation_rpy(rpy) -> np.ndarray:
