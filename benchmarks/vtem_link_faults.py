@@ -16,8 +16,9 @@ chamber. Columns:
   itself for the momentary ones) -> link up, regulation re-enabled, still latched;
 * only after rearm: no setpoint > 0 reached the emulator between the vent and ``~/rearm``, the
   rearm succeeded and the 100 mbar came back (yes only if so in every repeat);
-* stale: setpoint writes > 0 the emulator applied after the fault but before the vent (requests
-  it had queued while paused).
+* p>0 before vent: setpoint writes > 0 the emulator applied after the fault but before the
+  vent, summed over the repeats: commands written before a momentary fault took effect (the
+  next read or write), or requests a paused emulator had queued and applied after SIGCONT.
 
 Times are best / median over the repeats, in ms. The node runs with its default link settings
 (``timeout_s`` 0.2, backoff 0.1 -> 2.0 s) unless given, and ``watchdog_timeout_s`` 0.5.
@@ -25,6 +26,7 @@ Times are best / median over the repeats, in ms. The node runs with its default 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import statistics
 import sys
@@ -70,7 +72,7 @@ def run_all(faults, repeats: int, node_params: dict, workdir: Path) -> dict:
                 results[fault].append(run)
                 print(f"  {fault} #{k + 1}: latch {run.latch_s * 1000:.0f} ms ({run.state}), "
                       f"reconnect {run.reconnect_s * 1000:.0f} ms, rearm {run.rearm_ok}, "
-                      f"early {len(run.early)}, stale {len(run.stale)}", flush=True)
+                      f"early {len(run.early)}, p>0 before vent {len(run.stale)}", flush=True)
             except Exception as error:  # noqa: BLE001 - a failed repeat is a row, not a crash
                 print(f"  {fault} #{k + 1}: FAILED: {type(error).__name__}: {error}", flush=True)
                 results[fault].append(None)
@@ -84,7 +86,7 @@ def run_all(faults, repeats: int, node_params: dict, workdir: Path) -> dict:
 
 def print_table(results: dict, repeats: int) -> None:
     header = ("fault", "state, reason", "latch ms", "vent ms", "reconnect ms", "only after rearm",
-              "stale", "ok runs")
+              "p>0 before vent", "ok runs")
     rows = []
     for fault, runs in results.items():
         ok = [r for r in runs if r is not None]
@@ -114,6 +116,7 @@ def main(argv=None) -> int:
     parser.add_argument("--backoff-initial-s", type=float, default=0.1)
     parser.add_argument("--backoff-max-s", type=float, default=2.0)
     args = parser.parse_args(argv)
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)   # the in-process emulator's
     faults = [f for f in args.faults.split(",") if f]
     unknown = sorted(set(faults) - set(FAULTS))
     if unknown:

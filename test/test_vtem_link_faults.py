@@ -63,11 +63,9 @@ def test_fault_latches_vents_reconnects_and_resumes_only_after_rearm(fault, list
     # vented as far as the link allows: a killed emulator is gone (its successor powers up at
     # 0); every other one got all used setpoints 0 after the fault
     assert (run.vent_s is None) == (fault == "emulator_sigkill"), run.vent_s
-    # before the vent the device took nothing but the command of before the fault (requests a
-    # paused emulator had queued); through a cut link or a refused write: nothing
+    # before the vent the device took nothing but the command of before the fault (commands
+    # written before a momentary fault took effect, requests a paused emulator had queued)
     assert all(v in (0, COMMAND_MBAR[0]) for w in run.stale for v in w.values), run.stale
-    if fault in ("half_open", "exception_write"):
-        assert run.stale == [], run.stale
     if fault in ("emulator_sigkill", "emulator_sigstop", "half_open"):
         assert run.refused_while_down == "connection is down", run.refused_while_down
     # reconnected (the slot recovered on a link that stayed up), still latched
