@@ -25,12 +25,22 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 __all__ = [
-    "JointArrays", "joint_state", "from_joint_state", "pose_to_matrix", "matrix_to_pose",
+    "JointArrays", "JointStateError", "joint_state", "from_joint_state", "pose_to_matrix",
+    "matrix_to_pose",
     "transform_to_matrix", "quaternion_to_matrix", "matrix_to_quaternion", "float_array",
     "from_float_array", "stamp_to_ns", "ns_to_stamp",
 ]
 
 _NS = 1_000_000_000
+
+
+class JointStateError(ValueError):
+    """A ``JointState`` that cannot be read; ``reason`` is ``missing_name``,
+    ``duplicate_name`` or ``wrong_length`` (the reason names of ``common.rejects``)."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 class JointArrays(NamedTuple):
@@ -110,8 +120,8 @@ def _field(msg_names, values, order, field: str) -> Optional[np.ndarray]:
     if len(values) == 0:
         return None
     if len(values) != len(msg_names):
-        raise ValueError(f"from_joint_state: {field} has {len(values)} values for "
-                         f"{len(msg_names)} names")
+        raise JointStateError("wrong_length", f"from_joint_state: {field} has {len(values)} "
+                              f"values for {len(msg_names)} names")
     array = np.array(values, dtype=float)
     return array if order is None else array[order]
 
@@ -119,7 +129,8 @@ def _field(msg_names, values, order, field: str) -> Optional[np.ndarray]:
 def from_joint_state(msg: JointState, names: Sequence[str]) -> JointArrays:
     """Extract position/velocity/effort in the order of ``names``.
 
-    Extra names in the message are ignored; missing ones raise ``ValueError`` naming them.
+    Extra names in the message are ignored; missing or repeated ones, and a field whose length
+    is not the number of names, raise :class:`JointStateError` (a ``ValueError``) naming them.
     The common case (message already in the requested order) costs no index look-ups.
     """
     msg_names = msg.name
@@ -127,10 +138,14 @@ def from_joint_state(msg: JointState, names: Sequence[str]) -> JointArrays:
         order = None
     else:
         index = {name: i for i, name in enumerate(msg_names)}
+        if len(index) != len(msg_names):
+            repeated = sorted({name for name in msg_names if list(msg_names).count(name) > 1})
+            raise JointStateError("duplicate_name", "from_joint_state: joint name(s) "
+                                  + ", ".join(repeated) + " given more than once")
         missing = [name for name in names if name not in index]
         if missing:
-            raise ValueError("from_joint_state: missing joint name(s) " + ", ".join(missing)
-                             + f" (message has {list(msg_names)})")
+            raise JointStateError("missing_name", "from_joint_state: missing joint name(s) "
+                                  + ", ".join(missing) + f" (message has {list(msg_names)})")
         order = np.fromiter((index[name] for name in names), dtype=np.intp, count=len(names))
     return JointArrays(_field(msg_names, msg.position, order, "position"),
                        _field(msg_names, msg.velocity, order, "velocity"),

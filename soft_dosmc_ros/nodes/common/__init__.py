@@ -55,7 +55,8 @@ here, so ``from .common import X`` is the one import the nodes use):
 * ``graph.py`` - ``matched_counts`` and ``MatchGate`` (links confirmed from both ends);
 * ``parameters.py`` - declared parameter groups and the set-parameters callbacks;
 * ``node.py`` - ``SoftArmNode``, the base class;
-* ``process.py`` - the executor, signal handling and ``run_node`` / ``run_nodes``.
+* ``process.py`` - the executor, signal handling and ``run_node`` / ``run_nodes``;
+* ``rejects.py`` - input checks and their counts by reason (``rejects.<input>.<reason>``).
 """
 from __future__ import annotations
 
@@ -67,6 +68,8 @@ from .node import SoftArmNode
 from .parameters import _ParamGroup, read_only_except, reject_unknown_groups  # noqa: F401
 from .process import TEARDOWN_TIMEOUT_S, make_executor, run_node, run_nodes
 from .qos import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS
+from .rejects import (InputRejected, Rejects, check_command, check_stamp, check_values,
+                      read_joint_state)
 from .watch import InputWatch, ewma_latency
 
 __all__ = [
@@ -74,5 +77,6 @@ __all__ = [
     "Diagnostics", "SoftArmNode", "run_node", "run_nodes", "make_executor",
     "resolve_executable", "NODE_MODULES", "matched_counts", "MatchGate", "MATCHED_PUBLISHERS",
     "MATCHED_SUBSCRIBERS", "ewma_latency", "read_only_except", "reject_unknown_groups",
-    "TEARDOWN_TIMEOUT_S",
+    "TEARDOWN_TIMEOUT_S", "InputRejected", "Rejects", "check_command", "check_stamp",
+    "check_values", "read_joint_state",
 ]

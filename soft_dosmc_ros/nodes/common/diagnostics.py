@@ -16,7 +16,8 @@ class Diagnostics:
     """Publishes one ``DiagnosticStatus`` for the node on ``/diagnostics`` (about 1 Hz).
 
     The status aggregates: every registered :class:`InputWatch` (stale -> WARN), the callback
-    exception count (> 0 -> WARN), the matched counts of the node's endpoints
+    exception count (> 0 -> WARN), the node's input rejects by reason (``rejects.*``), the
+    matched counts of the node's endpoints
     (:func:`matched_counts`, read by :class:`MatchGate`), and any ``add_task(fn)`` where
     ``fn()`` returns ``(level, message, {key: value})`` (level is ``DiagnosticStatus.OK/WARN/ERROR``, as bytes).
     Runs on a steady-clock timer, so it also reports while a simulation clock is stopped.
@@ -54,6 +55,7 @@ class Diagnostics:
                 messages.append(f"{watch.name} stale")
         stats = self._node.callback_stats
         values["callback_exceptions"] = str(stats.exceptions)
+        values.update({k: str(v) for k, v in self._node.rejects.values().items()})
         values.update(matched_counts(self._node))
         if stats.exceptions:
             level = max(level, self.WARN)

@@ -18,6 +18,7 @@ from ...core.params import ParamSpec, parse_params
 from .callbacks import CallbackStats, guarded
 from .parameters import _STRICT_HINT, _ParamGroup, _descriptor, _plain, _ros_default
 from .qos import _STEADY, CONTROL_QOS
+from .rejects import InputRejected, Rejects
 from .watch import InputWatch
 
 
@@ -39,6 +40,7 @@ class SoftArmNode(Node):
         kwargs.setdefault("automatically_declare_parameters_from_overrides", True)
         super().__init__(node_name, **kwargs)
         self.callback_stats = CallbackStats()
+        self.rejects = Rejects()            # on /diagnostics as rejects.<input>.<reason>
         self._groups: dict[str, _ParamGroup] = {}
         self._watches: dict[str, InputWatch] = {}
         self._shutdown_requested = threading.Event()
@@ -228,6 +230,13 @@ class SoftArmNode(Node):
     def fatal_message(self, error: BaseException) -> str:
         """The log line of a fatal error (override for context)."""
         return f"stopping: {type(error).__name__}: {error}"
+
+    def reject(self, input_name: str, error: InputRejected) -> None:
+        """Count a dropped input by reason; log the first of each input, then every 100th."""
+        self.rejects.count(input_name, error.reason)
+        total = self.rejects.total(input_name)
+        if total == 1 or total % 100 == 0:
+            self.get_logger().warn(f"{input_name}: dropped ({error}) (x{total})")
 
     def watch(self, name: str, timeout_s: Optional[float] = None) -> InputWatch:
         """Get or create the :class:`InputWatch` called ``name``."""
