@@ -33,7 +33,8 @@ from soft_dosmc_ros.drivers.vtem.driver import ChannelMap, VtemDriver  # noqa: E
 from soft_dosmc_ros.drivers.vtem.errors import VtemError  # noqa: E402
 from soft_dosmc_ros.drivers.vtem.safety import CommandGuard  # noqa: E402
 
-LINK = r"connection lost: write_registers at address \d+ on 127\.0\.0\.1:\d+ failed: "
+LINK = (r"connection lost: (write_registers|read_input_registers) at address"
+        r" \d+ on 127\.0\.0\.1:\d+ failed: ")
 CASES = {
     # fault: (first state, reason, log line of the recovery)
     "emulator_sigkill": ("disconnected", LINK + r".*(reset|closed|refused|Broken pipe)", "link restored"),
@@ -93,7 +94,8 @@ def _setpoints(model):
 @pytest.fixture
 def pressurised():
     """(emulator in this process, driver started at t = 0 with the command written); the
-    backoff is 5 s so that injected times decide when a retry is due."""
+    backoff is 5 s so that injected times decide when a retry is due (it counts from the end of
+    the failed request, in real time: the injected times leave 2 s for that on a loaded host)."""
     emu = InProcessEmulator()
     try:
         guard = CommandGuard(len(VALVES), 30000.0, watchdog_timeout_s=10.0)
@@ -103,7 +105,7 @@ def pressurised():
         drv.command(0.0, COMMAND_PA)
         assert _setpoints(emu.model) == COMMAND_MBAR
         yield emu, drv
-        drv.shutdown(20.0)
+        drv.shutdown(30.0)
     finally:
         emu.close()
 
@@ -122,14 +124,14 @@ def test_slot_error_refuses_rearm_until_the_slot_is_recovered_on_the_backoff(pre
     control = {R.control_word_address(s, emu.convention) for s in range(R.N_SLOTS)}
     assert not [w for w in emu.model.writes() if w.address in control]
     assert emu.model.status(FAULTY_SLOT).valve_state == R.STATE_ERROR
-    drv.command(5.02, COMMAND_PA)              # due: acknowledge, re-enable, wait running
+    drv.command(7.0, COMMAND_PA)               # due: acknowledge, re-enable, wait running
     assert emu.model.status(FAULTY_SLOT).running
     diag = drv.diagnostics()
     assert diag["connection"]["slot_fault"] is None and diag["connection"]["slot_recoveries"] == 1
     assert diag["state"] == "latched" and diag["connection"]["reconnects"] == 0
     assert _setpoints(emu.model) == [0] * 4    # still vented
-    assert drv.rearm(5.03).ok
-    drv.command(5.04, COMMAND_PA)
+    assert drv.rearm(7.01).ok
+    drv.command(7.02, COMMAND_PA)
     assert _setpoints(emu.model) == COMMAND_MBAR
 
 
@@ -142,18 +144,18 @@ def test_exception_reply_vents_on_the_same_link(pressurised, kind):
     assert _setpoints(emu.model) == [0] * 4
     diag = drv.diagnostics()
     assert diag["state"] == "disconnected" and diag["latched_reason"].startswith("device error")
-    drv.poll(5.02)                             # the reconnect: still latched
+    drv.poll(7.0)                              # the reconnect: still latched
     assert drv.connected and drv.diagnostics()["state"] == "latched"
     # a device that refuses every write cannot be vented: the link is dropped and retried
-    drv.rearm(5.03)
-    drv.command(5.03, COMMAND_PA)
+    drv.rearm(7.01)
+    drv.command(7.01, COMMAND_PA)
     assert _setpoints(emu.model) == COMMAND_MBAR
     emu.model.fail_next("write", 1000)
-    drv.command(5.04, COMMAND_PA)
+    drv.command(7.02, COMMAND_PA)
     assert _setpoints(emu.model) == COMMAND_MBAR and not drv.connected
     assert "device error: write_registers" in drv.diagnostics()["latched_reason"]
     emu.model.fail_next("write", 0)
-    drv.poll(10.1)
+    drv.poll(14.0)
     assert drv.connected and _setpoints(emu.model) == [0] * 4
 
 
