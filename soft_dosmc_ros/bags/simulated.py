@@ -34,7 +34,8 @@ message is received :data:`TRANSPORT_NS` (50 us) after it was published (MCAP
 
 :func:`sweep_bag` drives the plant open loop through a quasi-static pressure sweep (each
 actuator input 0 -> max -> 0 in turn) and records mocap, commands, measurements and ground
-truth.
+truth. :func:`excitation_bag` records the same topics under pseudo-random, smoothed pressure
+steps per opposing chamber pair, the recording ``soft-dosmc identify`` is designed for.
 """
 
 from __future__ import annotations
@@ -59,6 +60,8 @@ __all__ = [
     "TOPICS",
     "TRANSPORT_NS",
     "matrix_to_quaternion",
+    "excitation_bag",
+    "open_loop_run",
     "sweep_bag",
     "sweep_profile",
     "write_run_bag",
@@ -278,44 +281,93 @@ def sweep_bag(scenario: Scenario, path: str | PathLike[str], *, duration_s: floa
     Topics: mocap, ``pressure_command``, ``pressure_measured``, ground-truth joint states
     (``q`` and ``qd`` of the full arm) and disturbance. Returns the counts per topic.
     """
+    if not duration_s > 0.0:
+        raise bag_error(path, f"sweep duration_s: expected a positive float, got {duration_s!r}")
+    act = scenario.true_arm().actuation
+    upper, lower = act.input_upper, act.input_lower
+    run = open_loop_run(scenario, lambda t: sweep_profile(upper, lower, duration_s, t),
+                        duration_s)
+    return _write_open_loop(run, scenario, path, overwrite)
+
+
+def excitation_bag(scenario: Scenario, path: str | PathLike[str], *, duration_s: float = 60.0,
+                   overwrite: bool = False) -> dict[str, int]:
+    """Record an open-loop identification excitation of the scenario's plant: pseudo-random
+    pressure steps with raised-cosine ramps per opposing chamber pair, within the limits
+    (:class:`~soft_dosmc_ros.core.identification.ExcitationSchedule`, deterministic from
+    ``scenario.seed``), otherwise exactly as :func:`sweep_bag` (same topics, timing, noise)."""
+    from ..core.identification.excitation import ExcitationSchedule
+
+    if not duration_s > 0.0:
+        raise bag_error(path, f"excitation duration_s: expected a positive float, got "
+                              f"{duration_s!r}")
+    schedule = ExcitationSchedule.for_actuation(scenario.arm.actuation, duration_s,
+                                                scenario.seed)
+    run = open_loop_run(scenario, schedule.command_at, duration_s)
+    return _write_open_loop(run, scenario, path, overwrite)
+
+
+def open_loop_run(scenario: Scenario, command_at, duration_s: float) -> dict[str, np.ndarray]:
+    """Drive the scenario's true plant open loop with ``command_at(t) -> (m,)`` applied at each
+    tick, with the emulated mocap; one ``default_rng(scenario.seed)`` draws the mocap noise
+    (per tick, first) and the regulator noise (then). Returns per tick ``k`` (time ``k dt``):
+    ``time``, true ``q``, ``qd``, the lumped disturbance ``d`` of the controlled coordinates,
+    ``mocap_poses``, ``mocap_valid``, ``command`` (applied from ``t_k``) and ``p_meas``
+    (the regulator measurement at ``t_{k+1}``), and ``latency_s`` (a float)."""
     from ..core.simulation.closed_loop import make_plant
     from ..core.simulation.mocap import MocapEmulator
 
-    if not duration_s > 0.0:
-        raise bag_error(path, f"sweep duration_s: expected a positive float, got {duration_s!r}")
     rng = np.random.default_rng(scenario.seed)
     plant = make_plant(scenario)
     mocap = MocapEmulator(plant.arm, scenario.plant.mocap)
-    upper = plant.actuation.input_upper
-    lower = plant.actuation.input_lower
     dt = 1.0 / mocap.rate_hz
     n_ticks = int(round(duration_s * mocap.rate_hz))
     idx = scenario.controlled_index
-    full = list(plant.arm.coordinate_names)
+    state = plant.initial_state(scenario.plant.initial_q)
+    n, m, nseg = plant.arm.n, plant.m, len(plant.arm.segments)
+    out = {"time": np.arange(n_ticks) * dt, "q": np.empty((n_ticks, n)),
+           "qd": np.empty((n_ticks, n)), "d": np.empty((n_ticks, idx.shape[0])),
+           "mocap_poses": np.empty((n_ticks, nseg, 4, 4)),
+           "mocap_valid": np.empty((n_ticks, nseg), dtype=bool),
+           "command": np.empty((n_ticks, m)), "p_meas": np.empty((n_ticks, m)),
+           "latency_s": mocap.latency, "dt": dt}
+    for k in range(n_ticks):
+        t = k * dt
+        out["q"][k], out["qd"][k] = state.q, state.qd
+        qdd = plant.accelerations(t, state.q, state.qd, state.p_actual)
+        nominal = scenario.controlled.terms(state.q[idx], state.qd[idx])
+        out["d"][k] = qdd[idx] - nominal.F - nominal.solve((plant.arm.A @ state.p_actual)[idx])
+        frame = mocap.capture(t, state.q, rng)
+        out["mocap_poses"][k], out["mocap_valid"][k] = frame.poses, frame.valid
+        command = command_at(t)
+        out["command"][k] = command
+        out["p_meas"][k], state = plant.advance(state, command, (k + 1) * dt, rng)
+    return out
+
+
+def _write_open_loop(run: dict, scenario: Scenario, path: str | PathLike[str],
+                     overwrite: bool) -> dict[str, int]:
+    """The bag of :func:`open_loop_run`: per tick ground truth, disturbance, mocap, the
+    command (published at the tick) and the measurement (published with the next tick)."""
+    full = list(scenario.arm.coordinate_names)
     ctl_names = list(scenario.controlled.coordinate_names)
     mocap_topics = _mocap_topics(scenario)
-    state = plant.initial_state(scenario.plant.initial_q)
+    dt = run["dt"]
+    latency_ns = int(round(run["latency_s"] * 1e9))
     with BagWriter(path, overwrite=overwrite) as bag:
         rec = _Recorder(bag, mocap_topics, ("truth", "disturbance"),
                         mocap_topics + [TOPICS[k] for k in (
                             "pressure_command", "pressure_measured", "truth", "disturbance")])
         put = rec.put
-        for k in range(n_ticks):
-            t = k * dt
-            stamp = _ns(t)
-            put("truth", mf.joint_state(stamp, full, position=state.q, velocity=state.qd),
-                stamp)
-            qdd = plant.accelerations(t, state.q, state.qd, state.p_actual)
-            nominal = scenario.controlled.terms(state.q[idx], state.qd[idx])
-            d_true = qdd[idx] - nominal.F - nominal.solve((plant.arm.A @ state.p_actual)[idx])
-            put("disturbance", mf.joint_state(stamp, ctl_names, effort=d_true), stamp)
-            frame = mocap.capture(t, state.q, rng)
-            arrive = stamp + int(round(mocap.latency * 1e9))
+        for k in range(run["time"].shape[0]):
+            stamp = _ns(k * dt)
+            put("truth", mf.joint_state(stamp, full, position=run["q"][k],
+                                        velocity=run["qd"][k]), stamp)
+            put("disturbance", mf.joint_state(stamp, ctl_names, effort=run["d"][k]), stamp)
+            arrive = stamp + latency_ns
             for i, topic in enumerate(mocap_topics):
-                if bool(frame.valid[i]):
-                    rec.pose(topic, stamp, arrive, frame.poses[i])
-            command = sweep_profile(upper, lower, duration_s, t)
-            put("pressure_command", mf.float64_multi_array(command), stamp)
-            p_meas, state = plant.advance(state, command, (k + 1) * dt, rng)
-            put("pressure_measured", mf.float64_multi_array(p_meas), _ns((k + 1) * dt))
+                if bool(run["mocap_valid"][k, i]):
+                    rec.pose(topic, stamp, arrive, run["mocap_poses"][k, i])
+            put("pressure_command", mf.float64_multi_array(run["command"][k]), stamp)
+            put("pressure_measured", mf.float64_multi_array(run["p_meas"][k]), _ns((k + 1) * dt))
     return rec.counts

@@ -473,19 +473,22 @@ def record_sim_command(scenario: str, out: str, *, controller: str | None = None
     ``record_frames=True`` (``--fault-at S``: from ``S`` on the controller output is NaN, so
     the pressure side vents), written by :func:`soft_dosmc_ros.bags.simulated.write_run_bag`.
     ``sweep``: :func:`soft_dosmc_ros.bags.simulated.sweep_bag` (default 8 s).
+    ``excitation``: :func:`soft_dosmc_ros.bags.simulated.excitation_bag` (default 60 s), the
+    recording ``soft-dosmc identify`` is designed for.
     """
     import time as _time
-    from ..bags.simulated import sweep_bag, write_run_bag
+    from ..bags.simulated import excitation_bag, sweep_bag, write_run_bag
     from ..core.errors import ConfigError
     from ..core.simulation.closed_loop import run_closed_loop
     from ..core.simulation.scenario import load_scenario
-    if kind not in ("run", "sweep"):
-        raise ConfigError(f"--kind: expected 'run' or 'sweep', got {kind!r}")
+    if kind not in ("run", "sweep", "excitation"):
+        raise ConfigError(f"--kind: expected 'run', 'sweep' or 'excitation', got {kind!r}")
     _validate_controller(controller, out)
     if duration is not None and not duration > 0.0:
         raise ConfigError(f"--duration: expected a positive number of seconds, got {duration!r}")
-    if kind == "sweep" and (controller is not None or fault_at is not None):
-        raise ConfigError("--kind sweep is open loop: --controller and --fault-at do not apply")
+    if kind != "run" and (controller is not None or fault_at is not None):
+        raise ConfigError(f"--kind {kind} is open loop: --controller and --fault-at do not "
+                          "apply")
     if fault_at is not None and not fault_at >= 0.0:
         raise ConfigError(f"--fault-at: expected a non-negative time in s, got {fault_at!r}")
     sc = load_scenario(scenario)
@@ -494,6 +497,10 @@ def record_sim_command(scenario: str, out: str, *, controller: str | None = None
         counts = sweep_bag(sc, out, duration_s=8.0 if duration is None else duration,
                            overwrite=overwrite)
         what = f"pressure sweep of {sc.name}"
+    elif kind == "excitation":
+        counts = excitation_bag(sc, out, duration_s=60.0 if duration is None else duration,
+                                overwrite=overwrite)
+        what = f"identification excitation of {sc.name}"
     else:
         from ..bags.writer import BagWriter
         BagWriter(out, overwrite=overwrite)       # refuse an existing target before the run
@@ -580,10 +587,12 @@ def add_parsers(sub) -> None:
     rs.add_argument("--controller", default=None,
                     help="law to run (default: the scenario's controller_node.controller)")
     rs.add_argument("--duration", type=float, default=None,
-                    help="seconds (default: scenario.duration_s; sweep: 8)")
+                    help="seconds (default: scenario.duration_s; sweep: 8; excitation: 60)")
     rs.add_argument("--fault-at", type=float, default=None, dest="fault_at",
                     help="from this time (s) on the controller output is NaN (pressure side vents)")
-    rs.add_argument("--kind", default="run", choices=("run", "sweep"))
+    rs.add_argument("--kind", default="run", choices=("run", "sweep", "excitation"),
+                    help="run: closed loop; sweep: quasi-static pressure ramps; excitation: "
+                         "pseudo-random pressure steps per chamber pair (for identify)")
     rs.add_argument("--out", required=True, help="bag directory to write")
     rs.add_argument("--overwrite", action="store_true", help="replace an existing bag")
     rs.set_defaults(handler=_guarded(lambda a: record_sim_command(

@@ -1,0 +1,187 @@
+"""Identification against the truth: simulated open-loop runs of the experiment arm whose
+true plant differs from the nominal model (``plant.scale``), the default mocap noise, and the
+fit of :mod:`soft_dosmc_ros.core.identification` on what the mocap saw.
+
+What the experiment arm's data can identify (and what the tool refuses) is part of the
+contract: stiffness and chamber area only as their ratio (the segment's inertia is 3 % of its
+elastic torque in the visible band), damping not at all at 100 Hz (its time constant D/K is
+a fraction of a sample), the regulator lag to a fraction of a percent.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from soft_dosmc_ros.bags.simulated import open_loop_run, sweep_profile
+from soft_dosmc_ros.core.config import read_yaml
+from soft_dosmc_ros.core.identification import ExcitationSchedule, Recording, identify
+from soft_dosmc_ros.core.identification.excitation import _opposing_pairs
+from soft_dosmc_ros.core.identification.overlay import apply_overlay, overlay_document
+from soft_dosmc_ros.core.simulation.closed_loop import run_closed_loop
+from soft_dosmc_ros.core.simulation.metrics import metrics_of_run
+from soft_dosmc_ros.core.simulation.scenario import load_scenario
+
+SCENARIO = "config/paper_experiment.yaml"
+ALL = {"stiffness", "damping", "area", "regulator"}
+
+
+def _document(**scale):
+    doc = read_yaml(SCENARIO)
+    doc["sim_plant_node"]["ros__parameters"]["plant"]["scale"].update(scale)
+    return doc
+
+
+def _recording(scenario, run) -> Recording:
+    """What the bag of the run holds, as ``soft-dosmc identify`` reads it: the mocap through
+    the IK (dropped frames missing), the measurement of the end of tick k at t_k+1."""
+    arm = scenario.arm
+    N = run["time"].shape[0]
+    q = np.full((N, arm.n), np.nan)
+    valid = run["mocap_valid"].all(axis=1)
+    prev = None
+    for k in np.flatnonzero(valid):
+        prev = arm.inverse_kinematics_from_mocap(run["mocap_poses"][k], q_prev=prev).q
+        q[k] = prev
+    p = np.full_like(run["p_meas"], np.nan)
+    p[1:] = run["p_meas"][:-1]
+    p_valid = np.isfinite(p).all(axis=1)
+    return Recording(run["time"], q, valid, run["time"].copy(), run["command"], p, p_valid,
+                     source="mocap")
+
+
+def _excitation(doc, duration=20.0):
+    scenario = load_scenario(doc)
+    schedule = ExcitationSchedule.for_actuation(scenario.arm.actuation, duration, scenario.seed)
+    run = open_loop_run(scenario, schedule.command_at, duration)
+    return scenario, run, _recording(scenario, run)
+
+
+MISMATCH = {"stiffness": 1.3, "damping": 0.75, "chamber_area": 0.8}
+
+
+@pytest.fixture(scope="module")
+def mismatched():
+    scenario, run, rec = _excitation(_document(**MISMATCH))
+    return scenario, rec, identify(scenario.arm, rec, ["seg2"], ALL, nominal_tau=0.05)
+
+
+def _estimate(result, name):
+    for fit in result.segments:
+        for est in fit.estimates:
+            if est.name == name:
+                return est
+    raise KeyError(name)
+
+
+def test_opposing_chambers_are_paired():
+    az = np.array([np.pi / 2, -np.pi / 2, np.pi, 0.0])
+    assert _opposing_pairs(az) == [(0, 1), (2, 3)]
+    assert _opposing_pairs(np.array([0.0, 2.0, 4.0])) == [(0,), (1,), (2,)]
+
+
+def test_excitation_stays_within_the_limits_and_is_deterministic():
+    scenario = load_scenario(SCENARIO)
+    act = scenario.arm.actuation
+    a = ExcitationSchedule.for_actuation(act, 10.0, scenario.seed)
+    b = ExcitationSchedule.for_actuation(act, 10.0, scenario.seed)
+    c = ExcitationSchedule.for_actuation(act, 10.0, scenario.seed + 1)
+    cmds = np.array([a.command_at(t) for t in np.arange(0.0, 10.0, 0.01)])
+    assert (cmds >= act.input_lower - 1e-9).all() and (cmds <= act.input_upper + 1e-9).all()
+    assert np.array_equal(cmds, np.array([b.command_at(t) for t in np.arange(0.0, 10.0, 0.01)]))
+    assert not np.array_equal(cmds[500], c.command_at(5.0))
+    # every chamber is driven over most of its range, and the pairs move independently
+    span = cmds.max(axis=0) - cmds.min(axis=0)
+    assert (span > 0.8 * act.input_upper).all()
+    assert abs(np.corrcoef(cmds[:, 0], cmds[:, 2])[0, 1]) < 0.5
+    # the ramps are smooth raised cosines: at most pi/2 of the range per ramp time, i.e.
+    # 16 % of it in one 10 ms tick of a 0.1 s ramp (a step would move 100 %)
+    assert np.abs(np.diff(cmds, axis=0)).max() < 0.16 * act.input_upper.max()
+
+
+def test_stiffness_over_area_and_regulator_lag_within_3_percent_with_intervals(mismatched):
+    scenario, _, result = mismatched
+    truth_ratio = 1.2544 * MISMATCH["stiffness"] / MISMATCH["chamber_area"]
+    for i in (0, 1):
+        est = _estimate(result, f"seg2.stiffness[{i}]")
+        print(f"{est.name}: {est.value:.5f} [{est.ci[0]:.5f}, {est.ci[1]:.5f}], truth "
+              f"K/area {truth_ratio:.5f}")
+        assert est.refused is None and "nominal chamber area" in est.note
+        assert abs(est.value / truth_ratio - 1.0) < 0.03
+        assert est.ci[0] <= truth_ratio <= est.ci[1]
+    tau = result.regulator.estimate
+    print(f"regulator: {tau.value * 1e3:.4f} ms [{tau.ci[0] * 1e3:.4f}, {tau.ci[1] * 1e3:.4f}]")
+    assert tau.refused is None
+    assert abs(tau.value / 0.03 - 1.0) < 0.03 and tau.ci[0] <= 0.03 <= tau.ci[1]
+
+
+def test_what_the_experiment_arm_cannot_identify_is_refused_with_the_reason(mismatched):
+    _, _, result = mismatched
+    area = _estimate(result, "seg2.area_scale")
+    assert area.refused and "not separable from the stiffness" in area.refused
+    assert "K/area" in area.refused
+    for i in (0, 1):
+        damping = _estimate(result, f"seg2.damping[{i}]")
+        assert damping.refused and "D/K" in damping.refused and "sampling period" in damping.refused
+    overlay = overlay_document(result, load_scenario(SCENARIO).arm)
+    arm = overlay["/**"]["ros__parameters"]["arm"]["seg2"]
+    assert set(arm) == {"stiffness"}                      # refused values are not written
+    assert overlay["sim_plant_node"]["ros__parameters"]["plant"]["regulator"][
+        "time_constant_s"] == pytest.approx(0.03, rel=0.03)
+
+
+def test_with_the_area_known_the_stiffness_itself_is_within_3_percent():
+    scenario, _, rec = _excitation(_document(stiffness=0.7), duration=12.0)
+    result = identify(scenario.arm, rec, ["seg2"], {"stiffness"}, nominal_tau=0.03)
+    for i in (0, 1):
+        est = _estimate(result, f"seg2.stiffness[{i}]")
+        truth = 1.2544 * 0.7
+        print(f"{est.name}: {est.value:.5f} [{est.ci[0]:.5f}, {est.ci[1]:.5f}], truth {truth}")
+        assert est.refused is None and est.note is None
+        assert abs(est.value / truth - 1.0) < 0.03 and est.ci[0] <= truth <= est.ci[1]
+    assert _estimate(result, "seg2.area_scale").refused == "not requested (--fit)"
+
+
+def test_a_quasi_static_sweep_fixes_only_the_ratio_and_says_so():
+    scenario = load_scenario(_document(stiffness=1.2, chamber_area=0.9))
+    act = scenario.arm.actuation
+    run = open_loop_run(scenario, lambda t: sweep_profile(act.input_upper, act.input_lower,
+                                                          8.0, t), 8.0)
+    result = identify(scenario.arm, _recording(scenario, run), ["seg2"], ALL, nominal_tau=0.03)
+    area = _estimate(result, "seg2.area_scale")
+    assert area.refused and "not separable" in area.refused
+    fit = result.segments[0]
+    assert fit.excitation["inertia_over_stiffness"] < 0.01
+
+
+def test_identified_overlay_tracks_better_than_the_nominal_file_on_the_mismatched_plant(
+        mismatched):
+    """DOSMC on the mismatched plant, once with the nominal model and once with the overlay
+    (the plant kept the same to 0.1 %: its scale factors are relative to the model, so they
+    are compensated for the overlay's stiffness)."""
+    scenario, _, result = mismatched
+    nominal_doc = _document(**MISMATCH)
+    overlay = overlay_document(result, scenario.arm)
+    overlay.pop("sim_plant_node")                 # the plant's regulator stays the same
+    fitted_doc = apply_overlay(nominal_doc, overlay)
+    k_fit = np.array(fitted_doc["/**"]["ros__parameters"]["arm"]["seg2"]["stiffness"])
+    scale = 1.2544 * MISMATCH["stiffness"] / k_fit     # one factor per coordinate...
+    assert np.ptp(scale) < 1e-3 * scale[0]               # ...equal to 0.1 %: use their mean
+    scale = np.full(2, scale.mean())
+    plant = fitted_doc["sim_plant_node"]["ros__parameters"]["plant"]["scale"]
+    plant["stiffness"] = float(scale[0])
+    # one scale factor for every segment: seg1's model value is set so that it still yields
+    # seg1's true stiffness (the controllers see seg2 only)
+    seg1 = fitted_doc["/**"]["ros__parameters"]["arm"]["seg1"]
+    seg1["stiffness"] = (np.array(seg1["stiffness"]) * MISMATCH["stiffness"] / scale[0]).tolist()
+    true_nominal = load_scenario(nominal_doc).true_arm()
+    true_fitted = load_scenario(fitted_doc).true_arm()
+    assert np.allclose(true_nominal.K, true_fitted.K, rtol=1e-3)
+    assert np.allclose(true_nominal.D, true_fitted.D)
+    assert np.allclose(true_nominal.A, true_fitted.A)
+    runs = {}
+    for label, doc in (("nominal", nominal_doc), ("identified", fitted_doc)):
+        runs[label] = metrics_of_run(run_closed_loop(load_scenario(doc), "dosmc",
+                                                     duration_s=16.0))
+    for label, m in runs.items():
+        print(f"{label:10s} rmse {m['rmse']} iae {m['iae']}")
+    assert np.mean(runs["identified"]["rmse"]) < np.mean(runs["nominal"]["rmse"])
