@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BAGS = ROOT / "bags"
 README = BAGS / "README.md"
 SCRIPT = ROOT / "scripts" / "make_reference_bags.sh"
-EXPECTED = ("paper_experiment_dosmc", "pressure_sweep", "controller_fault")
+EXPECTED = ("paper_experiment_dosmc", "pressure_sweep", "controller_fault", "excitation")
 TOL = 1e-9
 
 
