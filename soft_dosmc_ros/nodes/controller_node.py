@@ -23,8 +23,10 @@ Reference rule (``sync_reference``, default = ``use_sim_time``):
   clock) the latest one is used and ``reference_late`` is counted.
 
 Before the first reference nothing is published (diagnostics say so; the tick is dropped and
-the law state does not advance). Non-finite inputs: the tick is dropped, nothing published,
-counted; a non-finite law output likewise (the state is not advanced).
+the law state does not advance). Non-finite, out-of-range or malformed inputs, and stamps
+that lead the clock or do not advance: the input is dropped (a measurement with its tick),
+nothing published, counted by reason (``rejects.<input>.<reason>``, ``common.rejects``); a
+non-finite law output likewise (the state is not advanced).
 
 Outputs, all stamped ``t_k``: ``topics.control_input`` (``/soft_arm/control_input``, effort =
 applied ``u``, velocity = unsaturated ``u_c``; published first, the observer needs it before the
@@ -57,7 +59,8 @@ from ..core.control.common import Reference
 from ..core.control.factory import GAIN_SECTIONS, LAWS, make_gains, make_law
 from ..core.errors import ConfigError
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
-from .conversions import from_joint_state, joint_state, ns_to_stamp, stamp_to_ns
+from .common import InputRejected, check_stamp, read_joint_state
+from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "controller_node"
 #: gains section -> law name used to validate it
@@ -173,9 +176,11 @@ class ControllerNode(SoftArmNode):
                 self.counts["gain_updates"] += 1
 
     # ------------------------------------------------------------------ inputs
-    def _entry(self, stamp: int):
+    def _entry(self, stamp: int, input_name: str):
         if self.last_ns is not None and stamp <= self.last_ns:
             self.counts["late"] += 1
+            self.reject(input_name, InputRejected(
+                "stamp_not_advancing", f"stamp {stamp} ns, last tick {self.last_ns} ns"))
             return None
         entry = self.ticks.get(stamp)
         if entry is None:
@@ -191,13 +196,16 @@ class ControllerNode(SoftArmNode):
     def _on_state(self, msg: JointState) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
         self._latency("joint_states", stamp)
-        arrays = from_joint_state(msg, self.names)
-        q, qd = arrays.position, arrays.velocity
-        if q is None or qd is None or not (np.isfinite(q).all() and np.isfinite(qd).all()):
+        try:
+            arrays = read_joint_state(msg, self.names, need=("position", "velocity"))
+            check_stamp(stamp, self.get_clock().now().nanoseconds)
+        except InputRejected as error:
             self.counts["bad_state"] += 1
+            self.reject("joint_states", error)
             self.ticks.pop(stamp, None)
             return
-        entry = self._entry(stamp)
+        q, qd = arrays.position, arrays.velocity
+        entry = self._entry(stamp, "joint_states")
         if entry is not None:
             entry["q"], entry["qd"] = q, qd
             self._check_ready(entry)
@@ -205,26 +213,31 @@ class ControllerNode(SoftArmNode):
     def _on_d_hat(self, msg: JointState) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
         self._latency("disturbance_estimate", stamp)
-        d_hat = from_joint_state(msg, self.names).effort
-        if d_hat is None or not np.isfinite(d_hat).all():
+        try:
+            d_hat = read_joint_state(msg, self.names, need=("effort",)).effort
+            check_stamp(stamp, self.get_clock().now().nanoseconds)
+        except InputRejected as error:
             self.counts["bad_d_hat"] += 1
+            self.reject("disturbance_estimate", error)
             self.ticks.pop(stamp, None)
             return
-        entry = self._entry(stamp)
+        entry = self._entry(stamp, "disturbance_estimate")
         if entry is not None:
             entry["d_hat"] = d_hat
             self._check_ready(entry)
 
     def _on_reference(self, msg: JointState) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
-        arrays = from_joint_state(msg, self.names)
+        try:
+            arrays = read_joint_state(msg, self.names, need=("position",),
+                                      optional=("velocity", "effort"))
+        except InputRejected as error:
+            self.counts["bad_reference"] += 1
+            self.reject("reference", error)
+            return
         q_d = arrays.position
         qd_d = np.zeros(self.n) if arrays.velocity is None else arrays.velocity
         qdd_d = np.zeros(self.n) if arrays.effort is None else arrays.effort
-        if q_d is None or not (np.isfinite(q_d).all() and np.isfinite(qd_d).all()
-                               and np.isfinite(qdd_d).all()):
-            self.counts["bad_reference"] += 1
-            return
         if self.ref_stamps and stamp < self.ref_stamps[-1]:   # time jumped back: start over
             self.ref_stamps.clear()
             self.refs.clear()

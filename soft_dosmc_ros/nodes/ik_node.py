@@ -33,6 +33,14 @@ are dropped as late. The estimator needs strictly increasing stamps, so frames a
 stamp order only. (vrpn_mocap must stamp with the tracker time, ``use_vrpn_timestamps: true``,
 so that all bodies of one frame carry the same stamp.)
 
+Rejects (``/diagnostics`` ``rejects.mocap.<reason>``, ``common.rejects``): a pose with a zero
+or non-finite quaternion completes its frame, which is then rejected (``bad_quaternion``; a
+non-unit one is normalised and used); a pose with a non-finite or out-of-range position, or a
+stamp more than ``common.rejects.FUTURE_TOLERANCE_S`` ahead of the node clock, is dropped and
+leaves its frame open (``non_finite``, ``out_of_range``, ``stamp_future``: such a stamp would
+otherwise prune every later frame); late poses count as ``stamp_not_advancing``. The mocap
+clock must therefore agree with the host's within that tolerance.
+
 Parameters: ``/**`` ``scenario.rate_hz`` and ``arm.*``; own section ``velocity.*`` (the velocity
 estimator, validated by the core), ``ik.iterations`` (default 1) and ``mocap.input`` (pose |
 transform | tf | rigid_bodies, default pose); ``topics.mocap_pattern`` (pose, transform),
@@ -59,6 +67,7 @@ from ..core.estimation.configuration import ConfigurationEstimator
 from ..core.model import arm_from_section
 from ..core.simulation.scenario import MOCAP_INPUT_TYPES, MocapInput
 from .common import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
+from .common import InputRejected, check_stamp, check_values
 from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns, transform_to_matrix
 
 NODE_NAME = "ik_node"
@@ -264,10 +273,19 @@ class IkNode(SoftArmNode):
     def _on_pose(self, index: int, stamp: int, matrix: Optional[np.ndarray]) -> None:
         """The one path of every input shape: ``matrix`` is the segment's (4, 4) pose in the
         mocap world, None for an unusable one (the frame then completes and is rejected)."""
-        ewma_latency(self.segment_watches[index],
-                     (self.get_clock().now().nanoseconds - stamp) * 1e-9)
+        now = self.get_clock().now().nanoseconds
+        ewma_latency(self.segment_watches[index], (now - stamp) * 1e-9)
+        try:
+            check_stamp(stamp, now)
+            if matrix is not None:
+                check_values("position", matrix[:3, 3])
+        except InputRejected as error:
+            self.reject("mocap", error)     # the pose is not used: its frame stays open
+            return
         if self.last_ns is not None and stamp <= self.last_ns:
             self.counts["late"] += 1
+            self.reject("mocap", InputRejected(
+                "stamp_not_advancing", f"stamp {stamp} ns, last frame {self.last_ns} ns"))
             return
         frame = self.frames.get(stamp)
         if frame is None:
@@ -275,6 +293,7 @@ class IkNode(SoftArmNode):
         if matrix is None:
             frame.poses[index] = np.nan
             self.counts["bad_pose"] += 1
+            self.reject("mocap", InputRejected("bad_quaternion", f"segment {index}, stamp {stamp}"))
         else:
             frame.poses[index] = matrix
         frame.have[index] = True

@@ -32,8 +32,11 @@ far more likely than a lost one). ``sync_input: false``: every tick is stepped a
 last ``u`` received (zeros before any), the steps whose ``u`` was not stamped with the previous
 step's stamp are counted (``u_not_previous``).
 
-Non-finite or malformed measurements, and stamps that do not advance, are dropped and counted
-(the observer state is unchanged). Gains: ``observer.*`` (``core.observer.PARAMS``, vectors of
+Non-finite, out-of-range or malformed measurements and inputs, stamps that do not advance or
+lead the clock, are dropped and counted by reason (``rejects.<input>.<reason>``,
+``common.rejects``; the observer state is unchanged); a step whose output is not finite is
+not published and does not advance the state (``bad_output``). Gains: ``observer.*``
+(``core.observer.PARAMS``, vectors of
 the controlled size), live-changeable; a change is applied at the next step with
 ``with_gains`` and the observer state kept. Everything else (``sync_input``,
 ``sync_input_timeout_s``, ``topics.*``) is read at start-up only.
@@ -51,7 +54,8 @@ from sensor_msgs.msg import JointState
 from ..core.errors import ConfigError
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
-from .conversions import from_joint_state, joint_state, stamp_to_ns
+from .common import InputRejected, check_stamp, read_joint_state
+from .conversions import joint_state, stamp_to_ns
 
 NODE_NAME = "observer_node"
 GROUPS = {"scenario", "arm", "observer", "sync_input", "sync_input_timeout_s", "topics",
@@ -97,7 +101,8 @@ class ObserverNode(SoftArmNode):
         self.last_ns = None
         self.last_step_mono = 0             # steady ns of the last step (sync_input)
         self.pending_held = False           # the oldest pending tick is held (counted once)
-        self.counts = {"steps": 0, "bad_measurement": 0, "bad_input": 0, "stamp_not_advancing": 0,
+        self.counts = {"steps": 0, "bad_measurement": 0, "bad_input": 0, "bad_output": 0,
+                       "stamp_not_advancing": 0,
                        "u_not_previous": 0, "held": 0, "u_timeout": 0, "u_forced": 0,
                        "gain_updates": 0}
         self.compute_s = 0.0
@@ -122,11 +127,14 @@ class ObserverNode(SoftArmNode):
 
     # ------------------------------------------------------------------ inputs
     def _on_input(self, msg: JointState) -> None:
-        effort = from_joint_state(msg, self.names).effort
-        if effort is None or not np.isfinite(effort).all():
-            self.counts["bad_input"] += 1
-            raise ValueError("control_input: effort (u) missing or not finite")
         stamp = stamp_to_ns(msg.header.stamp)
+        try:
+            effort = read_joint_state(msg, self.names, need=("effort",)).effort
+            check_stamp(stamp, self.get_clock().now().nanoseconds)
+        except InputRejected as error:
+            self.counts["bad_input"] += 1
+            self.reject("control_input", error)
+            return
         if not self.sync:
             self.u, self.u_stamp = effort, stamp
             return
@@ -143,16 +151,17 @@ class ObserverNode(SoftArmNode):
         ewma_latency(self.watches["joint_states"],
                       (self.get_clock().now().nanoseconds - stamp) * 1e-9)
         try:
-            arrays = from_joint_state(msg, self.names)
-        except ValueError:
+            arrays = read_joint_state(msg, self.names, need=("position", "velocity"))
+            check_stamp(stamp, self.get_clock().now().nanoseconds)
+        except InputRejected as error:
             self.counts["bad_measurement"] += 1
-            raise
-        q, qd = arrays.position, arrays.velocity
-        if q is None or qd is None or not (np.isfinite(q).all() and np.isfinite(qd).all()):
-            self.counts["bad_measurement"] += 1
+            self.reject("joint_states", error)
             return
+        q, qd = arrays.position, arrays.velocity
         if (self.last_ns is not None and stamp <= self.last_ns) or stamp in self.pending:
             self.counts["stamp_not_advancing"] += 1
+            self.reject("joint_states", InputRejected(
+                "stamp_not_advancing", f"stamp {stamp} ns, last step {self.last_ns} ns"))
             return
         if not self.sync:
             if self.last_ns is not None and self.u_stamp != self.last_ns:
@@ -200,7 +209,11 @@ class ObserverNode(SoftArmNode):
             self.counts["gain_updates"] += 1
         dt = 1.0 / self.rate_hz if self.last_ns is None else (stamp - self.last_ns) * 1e-9
         terms = self.model.terms(q, qd)
-        out, self.state = self.observer.step(self.state, dt=dt, qd=qd, F=terms.F, u=u)
+        out, state = self.observer.step(self.state, dt=dt, qd=qd, F=terms.F, u=u)
+        if not (np.isfinite(out.d_hat).all() and np.isfinite(out.qd_hat).all()):
+            self.counts["bad_output"] += 1          # the state is not advanced
+            return
+        self.state = state
         self.last_ns = stamp
         self.pub.publish(joint_state(self.names, header, velocity=out.qd_hat, effort=out.d_hat))
         self.counts["steps"] += 1

@@ -7,8 +7,10 @@ the FULL arm; actuators the controller does not see get the base pressure).
 
 Every valid ``tau`` is mapped and published at once (event-driven, no added delay). Safety:
 
-* a non-finite or malformed ``tau`` publishes the vent command (all zeros) at once and does
-  not count as a valid input for the watchdog;
+* a non-finite, out-of-range or malformed ``tau`` publishes the vent command (all zeros) at
+  once, is counted by reason (``rejects.generalized_forces.<reason>``, ``common.rejects``) and
+  does not count as a valid input for the watchdog; stamps are not checked (each ``tau`` is
+  mapped as it comes: the controller orders its ticks);
 * watchdog on the steady clock (``time.monotonic``, independent of ``use_sim_time``): once a
   valid ``tau`` has been seen, if none arrives for ``pressure.watchdog_timeout_s`` (0.08 s)
   the node publishes the safe command (``pressure.on_stale``: ``vent`` = zeros, default, or
@@ -43,7 +45,8 @@ from std_msgs.msg import Float64MultiArray
 from ..core.actuation.mapper import PressureMapper
 from ..core.params import ParamSpec
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
-from .conversions import float_array, from_joint_state, stamp_to_ns
+from .common import InputRejected, read_joint_state
+from .conversions import float_array, stamp_to_ns
 
 NODE_NAME = "pressure_node"
 BAR = 1.0e5
@@ -119,10 +122,11 @@ class PressureNode(SoftArmNode):
             watch.latency_s = latency if watch.latency_s is None else \
                 watch.latency_s + watch.alpha * (latency - watch.latency_s)
         try:
-            tau = from_joint_state(msg, self.names).effort
-        except ValueError:
+            tau = read_joint_state(msg, self.names, need=("effort",)).effort
+        except InputRejected as error:
+            self.reject("generalized_forces", error)
             tau = None
-        if tau is None or not np.isfinite(tau).all():
+        if tau is None:
             self.counts["invalid_tau"] += 1
             self.counts["vented_invalid"] += 1
             self.last_command = None          # "hold" must not re-apply a pre-fault command

@@ -40,9 +40,11 @@ file's ``plant`` mapping but from ``-p`` overrides (or a node-only parameter fil
 Real-time mode: a steady-clock timer at ``plant.mocap.rate_hz`` (at most 500 Hz) integrates the
 plant to the elapsed wall time with the command held, captures and publishes a frame. A command
 is applied when it arrives (the plant is first integrated to the arrival time with the previous
-one). The regulator model vents (all zero) on a non-finite command; a command of the wrong
-length is replaced by the vent command; with no command for ``command_timeout_s`` the plant
-vents until the next one. The emulated ``mocap.latency_s`` is not added in this mode: the real
+one). A command of the wrong length or with a non-finite value is replaced by the vent
+command (all zero; counted: ``rejects.pressure_command.<reason>``); values below zero or
+above the ceiling are the regulator model's to clamp, as the VTEM guard does; with no command
+for ``command_timeout_s`` the plant vents until the next one. The emulated ``mocap.latency_s``
+is not added in this mode: the real
 graph's latency takes its place. Stamps are ROS (system) time.
 
 In both modes, a simulated arm that leaves its model's range (``SimulationError``: a segment
@@ -104,6 +106,7 @@ from ..core.simulation.closed_loop import make_plant
 from ..core.simulation.mocap import MocapEmulator
 from ..core.simulation.scenario import load_scenario
 from .common import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS, Diagnostics, MatchGate, SoftArmNode, read_only_except, run_node
+from .common import InputRejected, check_command
 from .conversions import float_array, joint_state, matrix_to_pose, ns_to_stamp, stamp_to_ns
 
 NODE_SPECS = (
@@ -297,17 +300,13 @@ class SimPlantNode(SoftArmNode):
         return f"stopping the simulation at tick {self.k}: {error}"
 
     def _parse_command(self, msg: Float64MultiArray) -> np.ndarray:
-        command = np.array(msg.data, dtype=float)
         self.commands += 1
-        if command.shape != (self.m,):
-            self.invalid_commands += 1
-            if self.invalid_commands == 1 or self.invalid_commands % 100 == 0:
-                self.get_logger().warning(
-                    f"pressure_command: expected {self.m} values (Pa), got {command.size}; "
-                    f"venting (x{self.invalid_commands})")
+        try:
+            command = check_command(msg.data, self.m)
+        except InputRejected as error:
+            self.invalid_commands += 1      # vented, as the regulator model does on a NaN
+            self.reject("pressure_command", error)
             return np.zeros(self.m)
-        if not np.isfinite(command).all():
-            self.invalid_commands += 1  # the regulator model vents the whole command
         return command
 
     def _publish_tick(self, stamp_ns: int, t: float) -> bool:
