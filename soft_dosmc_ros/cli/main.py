@@ -6,6 +6,7 @@
     soft-dosmc warmup [SCENARIO ...] [--duration S] [--strict]
     soft-dosmc sweep    --scenario FILE --out DIR [--samples N] [--vary KEY=SPEC ...] [--resume]
     soft-dosmc render   BAG_OR_RUN_DIR --scenario FILE --out DIR [--times ... | --every S] [--compare ...]
+    soft-dosmc identify BAG --scenario FILE --out DIR [--segments seg2] [--fit stiffness,...]
 
 Each subcommand is a function ``command(...) -> int``; errors are one line on stderr.
 Building the parser imports no model code: ``bag-info`` and the other bag readers never load
@@ -164,6 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_sweep(sub)
     from .render import add_parser as add_render
     add_render(sub)
+    from .identify import add_parser as add_identify
+    add_identify(sub)
     return parser
 
 

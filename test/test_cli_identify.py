@@ -1,0 +1,113 @@
+"""``soft-dosmc identify``: from real MCAP bags (the shipped excitation, a mismatched one
+recorded here, the quasi-static sweep) to the overlay, the report and the figure."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from soft_dosmc_ros.cli.main import main
+from soft_dosmc_ros.core.config import read_yaml
+from soft_dosmc_ros.core.identification.overlay import apply_overlay
+from soft_dosmc_ros.core.simulation.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = str(ROOT / "config" / "paper_experiment.yaml")
+
+
+@pytest.fixture(scope="module")
+def mismatched_bag(tmp_path_factory):
+    """A 12 s excitation of a plant with 20 % more stiffness and 10 % less area."""
+    tmp = tmp_path_factory.mktemp("mismatch")
+    doc = read_yaml(SCENARIO)
+    doc["sim_plant_node"]["ros__parameters"]["plant"]["scale"].update(
+        {"stiffness": 1.2, "chamber_area": 0.9})
+    scenario = tmp / "mismatched.yaml"
+    scenario.write_text(yaml.safe_dump(doc), encoding="utf-8")
+    bag = tmp / "bag"
+    assert main(["record-sim", "--scenario", str(scenario), "--kind", "excitation",
+                 "--duration", "12", "--out", str(bag)]) == 0
+    return bag
+
+
+def test_identify_writes_an_overlay_a_report_and_a_figure(mismatched_bag, tmp_path, capsys):
+    out = tmp_path / "id"
+    assert main(["identify", str(mismatched_bag), "--scenario", SCENARIO, "--out",
+                 str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "seg2.stiffness[0]" in printed and "refused" in printed
+    report = json.loads((out / "report.json").read_text())
+    assert report["configuration_source"] == "mocap"
+    assert report["pressure_source"] == "measured"
+    values = {v["name"]: v for v in report["values"]}
+    truth = 1.2544 * 1.2 / 0.9                       # K at the nominal area: K/area
+    for i in (0, 1):
+        k = values[f"seg2.stiffness[{i}]"]
+        assert abs(k["value"] / truth - 1.0) < 0.03
+        assert k["ci95"][0] <= truth <= k["ci95"][1]
+    assert values["regulator.time_constant_s"]["value"] == pytest.approx(0.03, rel=0.03)
+    refused = {r["name"] for r in report["refused"]}
+    assert refused == {"seg2.area_scale", "seg2.damping[0]", "seg2.damping[1]"}
+    # the overlay is a ROS parameter file that the scenario takes after itself
+    overlay = yaml.safe_load((out / "identified.yaml").read_text())
+    assert set(overlay) == {"/**", "sim_plant_node"}
+    seg2 = overlay["/**"]["ros__parameters"]["arm"]["seg2"]
+    assert seg2["stiffness"] == [values["seg2.stiffness[0]"]["value"],
+                                 values["seg2.stiffness[1]"]["value"]]
+    arm = load_scenario(apply_overlay(read_yaml(SCENARIO), overlay)).arm
+    assert arm.K[2] == pytest.approx(values["seg2.stiffness[0]"]["value"])
+    assert arm.D[2] == pytest.approx(0.0043)                  # refused: the scenario's value
+    # the identified model predicts the mismatched arm better than the nominal one
+    pred = report["prediction_rms_rad"]
+    assert pred["identified"]["seg2_dx"] < 0.8 * pred["original"]["seg2_dx"]
+    assert (out / "identify.png").stat().st_size > 10_000
+
+
+def test_shipped_excitation_of_the_nominal_arm_gives_the_nominal_values(tmp_path):
+    out = tmp_path / "id"
+    assert main(["identify", str(ROOT / "bags" / "excitation"), "--scenario", SCENARIO,
+                 "--out", str(out), "--fit", "stiffness,regulator"]) == 0
+    values = {v["name"]: v for v in json.loads((out / "report.json").read_text())["values"]}
+    for i in (0, 1):
+        k = values[f"seg2.stiffness[{i}]"]
+        assert k["note"] is None                       # area not requested: K itself
+        assert k["ci95"][0] <= 1.2544 <= k["ci95"][1]
+    assert values["seg2.damping[0]"]["refused"] == "not requested (--fit)"
+
+
+def test_quasi_static_sweep_refuses_area_and_stiffness_separately(tmp_path, capsys):
+    out = tmp_path / "id"
+    assert main(["identify", str(ROOT / "bags" / "pressure_sweep"), "--scenario", SCENARIO,
+                 "--out", str(out), "--fit", "stiffness,area"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    reasons = {r["name"]: r["reason"] for r in report["refused"]}
+    assert "not separable from the stiffness" in reasons["seg2.area_scale"]
+    assert "K/area" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--fit", "stiffness,mass"], "--fit: expected a comma-separated subset"),
+    (["--segments", "seg9"], "--segments: unknown ['seg9']"),
+])
+def test_bad_options_are_one_line_errors(argv, message, tmp_path, capsys):
+    code = main(["identify", str(ROOT / "bags" / "excitation"), "--scenario", SCENARIO,
+                 "--out", str(tmp_path / "id")] + argv)
+    assert code == 1
+    assert message in capsys.readouterr().err
+
+
+def test_a_bag_without_pressures_is_refused(tmp_path, capsys):
+    from soft_dosmc_ros.bags import BagWriter, open_bag
+    src = ROOT / "bags" / "excitation"
+    bag = tmp_path / "nopressure"
+    with open_bag(src) as old, BagWriter(bag) as new:
+        handles = {t: new.add_topic(t, s.msgtype, qos=s.reliability or "reliable")
+                   for t, s in old.topics.items() if "pressure" not in t}
+        for raw in old.messages(list(handles)):
+            new.write_serialized(handles[raw.topic], raw.data, recv_ns=raw.recv_ns,
+                                 pub_ns=raw.pub_ns)
+    code = main(["identify", str(bag), "--scenario", SCENARIO, "--out", str(tmp_path / "id")])
+    assert code == 1
+    assert "identification needs the pressures" in capsys.readouterr().err
