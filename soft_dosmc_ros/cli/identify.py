@@ -26,8 +26,12 @@ about a second)."""
 MEASURED_TOPIC = "/soft_arm/pressure_measured"
 
 
+FIT_ALL = "stiffness,damping,area,regulator"
+"""``--fit`` default (core.identification.FIT_CHOICES; not imported here: building the
+parser loads no scipy)."""
+
+
 def add_parser(sub) -> None:
-    from ..core.identification import FIT_CHOICES
     p = sub.add_parser("identify", help="identify stiffness, damping, chamber area and "
                                         "regulator lag from a bag")
     p.add_argument("bag")
@@ -36,9 +40,8 @@ def add_parser(sub) -> None:
     p.add_argument("--segments", default=None,
                    help="comma-separated segments to fit (default: the scenario's "
                         "controlled_segments)")
-    p.add_argument("--fit", default=",".join(FIT_CHOICES),
-                   help=f"what to fit, a comma-separated subset of {', '.join(FIT_CHOICES)} "
-                        "(default: all)")
+    p.add_argument("--fit", default=FIT_ALL,
+                   help=f"what to fit, a comma-separated subset of {FIT_ALL} (default: all)")
     p.add_argument("--window", type=int, default=None,
                    help="Savitzky-Golay window in samples (odd; default 0.09 s)")
     p.add_argument("--overwrite", action="store_true")
@@ -192,7 +195,7 @@ def _prediction_error(pred, q, valid):
 
 # --------------------------------------------------------------------------- command
 def identify_command(bag: str, scenario_path: str, out: str, *, segments=None,
-                     fit: str = "stiffness,damping,area,regulator", window=None,
+                     fit: str = FIT_ALL, window=None,
                      overwrite: bool = False) -> int:
     import yaml
 
