@@ -60,13 +60,14 @@ from ..core.control.factory import GAIN_SECTIONS, LAWS, make_gains, make_law
 from ..core.errors import ConfigError
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
 from .common import InputRejected, check_stamp, read_joint_state
+from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "controller_node"
 #: gains section -> law name used to validate it
 SECTIONS = {"dosmc": "dosmc", "gc_pid": "gc_pid", "ismc": "ismc"}
 GROUPS = {"scenario", "arm", "controller", "sync_reference", "reference_timeout_s", "topics",
-          "use_sim_time", "qos_overrides", "start_type_description_service", *SECTIONS}
+          "use_sim_time", "qos_overrides", "start_type_description_service", *SECTIONS, FAULT_GROUP}
 MAX_PENDING = 32
 MAX_REFERENCES = 256
 
@@ -77,6 +78,7 @@ class ControllerNode(SoftArmNode):
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
         reject_unknown_groups(self, GROUPS)
+        self.fault = CallbackFault(self)    # test-only hook, off unless set
         arm, self.rate_hz, controlled = self.scenario_arm()
         self.model = controlled
         self.names = list(self.model.coordinate_names)
@@ -194,6 +196,7 @@ class ControllerNode(SoftArmNode):
         ewma_latency(self.watches[watch_name], (self.get_clock().now().nanoseconds - stamp) * 1e-9)
 
     def _on_state(self, msg: JointState) -> None:
+        self.fault.check()
         stamp = stamp_to_ns(msg.header.stamp)
         self._latency("joint_states", stamp)
         try:

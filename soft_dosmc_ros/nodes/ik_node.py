@@ -68,12 +68,13 @@ from ..core.model import arm_from_section
 from ..core.simulation.scenario import MOCAP_INPUT_TYPES, MocapInput
 from .common import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
 from .common import InputRejected, check_stamp, check_values
+from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns, transform_to_matrix
 
 NODE_NAME = "ik_node"
 #: top-level parameter groups this node accepts (anything else in its parameters is a typo)
 GROUPS = {"scenario", "arm", "velocity", "ik", "mocap", "topics", "use_sim_time",
-          "qos_overrides", "start_type_description_service"}
+          "qos_overrides", "start_type_description_service", FAULT_GROUP}
 MAX_PENDING = 16
 
 #: values of ``mocap.input`` (the scenario loader reads the same parameters: ``MocapInput``)
@@ -182,6 +183,7 @@ class IkNode(SoftArmNode):
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
         reject_unknown_groups(self, GROUPS)
+        self.fault = CallbackFault(self)    # test-only hook, off unless set
         self.arm = arm_from_section(Section(self.param_tree("arm"), "arm"))
         scenario = Section(self.param_tree("scenario"), "scenario")
         self.rate_hz = scenario.float("rate_hz", 100.0, min=1.0, max=2000.0)
@@ -273,6 +275,7 @@ class IkNode(SoftArmNode):
     def _on_pose(self, index: int, stamp: int, matrix: Optional[np.ndarray]) -> None:
         """The one path of every input shape: ``matrix`` is the segment's (4, 4) pose in the
         mocap world, None for an unusable one (the frame then completes and is rejected)."""
+        self.fault.check()
         now = self.get_clock().now().nanoseconds
         ewma_latency(self.segment_watches[index], (now - stamp) * 1e-9)
         try:

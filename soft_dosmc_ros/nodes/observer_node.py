@@ -55,11 +55,12 @@ from ..core.errors import ConfigError
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
 from .common import InputRejected, check_stamp, read_joint_state
+from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, stamp_to_ns
 
 NODE_NAME = "observer_node"
 GROUPS = {"scenario", "arm", "observer", "sync_input", "sync_input_timeout_s", "topics",
-          "use_sim_time", "qos_overrides", "start_type_description_service"}
+          "use_sim_time", "qos_overrides", "start_type_description_service", FAULT_GROUP}
 LIVE_PREFIXES = ("observer.",)
 #: held ticks at most (beyond: the oldest is stepped with the latest u)
 MAX_PENDING = 32                 # = controller_node.MAX_PENDING: its join buffer
@@ -75,6 +76,7 @@ class ObserverNode(SoftArmNode):
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
         reject_unknown_groups(self, GROUPS)
+        self.fault = CallbackFault(self)    # test-only hook, off unless set
         arm, self.rate_hz, controlled = self.scenario_arm()
         self.model = controlled
         self.names = list(self.model.coordinate_names)
@@ -147,6 +149,7 @@ class ObserverNode(SoftArmNode):
         self._flush()
 
     def _on_state(self, msg: JointState) -> None:
+        self.fault.check()
         stamp = stamp_to_ns(msg.header.stamp)
         ewma_latency(self.watches["joint_states"],
                       (self.get_clock().now().nanoseconds - stamp) * 1e-9)
