@@ -27,6 +27,7 @@ EXECUTABLES = {
     "vtem_driver_node": "soft_dosmc_ros.nodes.vtem_driver_node:main",
     "vtem_emulator": "soft_dosmc_ros.drivers.vtem.emulator:main",
     "shape_viz_node": "soft_dosmc_ros.nodes.shape_viz_node:main",
+    "excitation_node": "soft_dosmc_ros.nodes.excitation_node:main",
 }
 
 setup(

@@ -39,6 +39,7 @@ NODE_MODULES: dict[str, str] = {
     "reference_node": "soft_dosmc_ros.nodes.reference_node",
     "sim_plant_node": "soft_dosmc_ros.nodes.sim_plant_node",
     "shape_viz_node": "soft_dosmc_ros.nodes.shape_viz_node",
+    "excitation_node": "soft_dosmc_ros.nodes.excitation_node",
 }
 
 

@@ -1,0 +1,57 @@
+"""excitation_node over real DDS: started with the experiment's scenario, it publishes the
+excitation schedule's pressure commands (Pa, within every chamber's limit) on
+/soft_arm/pressure_command at the scenario rate, the rest command outside the excitation,
+and the rest command again when stopped."""
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ros_harness import wait_until
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "config" / "paper_experiment.yaml"
+TOPIC = "/soft_arm/pressure_command"
+TIMEOUT_S = 60.0
+
+
+@pytest.fixture
+def overrides(tmp_path):
+    from ros_harness import write_params
+    return write_params(tmp_path / "excitation.yaml", {"excitation_node": {"ros__parameters": {
+        "excitation": {"duration_s": 1.5, "start_delay_s": 0.3}}}})
+
+
+def test_publishes_the_schedule_within_the_limits_then_rests(start_node, listener, overrides):
+    from std_msgs.msg import Float64MultiArray
+
+    from soft_dosmc_ros.core.identification import ExcitationSchedule
+    from soft_dosmc_ros.core.simulation.scenario import load_scenario
+    listener.subscribe(TOPIC, Float64MultiArray)
+    node = start_node("excitation_node", name="excitation_node", params=CONFIG,
+                      ros_args=["--params-file", str(overrides)])
+    listener.wait_for_publishers(TOPIC, Float64MultiArray, timeout=TIMEOUT_S)
+    # the excitation (0.3 s rest, 1.5 s of steps) and some rest after it: 2.5 s at 100 Hz
+    wait_until(lambda: listener.count(TOPIC) >= 250, TIMEOUT_S, message="250 commands")
+    got = np.array([m.data for m in listener.messages(TOPIC)])
+    scenario = load_scenario(CONFIG)
+    act = scenario.arm.actuation
+    assert got.shape[1] == act.m
+    assert np.isfinite(got).all()
+    assert (got >= act.input_lower).all() and (got <= act.input_upper + 1e-6).all()
+    schedule = ExcitationSchedule.for_actuation(act, 1.5, scenario.seed)
+    rest = schedule.command_at(-1.0)
+    moving = got[np.abs(got - rest).max(axis=1) > 1.0]
+    assert len(moving) > 50                      # the excitation ran
+    # every published excitation command is the schedule's at some time of [0, 1.5) s
+    table = np.array([schedule.command_at(t) for t in np.arange(0.0, 1.5, 0.0005)])
+    for row in moving[:: max(1, len(moving) // 20)]:
+        assert np.abs(table - row).max(axis=1).min() < 0.02 * act.input_upper.max()
+    assert np.allclose(got[-1], rest)            # done: at rest
+    count = listener.count(TOPIC)
+    assert node.stop(signal.SIGINT, timeout=TIMEOUT_S) == 0
+    wait_until(lambda: listener.count(TOPIC) > count, TIMEOUT_S, message="the final rest")
+    assert np.allclose(listener.messages(TOPIC)[-1].data, rest)
