@@ -6,6 +6,7 @@
 #   scripts/run_hardware.sh SCENARIO --vtem HOST[:PORT] [--controller NAME] [--record DIR]
 #                           [--duration S] [--log-dir DIR] [--mocap-timeout S] [--container] [--viz]
 #   scripts/run_hardware.sh SCENARIO --emulate [--controller NAME] [--record DIR] ...
+#   scripts/run_hardware.sh SCENARIO --vtem HOST[:PORT] --excitation --record DIR ...
 #
 # Contract
 #   * First `soft-dosmc warmup --if-needed SCENARIO` (scripts/lib.sh::sdr_warm_kernels, log
@@ -27,6 +28,10 @@
 #     difference was within the spread of its load.
 #   * --emulate also gives pressure_node's stale-input vent and the driver's watchdog 0.5 s
 #     (80 / 100 ms on the arm): a loaded 2-core machine running the whole loop stalls longer.
+#   * --excitation: open loop for identification (`soft-dosmc identify`): excitation_node
+#     publishes the scenario's excitation schedule as /soft_arm/pressure_command instead of
+#     the chain (pressure, observer, ik, controller and reference nodes are not started);
+#     the driver's watchdog and pressure ceiling stay in force; --controller does not apply.
 #   * --viz: also shape_viz_node (markers, TF when tf2_msgs exists), started before
 #     reference_node; with --record the bag also gets /soft_arm/markers, /tf, /tf_static.
 #   * Runs for --duration seconds (default: until Ctrl-C). On Ctrl-C, SIGTERM, SIGHUP or
@@ -44,9 +49,9 @@ SCRIPT_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 # shellcheck source=lib.sh
 . "$SCRIPT_DIR/lib.sh"
 
-usage() { sed -n '5,7p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
+usage() { sed -n '5,9p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
 SCENARIO="" VTEM="" EMULATE=0 CONTROLLER="" RECORD="" DURATION="" LOG_DIR="" MOCAP_TIMEOUT=5
-CONTAINER=0 VIZ=0
+CONTAINER=0 VIZ=0 EXCITATION=0
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --vtem) VTEM="${2:?--vtem needs HOST[:PORT]}"; shift 2 ;;
@@ -58,6 +63,7 @@ while [[ $# -gt 0 ]]; do
         --mocap-timeout) MOCAP_TIMEOUT="${2:?}"; shift 2 ;;
         --container) CONTAINER=1; shift ;;
         --viz) VIZ=1; shift ;;
+        --excitation) EXCITATION=1; shift ;;
         -h|--help) usage ;;
         -*) sdr_log "unknown option: $1"; usage ;;
         *) SCENARIO="$1"; shift ;;
@@ -176,7 +182,10 @@ if [[ -n "$CONTROLLER" ]]; then
     ctl+=(--params-file "$(sdr_node_params "$LOG_DIR/controller_node.params.yaml" \
         controller_node "controller:=\"$CONTROLLER\"")")
 fi
-if [[ "$CONTAINER" == 1 ]]; then
+if [[ "$EXCITATION" == 1 ]]; then
+    # open loop: the excitation's commands go straight to the driver
+    start excitation_node --ros-args --params-file "$SCENARIO"
+elif [[ "$CONTAINER" == 1 ]]; then
     # one process; each override file names its node, so only that node reads it
     start chain_container "${ctl[@]}" "${PRESSURE_OVERRIDE[@]}"
 else
@@ -189,7 +198,7 @@ fi
 # Last: the schedule starts at the reference's first tick, i.e. once the loop is running
 # (node start-up takes seconds; started first, an 8 s step could pass before the controller).
 if [[ "$VIZ" == 1 ]]; then start shape_viz_node --ros-args --params-file "$SCENARIO"; fi
-start reference_node --ros-args --params-file "$SCENARIO"
+[[ "$EXCITATION" == 1 ]] || start reference_node --ros-args --params-file "$SCENARIO"
 sdr_log "running on VTEM $HOST:$PORT; Ctrl-C stops and vents"
 deadline=""
 [[ -z "$DURATION" ]] || deadline=$(sdr_deadline_ns "$DURATION")

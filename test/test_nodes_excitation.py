@@ -55,3 +55,39 @@ def test_publishes_the_schedule_within_the_limits_then_rests(start_node, listene
     assert node.stop(signal.SIGINT, timeout=TIMEOUT_S) == 0
     wait_until(lambda: listener.count(TOPIC) > count, TIMEOUT_S, message="the final rest")
     assert np.allclose(listener.messages(TOPIC)[-1].data, rest)
+
+
+def test_run_hardware_excitation_records_an_open_loop_bag_that_identify_reads(ros_env,
+                                                                             tmp_path):
+    """run_hardware.sh --emulate --excitation: the driver (real Modbus/TCP to the emulator)
+    receives the excitation's commands, no controller runs, and the recorded bag goes through
+    soft-dosmc identify: the nominal stiffness and the emulator's own lag come back."""
+    import json
+    import subprocess
+
+    from soft_dosmc_ros.bags import open_bag
+    from soft_dosmc_ros.cli.main import main
+    bag, logs = tmp_path / "bag", tmp_path / "logs"
+    result = subprocess.run(
+        [str(REPO / "scripts" / "run_hardware.sh"), str(CONFIG), "--emulate", "--excitation",
+         "--duration", "8", "--record", str(bag), "--log-dir", str(logs)],
+        env=ros_env, capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (logs / "excitation_node.log").exists()
+    assert not (logs / "controller_node.log").exists()
+    assert not (logs / "pressure_node.log").exists()
+    with open_bag(bag) as handle:
+        assert handle.topics[TOPIC].count > 300
+        assert "/soft_arm/control_input" not in handle.topics or \
+            handle.topics["/soft_arm/control_input"].count == 0
+    out = tmp_path / "id"
+    assert main(["identify", str(bag), "--scenario", str(CONFIG), "--out", str(out),
+                 "--fit", "stiffness,regulator"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["configuration_source"] == "mocap"
+    assert report["pressure_source"] == "measured"
+    values = {v["name"]: v for v in report["values"]}
+    # the emulated arm is the nominal one; the emulator lags 50 ms (vtem_emulator default)
+    for i in (0, 1):
+        assert abs(values[f"seg2.stiffness[{i}]"]["value"] / 1.2544 - 1.0) < 0.05
+    assert abs(values["regulator.time_constant_s"]["value"] / 0.05 - 1.0) < 0.1
