@@ -227,6 +227,8 @@ def run_layout(layout: str, args, probe: Probe, counter: Counter, stalls: StallW
     script = subprocess.Popen(cmd, env=env, stdout=script_log, stderr=subprocess.STDOUT,
                               start_new_session=True)
     result: dict = {"layout": layout, "command": " ".join(cmd[1:]), "duration": args.duration}
+    probe.reset()                     # the previous layout's commands must not count as this
+    counter.reset()                   # graph's start
     try:
         deadline = time.time() + args.start_timeout
         while probe.count_commands() < 10 and time.time() < deadline and script.poll() is None:
@@ -240,6 +242,9 @@ def run_layout(layout: str, args, probe: Probe, counter: Counter, stalls: StallW
         counter.reset()
         t0 = time.time()
         pids = node_processes(script.pid)
+        if not pids:
+            result["failure"] = f"no node process found under the script (pid {script.pid})"
+            return result
         samples: dict[str, list[tuple[float, float, int, int]]] = {n: [] for n in pids}
         next_sample = t0
         while time.time() < t0 + args.duration and script.poll() is None:

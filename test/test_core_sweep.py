@@ -65,6 +65,24 @@ def test_grid_has_n_points_with_exact_ends(lo, width, n):
     assert all(a < b for a, b in zip(points, points[1:]))
 
 
+@settings(max_examples=40, deadline=None)
+@given(lo=st.floats(min_value=1e-6, max_value=1e3), decades=st.floats(min_value=0.01, max_value=6),
+       n=st.integers(2, 40))
+def test_loggrid_has_constant_ratio_and_exact_ends(lo, decades, n):
+    hi = lo * 10.0 ** decades
+    spec = parse_spec(f"loggrid({lo!r},{hi!r},{n})")
+    points = spec.grid_points()
+    assert spec.is_grid and spec.probes() == points
+    assert len(points) == n and points[0] == lo and points[-1] == hi
+    ratios = np.array(points[1:]) / np.array(points[:-1])
+    np.testing.assert_allclose(ratios, (hi / lo) ** (1.0 / (n - 1)), rtol=1e-9)
+
+
+def test_loggrid_of_the_gain_study():
+    assert parse_spec("loggrid(4, 4096, 6)").grid_points() == pytest.approx(
+        [4, 16, 64, 256, 1024, 4096], rel=1e-12)
+
+
 def test_choice_keeps_types_and_normal_its_arguments():
     assert parse_spec("choice(0, 1, 2)").args == (0, 1, 2)
     assert parse_spec("choice(rk4, 'semi_implicit_euler', true, 0.5)").args == \
@@ -80,6 +98,9 @@ def test_choice_keeps_types_and_normal_its_arguments():
     ("rel(1.5)", "0 < f < 1"),
     ("grid(0, 1, 1)", "at least 2"),
     ("grid(0, 1, 2.5)", "not an integer"),
+    ("loggrid(0, 1, 3)", "0 < lo"),
+    ("loggrid(2, 1, 3)", "lo < hi"),
+    ("loggrid(1, 10, 1)", "at least 2"),
     ("choice()", "at least one"),
     ("uniform(a, 1)", "not a number"),
     ("uniform(nan, 1)", "finite"),

@@ -8,6 +8,8 @@ Random specs draw one value per sample; a grid spec enumerates its points::
     rel(f)              the file's value times a factor uniform on
                         [1 - f, 1 + f)                                0 < f < 1
     grid(lo,hi,n)       n points evenly spaced, lo and hi included    lo < hi, n >= 2
+    loggrid(lo,hi,n)    n points evenly spaced in log x (a gain over  0 < lo < hi, n >= 2
+                        decades: loggrid(4,4096,6) is 4, 16, ..., 4096)
     choice(a,b,...)     one of the listed values, equally likely      at least one value
 
 ``choice`` takes numbers, ``true``/``false`` or words (``choice(rk4,semi_implicit_euler)``);
@@ -27,8 +29,9 @@ import numpy as np
 from ..errors import ConfigError
 
 RANDOM_KINDS = ("uniform", "normal", "loguniform", "rel", "choice")
-KINDS = RANDOM_KINDS + ("grid",)
-_ARITY = {"uniform": 2, "normal": 2, "loguniform": 2, "rel": 1, "grid": 3}
+GRID_KINDS = ("grid", "loggrid")
+KINDS = RANDOM_KINDS + GRID_KINDS
+_ARITY = {"uniform": 2, "normal": 2, "loguniform": 2, "rel": 1, "grid": 3, "loggrid": 3}
 _CALL = re.compile(r"^\s*([A-Za-z_]+)\s*\((.*)\)\s*$", re.DOTALL)
 _INT = re.compile(r"^[+-]?\d+$")
 
@@ -44,7 +47,7 @@ class Spec:
 
     @property
     def is_grid(self) -> bool:
-        return self.kind == "grid"
+        return self.kind in GRID_KINDS
 
     @property
     def relative(self) -> bool:
@@ -52,9 +55,12 @@ class Spec:
         return self.kind == "rel"
 
     def grid_points(self) -> list[float]:
-        """The points of a ``grid`` spec, lo and hi exact."""
+        """The points of a ``grid`` or ``loggrid`` spec, lo and hi exact."""
         lo, hi, n = self.args
-        points = [float(v) for v in np.linspace(lo, hi, n)]
+        if self.kind == "loggrid":
+            points = [float(v) for v in np.geomspace(lo, hi, n)]
+        else:
+            points = [float(v) for v in np.linspace(lo, hi, n)]
         points[0], points[-1] = float(lo), float(hi)
         return points
 
@@ -83,7 +89,7 @@ class Spec:
             return [float(a[0])]
         if kind == "rel":
             return [1.0 - a[0], 1.0 + a[0]]
-        if kind == "grid":
+        if self.is_grid:
             return self.grid_points()
         return list(a)
 
@@ -144,7 +150,7 @@ def parse_spec(text: Any, *, where: str = "spec") -> Spec:
         else:
             if len(parts) != _ARITY[kind]:
                 raise ValueError(f"{kind} takes {_ARITY[kind]} argument(s), got {len(parts)}")
-            if kind == "grid":
+            if kind in GRID_KINDS:
                 if not _INT.match(parts[2].strip()):
                     raise ValueError(f"the point count {parts[2].strip()!r} is not an integer")
                 args = (_number(parts[0]), _number(parts[1]), int(parts[2]))
@@ -157,13 +163,13 @@ def parse_spec(text: Any, *, where: str = "spec") -> Spec:
 
 
 def _check_args(kind: str, args: tuple) -> None:
-    if kind in ("uniform", "loguniform", "grid") and not args[0] < args[1]:
+    if kind in ("uniform", "loguniform", *GRID_KINDS) and not args[0] < args[1]:
         raise ValueError(f"expected lo < hi, got lo={args[0]!r}, hi={args[1]!r}")
-    if kind == "loguniform" and not args[0] > 0.0:
+    if kind in ("loguniform", "loggrid") and not args[0] > 0.0:
         raise ValueError(f"expected 0 < lo, got lo={args[0]!r}")
     if kind == "normal" and not args[1] > 0.0:
         raise ValueError(f"expected std > 0, got {args[1]!r}")
     if kind == "rel" and not 0.0 < args[0] < 1.0:
         raise ValueError(f"expected 0 < f < 1, got {args[0]!r}")
-    if kind == "grid" and args[2] < 2:
+    if kind in GRID_KINDS and args[2] < 2:
         raise ValueError(f"expected at least 2 points, got {args[2]}")
