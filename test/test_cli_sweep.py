@@ -150,3 +150,98 @@ def test_a_bad_key_or_spec_is_refused_before_any_run(study, tmp_path, capsys, va
     assert code == 1
     assert words in capsys.readouterr().err
     assert not out.exists()
+
+
+def _descendants(pid: int) -> list[int]:
+    """Live descendants of ``pid`` (from /proc), e.g. a pool's worker processes."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry.name))
+    out, stack = [], [pid]
+    while stack:
+        for child in children.get(stack.pop(), []):
+            out.append(child)
+            stack.append(child)
+    return out
+
+
+def test_ctrl_c_at_a_terminal_keeps_whole_samples_and_resume_completes(study, tmp_path):
+    """A real SIGINT to the command's process group (what Ctrl-C at a terminal sends: the
+    CLI and its two pool workers alike) in the middle of a sweep: exit 130, only whole
+    samples in samples.csv, no worker left, and --resume ends with the same file as an
+    uninterrupted sweep."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    samples = "40"
+    out = tmp_path / "ctrl_c"
+    cmd = [sys.executable, "-X", "faulthandler", "-m", "soft_dosmc_ros.cli.main", "sweep", "--scenario", str(study),
+           "--out", str(out), "--samples", samples, "--workers", "2", "--no-progress",
+           "--no-figures"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # as at a terminal: SIGINT not ignored (a test run started in the background by a script
+    # inherits it ignored, POSIX, and so would this child)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    csv_path = out / "samples.csv"
+
+    def rows_written() -> int:
+        try:
+            return max(len(csv_path.read_text().splitlines()) - 1, 0)
+        except FileNotFoundError:
+            return 0
+
+    deadline = time.monotonic() + 120.0
+    while rows_written() < 2 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert proc.poll() is None, f"the sweep ended before the interrupt: {proc.communicate()}"
+    workers = _descendants(proc.pid)
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        stdout, stderr = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)             # faulthandler: where it hangs
+        stdout, stderr = proc.communicate()
+        pytest.fail(f"the sweep still runs 120 s after SIGINT:\n{stderr[-6000:]}")
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr and "--resume" in stderr
+
+    def left() -> list[str]:
+        alive = []
+        for pid in workers:
+            try:
+                status = Path(f"/proc/{pid}/status").read_text()
+                if "zombie" not in status:
+                    alive.append(Path(f"/proc/{pid}/cmdline").read_text().replace("\0", " "))
+            except FileNotFoundError:
+                pass
+        return alive
+
+    # the pool's workers and multiprocessing's resource tracker notice the parent's end
+    # through their pipes: give them a moment
+    end = time.monotonic() + 20.0
+    while left() and time.monotonic() < end:
+        time.sleep(0.05)
+    assert not left(), f"left running after the sweep exited: {left()}"
+    kept = list(csv.DictReader(csv_path.open(newline="")))
+    assert 0 < len(kept) < int(samples) * len(CONTROLLERS)
+    per_sample: dict[str, int] = {}
+    for row in kept:
+        per_sample[row["sample"]] = per_sample.get(row["sample"], 0) + 1
+    assert set(per_sample.values()) == {len(CONTROLLERS)}, per_sample   # whole samples only
+
+    assert main(["sweep", "--scenario", str(study), "--out", str(out), "--samples", samples,
+                 "--workers", "2", "--no-progress", "--no-figures", "--resume"]) == 0
+    reference = tmp_path / "uninterrupted"
+    assert main(["sweep", "--scenario", str(study), "--out", str(reference), "--samples",
+                 samples, "--workers", "2", "--no-progress", "--no-figures"]) == 0
+    assert without_wall_time(csv_path) == without_wall_time(reference / "samples.csv")
