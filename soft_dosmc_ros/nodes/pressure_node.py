@@ -23,6 +23,10 @@ Every valid ``tau`` is mapped and published at once (event-driven, no added dela
   Before the first valid ``tau`` nothing is
   published (the pressure driver starts vented and has its own watchdog; unsolicited commands
   would also confuse a lockstep simulation);
+* the one stamp check: after a silence longer than the timeout, a ``tau`` whose stamp advanced
+  less than the steady clock did (by more than the timeout) was queued during the silence
+  and is dropped (``stale_tau``): a stopped and resumed upstream node (or this one) must not
+  replay its backlog of stale commands; the safe command stands until fresh ``tau`` comes;
 * no non-finite value is ever published (each outgoing command is checked; vent otherwise);
 * on shutdown (SIGINT/SIGTERM) the vent command is published and its delivery awaited.
 
@@ -46,12 +50,15 @@ from ..core.actuation.mapper import PressureMapper
 from ..core.params import ParamSpec
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
 from .common import InputRejected, read_joint_state
+from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import float_array, stamp_to_ns
 
 NODE_NAME = "pressure_node"
 BAR = 1.0e5
+#: a tau stamp older than this is not on this node's clock: not judged as a backlog
+BACKLOG_AGE_MAX_S = 10.0
 GROUPS = {"scenario", "arm", "pressure", "topics", "use_sim_time", "qos_overrides",
-          "start_type_description_service"}
+          "start_type_description_service", FAULT_GROUP}
 
 SPECS = (
     ParamSpec("base_pressure_bar", "float", 0.0, "pressure of chambers at zero torque and of "
@@ -69,6 +76,7 @@ class PressureNode(SoftArmNode):
     def __init__(self, **kwargs) -> None:
         super().__init__(kwargs.pop("node_name", NODE_NAME), **kwargs)
         reject_unknown_groups(self, GROUPS)
+        self.fault = CallbackFault(self)    # test-only hook, off unless set
         arm, self.rate_hz, controlled = self.scenario_arm()
         self.names = list(controlled.coordinate_names)
         index = [arm.coordinate_names.index(c) for c in controlled.coordinate_names]
@@ -87,12 +95,13 @@ class PressureNode(SoftArmNode):
                        self._on_tau, watch_timeout_s=cfg["watchdog_timeout_s"],
                        watch_name="generalized_forces")
         self.last_valid_ns = None          # steady clock of the last valid tau
+        self.last_valid_stamp = 0          # its header stamp (ns)
         self.last_command = None           # last command computed from a valid tau
         self.stale = False
         self.last_safe_ns = 0
         self.published = None
         self.counts = {"commands": 0, "invalid_tau": 0, "vented_invalid": 0, "stale_events": 0,
-                       "safe_commands": 0, "non_finite_blocked": 0}
+                       "safe_commands": 0, "non_finite_blocked": 0, "stale_tau": 0}
         self.check_ns = max(min(self.period_ns, self.timeout_ns // 16), 100_000)
         self.every(self.check_ns * 1e-9, self._watchdog, steady=True, name="watchdog")
         self.diagnostics = Diagnostics(self)
@@ -115,6 +124,7 @@ class PressureNode(SoftArmNode):
 
     # ------------------------------------------------------------------ input
     def _on_tau(self, msg: JointState) -> None:
+        self.fault.check()
         now = time.monotonic_ns()
         watch = self.watches["generalized_forces"]
         latency = (self.get_clock().now().nanoseconds - stamp_to_ns(msg.header.stamp)) * 1e-9
@@ -139,13 +149,41 @@ class PressureNode(SoftArmNode):
             self.last_command = None
             self._publish(self.vent)
             return
+        stamp = stamp_to_ns(msg.header.stamp)
+        if self._from_backlog(now, stamp):
+            return
         self.last_valid_ns = now
+        self.last_valid_stamp = stamp
         self.last_command = command
         if self.stale:
             self.get_logger().info("generalized forces back: resuming commands")
             self.stale = False
         self._publish(command)
         self.counts["commands"] += 1
+
+    def _from_backlog(self, now: int, stamp: int) -> bool:
+        """True for a tau queued during a silence longer than the watchdog timeout (an
+        upstream node or this one stopped): its stamp advanced less than the steady clock did,
+        by more than the timeout, and it is older than the timeout on this node's clock.
+        Applying the queue would replay stale commands after the resume (a 300 ms SIGSTOP of
+        controller_node did, benchmarks/fault_matrix.py). It is dropped (``stale_tau``) and
+        the safe command stands. Not judged: a stamp at or before the last valid one (time
+        restarted), and a stamp not on this clock (older than ``BACKLOG_AGE_MAX_S``: a
+        stream paced by something else, e.g. a test's hand-made ticks); a small offset between
+        the stamps' clock and this one does not keep fresh ``tau`` out (the first test)."""
+        if self.last_valid_ns is None or now - self.last_valid_ns <= self.timeout_ns:
+            return False
+        if stamp <= self.last_valid_stamp:
+            return False
+        if (now - self.last_valid_ns) - (stamp - self.last_valid_stamp) <= self.timeout_ns:
+            return False
+        age = self.get_clock().now().nanoseconds - stamp
+        if not self.timeout_ns < age < BACKLOG_AGE_MAX_S * 1e9:
+            return False
+        self.counts["stale_tau"] += 1
+        if not self.stale:
+            self._watchdog()                  # this node was the one stopped: vent now
+        return True
 
     def _watchdog(self) -> None:
         if self.last_valid_ns is None:

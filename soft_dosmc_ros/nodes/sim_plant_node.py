@@ -27,7 +27,7 @@ file's ``plant`` mapping but from ``-p`` overrides (or a node-only parameter fil
     plant.mode                 str    realtime | lockstep
     plant.duration_s           float  0.0     0 = scenario.duration_s
     plant.exit_at_end          bool   false   request shutdown (exit 0) after SIM DONE
-    plant.command_timeout_s    float  0.5     realtime: vent when no command for this long
+    plant.command_timeout_s    float  0.08    realtime: vent when no command for this long
     plant.lockstep_timeout_s   float  1.0     lockstep: wait for the answer of a frame
     plant.reference_timeout_s  float  0.5     lockstep: wait for the reference of a tick
     plant.wait_for_reference   bool   true    lockstep: do the reference handshake
@@ -115,7 +115,10 @@ NODE_SPECS = (
     ParamSpec("duration_s", "float", 0.0, "simulated duration, s (0 = scenario.duration_s)",
               low=0.0, high=1e6),
     ParamSpec("exit_at_end", "bool", False, "exit (status 0) after SIM DONE"),
-    ParamSpec("command_timeout_s", "float", 0.5, "realtime: vent after this long without a "
+    # 0.08 s like pressure_node's watchdog (the driver's is 0.1 s on the arm): a dead or
+    # stopped pressure_node vents the simulated chambers within 100 ms of its last command
+    # (it was 0.5 s, benchmarks/fault_matrix.py measured the pressure_node rows so)
+    ParamSpec("command_timeout_s", "float", 0.08, "realtime: vent after this long without a "
               "command, s", positive=True, high=60.0),
     ParamSpec("lockstep_timeout_s", "float", 1.0, "lockstep: wait for a frame's answer, s",
               positive=True, high=600.0),
