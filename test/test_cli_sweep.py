@@ -245,3 +245,27 @@ def test_ctrl_c_at_a_terminal_keeps_whole_samples_and_resume_completes(study, tm
     assert main(["sweep", "--scenario", str(study), "--out", str(reference), "--samples",
                  samples, "--workers", "2", "--no-progress", "--no-figures"]) == 0
     assert without_wall_time(csv_path) == without_wall_time(reference / "samples.csv")
+
+
+def blas_threads_seen(*_task):
+    """A stand-in for run_sample in a pool worker: what the worker's environment says."""
+    import os
+    return [os.environ.get(name) for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")]
+
+
+def test_pool_workers_get_one_blas_thread_and_the_parent_keeps_its_environment(monkeypatch):
+    import os
+
+    from soft_dosmc_ros.cli import sweep as sweep_module
+
+    for name in sweep_module.LocalPool.BLAS_THREADS:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(sweep_module, "run_sample", blas_threads_seen)
+    before = dict(os.environ)
+    pool = sweep_module.LocalPool(1)
+    try:
+        results = [future.result(timeout=120) for _index, future in pool.run([(0, 0, 0, 0)])]
+    finally:
+        pool.close(False)
+    assert results == [["1", "1"]]
+    assert dict(os.environ) == before

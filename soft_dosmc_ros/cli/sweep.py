@@ -90,15 +90,22 @@ class LocalPool:
     BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
     def __init__(self, workers: int) -> None:
-        for name, value in self.BLAS_THREADS.items():
-            os.environ.setdefault(name, value)       # read by the spawned workers
         self.pool = ProcessPoolExecutor(max_workers=workers,
                                         mp_context=multiprocessing.get_context("spawn"),
                                         initializer=_ignore_interrupts)
         self.name = f"local pool of {workers} worker(s)"
 
     def run(self, tasks):
-        futures = {self.pool.submit(run_sample, *task): task[2] for task in tasks}
+        # The spawn start method launches the workers inside the first submits, with the
+        # environment of that moment: set the BLAS variables only for them, and give this
+        # process its own environment back.
+        unset = [name for name in self.BLAS_THREADS if name not in os.environ]
+        os.environ.update({name: self.BLAS_THREADS[name] for name in unset})
+        try:
+            futures = {self.pool.submit(run_sample, *task): task[2] for task in tasks}
+        finally:
+            for name in unset:
+                os.environ.pop(name, None)
         for future in as_completed(futures):
             yield futures[future], future
 
