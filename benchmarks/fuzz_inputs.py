@@ -1,0 +1,142 @@
+"""The input-fuzzing campaign of ``test/test_fuzz_inputs.py`` with many more examples.
+
+For each node (started once, its own ``ROS_DOMAIN_ID``, real DDS), Hypothesis draws
+``--examples`` bad messages with ``--seed`` and the campaign (``test/fuzz_campaign.py``)
+publishes them interleaved with ``--frames`` valid frames, each sent after the previous one
+was answered. Printed per node: the bad messages sent by input and class, the rejects the
+node counted on ``/diagnostics`` by reason (against the expected count), the valid frames
+answered (%), output violations (non-finite or out of range), callback exceptions and
+crashes (the node not alive at the end). Exit status 1 when any node misses a target.
+
+Run: ``python benchmarks/fuzz_inputs.py --examples 2000 --frames 400 --seed 1``
+(``--nodes ik_pose,observer`` for a subset).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "test"))
+sys.path.insert(0, str(ROOT))
+
+import fuzz_campaign as fc  # noqa: E402
+import ros_harness  # noqa: E402
+
+CONFIG = ROOT / "config" / "paper_experiment.yaml"
+#: campaign name -> (executable, extra ros args, campaign function, best-effort tolerance)
+CAMPAIGNS = {
+    "ik_pose": ("ik_node", ["-p", "mocap.input:=pose"],
+                lambda *a: fc.ik_campaign(*a, kind="pose"), 0.01),
+    "ik_transform": ("ik_node", ["-p", "mocap.input:=transform",
+                                 "-p", "topics.mocap_pattern:=/mocap/{rigid_body}/transform"],
+                     lambda *a: fc.ik_campaign(*a, kind="transform"), 0.01),
+    "observer": ("observer_node", [], fc.observer_campaign, 0.0),
+    "controller": ("controller_node", [], fc.controller_campaign, 0.0),
+    "pressure": ("pressure_node", [], fc.pressure_campaign, 0.0),
+    "sim_plant": ("sim_plant_node", [], fc.plant_campaign, 0.0),
+    "vtem": ("vtem_driver_node", None, None, 0.0),       # needs the emulator: run_vtem
+}
+VTEM_VALVES, VTEM_CEILING_MBAR = [0, 1, 4, 5], 300.0
+
+
+def run_one(name: str, examples: int, seed: int, frames: int, scenario, workdir: Path):
+    import os
+
+    executable, ros_args, campaign, tolerance = CAMPAIGNS[name]
+    lease = ros_harness.allocate_domain(f"benchmark_fuzz_{name}_{os.getpid()}")
+    env = ros_harness.ros_environment(lease.domain_id)
+    os.environ.update({k: v for k, v in env.items() if k.startswith("ROS_")})
+    emulator = None
+    if name == "vtem":
+        from soft_dosmc_ros.drivers.vtem.emulator import EmulatorServer
+
+        emulator = EmulatorServer("127.0.0.1", 0, time_constant_s=0.02, enable_delay_s=0.05,
+                                  max_mbar=2000, rate_hz=200.0).start()
+        params = ros_harness.write_params(workdir / "vtem.yaml", {executable: {"ros__parameters": {
+            "vtem": {"host": "127.0.0.1", "port": emulator.port, "valves": VTEM_VALVES,
+                     "timeout_s": 0.5, "watchdog_timeout_s": 2.0,
+                     "max_pressure_mbar": VTEM_CEILING_MBAR,
+                     "reconnect_backoff_initial_s": 0.05, "reconnect_backoff_max_s": 0.2}}}})
+        cmd = ros_harness.node_command(executable, params, env=env)
+
+        def campaign(listener, proc, _scenario, examples, seed, frames):
+            return fc.vtem_campaign(listener, proc, emulator, VTEM_VALVES, VTEM_CEILING_MBAR,
+                                    examples, seed, frames)
+    else:
+        cmd = ros_harness.node_command(executable, CONFIG, ros_args, env=env)
+    proc = ros_harness.NodeProcess(cmd, workdir / f"{name}.log", env, name=executable)
+    listener = None
+    try:
+        proc.wait_ready(60.0)
+        listener = ros_harness.Listener(f"fuzz_bench_{name}", domain_id=lease.domain_id)
+        start = time.monotonic()
+        result = campaign(listener, proc, scenario, examples, seed, frames)
+        result.elapsed_s = time.monotonic() - start
+        result.tolerance = tolerance
+        result.exit_code = proc.stop(timeout=15.0)
+        return result
+    finally:
+        if listener is not None:
+            listener.close()
+        proc.kill()
+        if emulator is not None:
+            emulator.stop()
+        lease.release()
+
+
+def report(name: str, result) -> bool:
+    print(f"\n== {name} ({result.node}): {sum(result.sent.values())} bad messages, "
+          f"{result.frames} valid frames, {result.elapsed_s:.1f} s")
+    print("  sent by input:class")
+    for key, n in sorted(result.sent.items()):
+        print(f"    {key:<40} {n:6d}")
+    print("  rejects counted on /diagnostics (expected)")
+    keys = sorted(set(result.expected) | set(result.counted))
+    for key in keys:
+        print(f"    {key:<52} {int(result.counted.get(key, 0)):6d} ({result.expected.get(key, 0)})")
+    tolerated = sum(result.sent.values()) - sum(result.expected.values())
+    print(f"  tolerated by design (acted on, not a reject): {tolerated}")
+    missing = result.missing_counts(result.tolerance)
+    exceptions = result.diagnostics.get("callback_exceptions", "?")
+    crashed = 0 if result.alive and result.exit_code == 0 else 1
+    print(f"  valid frames answered: {result.answered}/{result.frames} "
+          f"({100.0 * result.answered_ratio:.2f} %)")
+    print(f"  output violations: {len(result.violations)}"
+          + (f" e.g. {result.violations[0]}" if result.violations else ""))
+    print(f"  count mismatches: {len(missing)}" + (f" {missing}" if missing else ""))
+    print(f"  callback exceptions: {exceptions}; crashes: {crashed} (exit {result.exit_code})")
+    return (not missing and not result.violations and result.answered_ratio >= 0.99
+            and exceptions == "0" and not crashed)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--examples", type=int, default=1000, help="bad messages per node")
+    parser.add_argument("--frames", type=int, default=200, help="valid frames per node")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--nodes", default=",".join(CAMPAIGNS),
+                        help="comma-separated subset of " + ", ".join(CAMPAIGNS))
+    args = parser.parse_args(argv)
+    names = [n for n in args.nodes.split(",") if n]
+    unknown = [n for n in names if n not in CAMPAIGNS]
+    if unknown:
+        parser.error(f"--nodes: unknown {unknown}; expected some of {list(CAMPAIGNS)}")
+    from soft_dosmc_ros.core.simulation.scenario import load_scenario
+
+    scenario = load_scenario(CONFIG)
+    print(f"fuzz_inputs: --examples {args.examples} --frames {args.frames} --seed {args.seed}")
+    ok = True
+    with tempfile.TemporaryDirectory(prefix="fuzz_inputs_") as tmp:
+        for name in names:
+            result = run_one(name, args.examples, args.seed, args.frames, scenario, Path(tmp))
+            ok = report(name, result) and ok
+    print("\nall targets met" if ok else "\nTARGET MISSED")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,789 @@
+"""The input-fuzzing campaign (issue 13, section 2), shared by ``test_fuzz_inputs.py`` (CI: a
+fixed seed, few examples) and ``benchmarks/fuzz_inputs.py`` (many). Not a test module.
+
+How one campaign runs, against one node process over real DDS:
+
+1. Hypothesis draws a *schedule* of bad messages (:func:`draw`: a fixed ``@seed``, a fixed
+   number of examples, generation only, no database), each ``(input, defect)``;
+2. a first valid frame is sent until it is answered (discovery; not counted);
+3. ``frames`` valid frames follow, each after the previous one was answered (or its wait
+   timed out); the schedule's bad messages are spread over the rounds, published before the
+   round's valid frame. Valid frames take the tolerated forms too (reordered or extra
+   joint names, a non-unit quaternion, any ``frame_id``) and must be answered like the plain
+   ones;
+4. every output is checked (finite, within range) as it arrives, and at the end the node's
+   ``/diagnostics`` must count ``rejects.<input>.<reason>`` as many times as the schedule
+   sent that reason (exactly on reliable links; on the best-effort mocap link, a lost bad
+   message may be missing: at most 1 % of them), with no callback exception.
+
+``Result`` carries what the benchmark prints. Defect classes and the reason each must be
+counted under: ``non_finite`` (NaN, +-inf), ``out_of_range`` (|x| in (MAX_ABS, 1e308]),
+``wrong_length``, ``missing_name`` (one name replaced by an unknown one), ``duplicate_name``,
+``missing_field``, ``bad_quaternion`` (zero, NaN, inf), ``stamp_zero`` / ``stamp_backward``
+/ ``stamp_duplicate`` (-> ``stamp_not_advancing`` where the node orders by stamp),
+``stamp_future`` (-> ``stamp_future``); on inputs whose stamps the node does not check,
+the stamp classes are tolerated (valid content, acted on: not a reject).
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+NS = 1_000_000_000
+PERIOD_NS = 10_000_000
+#: stamps of the valid stream start here (well before the wall clock: never "future")
+T0_NS = 50 * NS
+#: builtin_interfaces/Time.sec is int32: the farthest future a stamp can say
+MAX_SEC = 2**31 - 1
+ANSWER_TIMEOUT_S = 3.0
+STAMP_CLASSES = ("stamp_zero", "stamp_backward", "stamp_duplicate", "stamp_future")
+
+
+# --------------------------------------------------------------------------------------------
+# schedules
+
+
+def draw(strategy, examples: int, seed: int) -> list:
+    """``examples`` values of ``strategy``, the same ones for the same seed (Hypothesis
+    ``@seed``, generation phase only, no example database)."""
+    from hypothesis import HealthCheck, Phase, given, settings
+    from hypothesis import seed as hseed
+
+    out: list = []
+
+    @settings(max_examples=examples, deadline=None, database=None, phases=[Phase.generate],
+              suppress_health_check=list(HealthCheck))
+    @hseed(seed)
+    @given(strategy)
+    def collect(value):
+        out.append(value)
+
+    collect()
+    return out
+
+
+def joint_defects(n: int, need: Sequence[str], optional: Sequence[str] = (),
+                  stamps: bool = True):
+    """Strategy of one bad ``JointState``: ``(kind, *params)``."""
+    from hypothesis import strategies as st
+
+    fields = st.sampled_from(tuple(need) + tuple(optional))
+    index = st.integers(0, n - 1)
+    huge = st.floats(min_value=1.0001e6, max_value=1e308) | st.floats(
+        min_value=-1e308, max_value=-1.0001e6)
+    kinds = [
+        st.tuples(st.just("non_finite"), fields, index, st.sampled_from((math.nan, math.inf,
+                                                                         -math.inf))),
+        st.tuples(st.just("out_of_range"), fields, index, huge),
+        st.tuples(st.just("wrong_length"), fields,
+                  st.integers(1, n + 3).filter(lambda k: k != n)),
+        st.tuples(st.just("missing_name"), index, st.text("abcxyz_", min_size=1, max_size=6)),
+        st.tuples(st.just("duplicate_name"), index),
+        st.tuples(st.just("missing_field"), st.sampled_from(tuple(need))),
+    ]
+    if stamps:
+        kinds += stamp_defects()
+    return st.one_of(*kinds)
+
+
+def stamp_defects():
+    from hypothesis import strategies as st
+
+    return [st.tuples(st.just("stamp_zero")),
+            st.tuples(st.just("stamp_backward"), st.integers(1, 10**12)),
+            st.tuples(st.just("stamp_duplicate")),
+            st.tuples(st.just("stamp_future"), st.floats(min_value=2.0, max_value=3e8))]
+
+
+def pose_defects():
+    """Strategy of one bad mocap pose: ``(kind, *params)``."""
+    from hypothesis import strategies as st
+
+    axis = st.integers(0, 2)
+    huge = st.floats(min_value=1.0001e6, max_value=1e308) | st.floats(
+        min_value=-1e308, max_value=-1.0001e6)
+    return st.one_of(
+        st.tuples(st.just("non_finite"), axis, st.sampled_from((math.nan, math.inf, -math.inf))),
+        st.tuples(st.just("out_of_range"), axis, huge),
+        st.tuples(st.just("bad_quaternion"), st.sampled_from(("zero", "nan", "inf")),
+                  st.integers(0, 3)),
+        *stamp_defects())
+
+
+def valid_forms(names_shuffle: bool = True):
+    """Strategy of the form of one valid frame: (permutation seed, extra name, frame_id,
+    quaternion scale)."""
+    from hypothesis import strategies as st
+
+    return st.tuples(st.integers(0, 2**16) if names_shuffle else st.just(0), st.booleans(),
+                     st.sampled_from(("", "world", "map", "bogus frame")),
+                     st.floats(min_value=1e-3, max_value=1e3))
+
+
+def stamp_for(defect, last_ns: int, next_ns: int) -> int:
+    """The stamp of a bad message: the defect's own for the stamp classes, else between the
+    last and the next valid stamp (so the content check alone decides)."""
+    kind = defect[0]
+    if kind == "stamp_zero":
+        return 0
+    if kind == "stamp_backward":
+        return max(0, last_ns - defect[1])
+    if kind == "stamp_duplicate":
+        return last_ns
+    if kind == "stamp_future":
+        return min(time.time_ns() + int(defect[1] * NS), MAX_SEC * NS)
+    return (last_ns + next_ns) // 2
+
+
+def expected_reason(defect, stamp_rule: str) -> Optional[str]:
+    """The reason a node must count ``defect`` under; None when the input tolerates it.
+    ``stamp_rule``: ``ordered`` (stamps must advance and not lead the clock), ``future``
+    (only leading the clock is rejected), ``none`` (stamps unchecked), ``command`` (a
+    pressure command: no stamp; out of range is clamped by the consumer, not rejected)."""
+    kind = defect[0]
+    if stamp_rule == "command" and kind == "out_of_range":
+        return None
+    if kind == "stamp_future":
+        return "stamp_future" if stamp_rule in ("ordered", "future") else None
+    if kind in STAMP_CLASSES:
+        return "stamp_not_advancing" if stamp_rule == "ordered" else None
+    return kind
+
+
+# --------------------------------------------------------------------------------------------
+# messages
+
+
+def joint_message(names: Sequence[str], stamp_ns: int, fields: dict, form=None, defect=None):
+    """A ``JointState`` of ``fields`` (name -> (n,) array) in ``names`` order, shaped by a
+    valid ``form`` or broken by ``defect``."""
+    from sensor_msgs.msg import JointState
+    from soft_dosmc_ros.nodes.conversions import ns_to_stamp
+
+    names = list(names)
+    values = {k: [float(x) for x in v] for k, v in fields.items()}
+    msg = JointState()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    if form is not None:
+        perm_seed, extra, frame_id, _scale = form
+        order = list(np.random.default_rng(perm_seed).permutation(len(names)))
+        names = [names[i] for i in order]
+        values = {k: [v[i] for i in order] for k, v in values.items()}
+        if extra:
+            names.append("unknown_joint")
+            values = {k: v + [0.0] for k, v in values.items()}
+        msg.header.frame_id = frame_id
+    if defect is not None:
+        kind = defect[0]
+        if kind in ("non_finite", "out_of_range"):
+            _, f, i, x = defect
+            values[f][i] = x
+        elif kind == "wrong_length":
+            _, f, k = defect
+            values[f] = (values[f] * 4)[:k]
+        elif kind == "missing_name":
+            names[defect[1]] = "unknown_" + defect[2]
+        elif kind == "duplicate_name":
+            names.append(names[defect[1]])
+            values = {k: v + [v[defect[1]]] for k, v in values.items()}
+        elif kind == "missing_field":
+            values[defect[1]] = []
+    msg.name = names
+    for k, v in values.items():
+        setattr(msg, k, v)
+    return msg
+
+
+def pose_message(matrix: np.ndarray, stamp_ns: int, form=None, defect=None):
+    from geometry_msgs.msg import PoseStamped
+    from soft_dosmc_ros.nodes.conversions import matrix_to_pose, ns_to_stamp
+
+    msg = PoseStamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = "world"
+    matrix_to_pose(matrix, out=msg.pose)
+    q, p = msg.pose.orientation, msg.pose.position
+    if form is not None:
+        msg.header.frame_id = form[2]
+        scale = form[3]
+        q.x, q.y, q.z, q.w = q.x * scale, q.y * scale, q.z * scale, q.w * scale
+    if defect is not None:
+        kind = defect[0]
+        if kind in ("non_finite", "out_of_range"):
+            setattr(p, "xyz"[defect[1]], defect[2])
+        elif kind == "bad_quaternion":
+            how, i = defect[1], defect[2]
+            if how == "zero":
+                q.x = q.y = q.z = q.w = 0.0
+            else:
+                setattr(q, "xyzw"[i], math.nan if how == "nan" else math.inf)
+    return msg
+
+
+def transform_message(pose_msg):
+    """The same pose as a ``TransformStamped`` (``mocap.input: transform``)."""
+    from geometry_msgs.msg import TransformStamped
+
+    msg = TransformStamped()
+    msg.header = pose_msg.header
+    msg.child_frame_id = "body"
+    p, q = pose_msg.pose.position, pose_msg.pose.orientation
+    t = msg.transform
+    t.translation.x, t.translation.y, t.translation.z = p.x, p.y, p.z
+    t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w = q.x, q.y, q.z, q.w
+    return msg
+
+
+def stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * NS + msg.header.stamp.nanosec
+
+
+# --------------------------------------------------------------------------------------------
+# running
+
+
+@dataclass
+class Result:
+    node: str
+    sent: Counter = field(default_factory=Counter)          # "input:class" -> messages
+    expected: Counter = field(default_factory=Counter)      # "rejects.input.reason" -> count
+    counted: dict = field(default_factory=dict)             # the node's rejects.* at the end
+    diagnostics: dict = field(default_factory=dict)         # its whole last status
+    frames: int = 0
+    answered: int = 0
+    violations: list = field(default_factory=list)          # bad outputs (text)
+    alive: bool = True
+
+    @property
+    def answered_ratio(self) -> float:
+        return self.answered / self.frames if self.frames else 0.0
+
+    def missing_counts(self, tolerance: float = 0.0) -> dict:
+        """``key -> (expected, counted)`` where the node counted fewer than expected minus
+        ``tolerance`` (a fraction) or more than expected."""
+        out = {}
+        for key, n in self.expected.items():
+            got = int(self.counted.get(key, 0))
+            if got > n or got < n - math.floor(tolerance * n):
+                out[key] = (n, got)
+        for key, got in self.counted.items():
+            if key not in self.expected and int(got):
+                out[key] = (0, int(got))
+        return out
+
+
+def rounds(schedule: list, frames: int) -> list[list]:
+    """The schedule split over ``frames`` rounds, as evenly as it goes."""
+    out: list[list] = [[] for _ in range(frames)]
+    for i, item in enumerate(schedule):
+        out[i * frames // max(len(schedule), 1)].append(item)
+    return out
+
+
+def node_status(listener, node_name: str, predicate: Callable[[dict], bool],
+                timeout: float = 10.0) -> dict:
+    """Values of the first ``/diagnostics`` status of ``node_name`` satisfying ``predicate``
+    (the last one seen if none does before ``timeout``)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    last: dict = {}
+
+    def match(msg):
+        for status in msg.status:
+            if status.name.endswith(node_name):
+                last.clear()
+                last.update({kv.key: kv.value for kv in status.values})
+                return predicate(last)
+        return False
+
+    try:
+        listener.wait_for("/diagnostics", DiagnosticArray, match, timeout=timeout,
+                          since=max(0, listener.count("/diagnostics") - 1))
+    except TimeoutError:
+        pass
+    return dict(last)
+
+
+def finish(result: Result, listener, proc, tolerance: float = 0.0) -> Result:
+    """Wait (up to 10 s) until the node's diagnostics count what was sent, then record."""
+    expected = dict(result.expected)
+
+    def counted(values):
+        rejects = {k: v for k, v in values.items() if k.startswith("rejects.")}
+        result.counted = rejects
+        return not result.missing_counts(tolerance)
+
+    listener.subscribe("/diagnostics", _diag_type())
+    values = node_status(listener, result.node, counted)
+    result.diagnostics = values
+    result.counted = {k: int(v) for k, v in values.items() if k.startswith("rejects.")}
+    result.expected = Counter(expected)
+    result.alive = proc.alive()
+    return result
+
+
+def _diag_type():
+    from diagnostic_msgs.msg import DiagnosticArray
+    return DiagnosticArray
+
+
+def check_finite(result: Result, what: str, values, low: float = -math.inf,
+                 high: float = math.inf) -> None:
+    array = np.asarray(values, dtype=float)
+    if not np.isfinite(array).all() or (array.size and (array.min() < low or array.max() > high)):
+        result.violations.append(f"{what}: {array.tolist()}")
+
+
+def drive(result: Result, schedule: list, frames: int, publish_bad: Callable,
+          publish_valid: Callable[[int, int], Callable[[], bool]], warmup_tries: int = 50) -> None:
+    """The round loop. ``publish_valid(k, stamp)`` sends valid frame k and returns a
+    function telling whether it was answered; ``publish_bad(item, last_ns, next_ns)`` sends
+    one bad message."""
+    stamp = T0_NS
+    for _ in range(warmup_tries):                 # discovery: the first answer, not counted
+        answered = publish_valid(-1, stamp)
+        if _wait(answered, 1.0):
+            break
+        stamp += PERIOD_NS
+    else:
+        raise AssertionError(f"{result.node}: no answer to a valid frame in {warmup_tries} tries")
+    last = stamp
+    for k, bad in enumerate(rounds(schedule, frames)):
+        nxt = last + PERIOD_NS
+        for item in bad:
+            publish_bad(item, last, nxt)
+        answered = publish_valid(k, nxt)
+        result.frames += 1
+        if _wait(answered, ANSWER_TIMEOUT_S):
+            result.answered += 1
+        last = nxt
+
+
+def _wait(condition: Callable[[], bool], timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.002)
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# the nodes
+
+
+def _joint_schedule(inputs: dict, examples: int, seed: int) -> list:
+    """Schedule over several JointState inputs: ``inputs`` maps input key -> (n, need,
+    optional, stamps checked?)."""
+    from hypothesis import strategies as st
+
+    parts = [st.tuples(st.just(key), joint_defects(n, need, optional, stamps=True))
+             for key, (n, need, optional, _) in inputs.items()]
+    return draw(st.one_of(*parts), examples, seed)
+
+
+def _count_bad(result: Result, key: str, defect, rule: str) -> None:
+    result.sent[f"{key}:{defect[0]}"] += 1
+    reason = expected_reason(defect, rule)
+    if reason is not None:
+        result.expected[f"rejects.{key}.{reason}"] += 1
+
+
+def _retarget(defect, full: Sequence[str], names: Sequence[str]):
+    """A defect drawn on the node's coordinates ``names``, moved to their positions in a
+    message carrying ``full`` (a length that happens to be right for ``full`` is made one
+    longer)."""
+    targets = [list(full).index(name) for name in names]
+    kind = defect[0]
+    if kind in ("non_finite", "out_of_range"):
+        return (kind, defect[1], targets[defect[2]], defect[3])
+    if kind in ("missing_name", "duplicate_name"):
+        return (kind, targets[defect[1]], *defect[2:])
+    if kind == "wrong_length" and defect[2] == len(full):
+        return (kind, defect[1], len(full) + 1)
+    return defect
+
+
+def arm_state(k: int) -> dict:
+    """A valid measurement of the 4-coordinate paper arm, frame ``k``."""
+    q = np.array([0.02, -0.01, -0.25, -0.2]) + 0.03 * np.sin(0.3 * k + np.arange(4))
+    return {"position": q, "velocity": 0.2 * np.cos(0.2 * k + np.arange(4))}
+
+
+def _bad_joint_publisher(result: Result, listener, topics: dict, rules: dict, full, ctl,
+                         content: dict) -> Callable:
+    """``publish_bad`` for JointState inputs: ``joint_states`` carries the ``full`` arm (the
+    defect moved onto the node's coordinates ``ctl``), the others ``ctl``; ``content[key]()``
+    gives the fields the defect breaks."""
+    def publish_bad(item, last, nxt):
+        key, defect = item
+        _count_bad(result, key, defect, rules[key])
+        stamp = stamp_for(defect, last, nxt)
+        if key == "joint_states":
+            msg = joint_message(full, stamp, content[key](), defect=_retarget(defect, full, ctl))
+        else:
+            msg = joint_message(ctl, stamp, content[key](), defect=defect)
+        listener.publish(topics[key], msg)
+    return publish_bad
+
+
+def observer_campaign(listener, proc, scenario, examples: int, seed: int, frames: int) -> Result:
+    """observer_node: joint_states (full arm, position + velocity, stamps ordered) and
+    control_input (controlled, effort; only a future stamp is refused)."""
+    from sensor_msgs.msg import JointState
+    from soft_dosmc_ros.nodes.common.rejects import MAX_ABS
+
+    JS, U, DHAT = "/soft_arm/joint_states", "/soft_arm/control_input", "/soft_arm/disturbance_estimate"
+    full = list(scenario.arm.coordinate_names)
+    ctl = list(scenario.controlled.coordinate_names)
+    n = len(ctl)
+    rules = {"joint_states": "ordered", "control_input": "future"}
+    topics = {"joint_states": JS, "control_input": U}
+    schedule = _joint_schedule({"joint_states": (n, ("position", "velocity"), (), True),
+                                "control_input": (n, ("effort",), (), True)}, examples, seed)
+    forms = draw(valid_forms(), frames + 1, seed + 1)
+    listener.wait_for_publishers(DHAT, JointState)
+    listener.wait_for_subscribers(JS, JointState)
+    listener.wait_for_subscribers(U, JointState)
+    result = Result("observer_node")
+    rng = np.random.default_rng(seed)
+
+    publish_bad = _bad_joint_publisher(result, listener, topics, rules, full, ctl, {
+        "joint_states": lambda: arm_state(0),
+        "control_input": lambda: {"effort": rng.normal(0, 5, n)}})
+    previous = [None]
+
+    def publish_valid(k, stamp):
+        if previous[0] is not None:
+            listener.publish(U, joint_message(ctl, previous[0], {"effort": rng.normal(0, 5, n)},
+                                              form=forms[k + 1]))
+        listener.publish(JS, joint_message(full, stamp, arm_state(k), form=forms[k + 1]))
+        previous[0] = stamp
+        return lambda: any(stamp_ns(m) == stamp for m in listener.messages(DHAT)[-5:])
+
+    listener.subscribe(DHAT, JointState)
+    drive(result, schedule, frames, publish_bad, publish_valid)
+    for msg in listener.messages(DHAT):
+        check_finite(result, "disturbance_estimate", list(msg.effort) + list(msg.velocity),
+                     -MAX_ABS, MAX_ABS)
+    return finish(result, listener, proc)
+
+
+def controller_campaign(listener, proc, scenario, examples: int, seed: int, frames: int) -> Result:
+    """controller_node: joint_states (full arm, ordered), disturbance_estimate (controlled,
+    effort, ordered), reference (controlled, position [+ velocity, effort]; stamps not
+    checked: the latest reference is used)."""
+    from sensor_msgs.msg import JointState
+    from soft_dosmc_ros.nodes.common.rejects import MAX_ABS
+
+    JS, DHAT, REF = "/soft_arm/joint_states", "/soft_arm/disturbance_estimate", "/soft_arm/reference"
+    U, TAU = "/soft_arm/control_input", "/soft_arm/generalized_forces"
+    full = list(scenario.arm.coordinate_names)
+    ctl = list(scenario.controlled.coordinate_names)
+    n = len(ctl)
+    rules = {"joint_states": "ordered", "disturbance_estimate": "ordered", "reference": "none"}
+    topics = {"joint_states": JS, "disturbance_estimate": DHAT, "reference": REF}
+    schedule = _joint_schedule({
+        "joint_states": (n, ("position", "velocity"), (), True),
+        "disturbance_estimate": (n, ("effort",), (), True),
+        "reference": (n, ("position",), ("velocity", "effort"), True)}, examples, seed)
+    forms = draw(valid_forms(), frames + 1, seed + 1)
+    for topic in (JS, DHAT, REF):
+        listener.wait_for_subscribers(topic, JointState)
+    listener.wait_for_publishers(U, JointState)
+    listener.wait_for_publishers(TAU, JointState)
+    listener.subscribe(TAU, JointState)
+    result = Result("controller_node")
+    rng = np.random.default_rng(seed)
+
+    def reference(k):
+        return {"position": np.array([-0.3, -0.3]) + 0.01 * k % 0.2,
+                "velocity": np.array([0.1, -0.05]), "effort": np.array([0.5, 0.25])}
+
+    publish_bad = _bad_joint_publisher(result, listener, topics, rules, full, ctl, {
+        "joint_states": lambda: arm_state(0),
+        "disturbance_estimate": lambda: {"effort": rng.normal(0, 50, n)},
+        "reference": lambda: reference(0)})
+
+    def publish_valid(k, stamp):
+        form = forms[k + 1]
+        if k < 0 or k % 10 == 0:            # a valid reference now and then: the latest is used
+            listener.publish(REF, joint_message(ctl, stamp, reference(k), form=form))
+        listener.publish(JS, joint_message(full, stamp, arm_state(k), form=form))
+        listener.publish(DHAT, joint_message(ctl, stamp, {"effort": rng.normal(0, 50, n)},
+                                             form=form))
+        return lambda: any(stamp_ns(m) == stamp for m in listener.messages(U)[-5:])
+
+    listener.subscribe(U, JointState)
+    drive(result, schedule, frames, publish_bad, publish_valid)
+    for msg in listener.messages(U):
+        check_finite(result, "control_input", list(msg.effort) + list(msg.velocity),
+                     -MAX_ABS, MAX_ABS)
+    for msg in listener.messages(TAU):
+        check_finite(result, "generalized_forces", msg.effort, -MAX_ABS, MAX_ABS)
+    return finish(result, listener, proc)
+
+
+def pressure_campaign(listener, proc, scenario, examples: int, seed: int, frames: int) -> Result:
+    """pressure_node: generalized_forces (controlled, effort; stamps not checked, each tau is
+    mapped as it comes). Answered = the command PressureMapper gives for that tau."""
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from soft_dosmc_ros.core.actuation.mapper import PressureMapper
+
+    TAU, CMD = "/soft_arm/generalized_forces", "/soft_arm/pressure_command"
+    arm = scenario.arm
+    ctl = list(scenario.controlled.coordinate_names)
+    n = len(ctl)
+    mapper = PressureMapper(arm, [list(arm.coordinate_names).index(c) for c in ctl], 0.0)
+    p_max = _p_max(arm)
+    schedule = draw(joint_defects(n, ("effort",), (), stamps=True), examples, seed)
+    forms = draw(valid_forms(), frames + 1, seed + 1)
+    listener.wait_for_subscribers(TAU, JointState)
+    listener.wait_for_publishers(CMD, Float64MultiArray)
+    listener.subscribe(CMD, Float64MultiArray)
+    result = Result("pressure_node")
+    rng = np.random.default_rng(seed)
+
+    def publish_bad(defect, last, nxt):
+        _count_bad(result, "generalized_forces", defect, "none")
+        msg = joint_message(ctl, stamp_for(defect, last, nxt), {"effort": rng.normal(0, 0.2, n)},
+                            defect=defect)
+        listener.publish(TAU, msg)
+
+    def publish_valid(k, stamp):
+        tau = rng.uniform(0.05, 0.3, n) * rng.choice((-1.0, 1.0), n)
+        expected, _ = mapper.inputs(tau)
+        since = listener.count(CMD)
+        listener.publish(TAU, joint_message(ctl, stamp, {"effort": tau}, form=forms[k + 1]))
+        return lambda: any(np.allclose(m.data, expected, rtol=1e-9, atol=1e-6)
+                           for m in listener.messages(CMD)[since:])
+
+    drive(result, schedule, frames, publish_bad, publish_valid)
+    for msg in listener.messages(CMD):
+        data = np.asarray(msg.data, dtype=float)
+        if data.shape != p_max.shape:
+            result.violations.append(f"pressure_command length {data.size}")
+        else:
+            check_finite(result, "pressure_command", data, 0.0, float(np.max(p_max)))
+            if (data > p_max + 1e-6).any():
+                result.violations.append(f"pressure_command above p_max: {data.tolist()}")
+    return finish(result, listener, proc)
+
+
+def _p_max(arm) -> np.ndarray:
+    """Per-actuator ceiling (Pa) of the arm, in actuator order."""
+    return np.concatenate([np.asarray(seg.chambers.p_max_pa, dtype=float) for seg in arm.segments
+                           if getattr(seg, "chambers", None) is not None])
+
+
+def ik_campaign(listener, proc, scenario, examples: int, seed: int, frames: int,
+                kind: str = "pose") -> Result:
+    """ik_node, ``mocap.input`` ``pose`` (PoseStamped per segment) or ``transform``
+    (TransformStamped on ``/mocap/{rigid_body}/transform``), best effort (``SENSOR_QOS``, as
+    the node subscribes). Answered = joint_states with the frame's stamp and its q."""
+    from hypothesis import strategies as st
+    from sensor_msgs.msg import JointState
+    from soft_dosmc_ros.nodes.common import SENSOR_QOS
+    from soft_dosmc_ros.nodes.common.rejects import MAX_ABS
+
+    JS = "/soft_arm/joint_states"
+    arm = scenario.arm
+    nseg = len(arm.segments)
+    if kind == "pose":
+        topics = [f"/vrpn_mocap/{seg.rigid_body}/pose" for seg in arm.segments]
+        build = pose_message
+        from geometry_msgs.msg import PoseStamped as msg_type
+    else:
+        topics = [f"/mocap/{seg.rigid_body}/transform" for seg in arm.segments]
+        from geometry_msgs.msg import TransformStamped as msg_type
+
+        def build(matrix, stamp, form=None, defect=None):
+            return transform_message(pose_message(matrix, stamp, form, defect))
+    schedule = draw(st.tuples(st.integers(0, nseg - 1), pose_defects()), examples, seed)
+    forms = draw(valid_forms(names_shuffle=False), frames + 1, seed + 1)
+    base_q = np.array([0.05, -0.1, -0.2, 0.15])
+    qs = {k: base_q + 0.02 * np.sin(0.3 * k + np.arange(4)) for k in range(-1, frames)}
+    poses = {k: arm.mocap_from_tip_frames(arm.forward_kinematics(q)) for k, q in qs.items()}
+    listener.wait_for_publishers(JS, JointState)
+    for topic in topics:
+        listener.wait_for_subscribers(topic, msg_type, qos=SENSOR_QOS)
+    listener.subscribe(JS, JointState)
+    result = Result("ik_node")
+    answers: dict = {}
+
+    def publish_bad(item, last, nxt):
+        segment, defect = item
+        _count_bad(result, "mocap", defect, "ordered")
+        msg = build(poses[-1][segment], stamp_for(defect, last, nxt), defect=defect)
+        listener.publish(topics[segment], msg, qos=SENSOR_QOS)
+
+    def publish_valid(k, stamp):
+        for i in reversed(range(nseg)):
+            listener.publish(topics[i], build(poses[k][i], stamp, form=forms[k + 1]),
+                             qos=SENSOR_QOS)
+        answers[stamp] = qs[k]
+        return lambda: any(stamp_ns(m) == stamp for m in listener.messages(JS)[-5:])
+
+    drive(result, schedule, frames, publish_bad, publish_valid)
+    for msg in listener.messages(JS):
+        check_finite(result, "joint_states", list(msg.position) + list(msg.velocity),
+                     -MAX_ABS, MAX_ABS)
+        q = answers.get(stamp_ns(msg))
+        if q is None:
+            result.violations.append(f"joint_states for a stamp never sent valid: {stamp_ns(msg)}")
+        elif not np.allclose(msg.position, q, atol=1e-6):
+            result.violations.append(f"joint_states q {list(msg.position)} for {q.tolist()}")
+    return finish(result, listener, proc, tolerance=0.01)
+
+
+def command_defects(m: int):
+    """Strategy of one bad pressure command (``Float64MultiArray``, Pa): ``(kind, *params)``."""
+    from hypothesis import strategies as st
+
+    huge = st.floats(min_value=1.0001e6, max_value=1e308) | st.floats(
+        min_value=-1e308, max_value=-1.0001e6)
+    index = st.integers(0, m - 1)
+    return st.one_of(
+        st.tuples(st.just("non_finite"), index, st.sampled_from((math.nan, math.inf, -math.inf))),
+        st.tuples(st.just("out_of_range"), index, huge),
+        st.tuples(st.just("wrong_length"), st.integers(0, m + 4).filter(lambda k: k != m)))
+
+
+def command_message(values, defect=None):
+    from std_msgs.msg import Float64MultiArray
+
+    data = [float(v) for v in values]
+    if defect is not None:
+        if defect[0] in ("non_finite", "out_of_range"):
+            data[defect[1]] = defect[2]
+        else:
+            data = (data * 4)[:defect[1]]
+    msg = Float64MultiArray()
+    msg.data = data
+    return msg
+
+
+def plant_campaign(listener, proc, scenario, examples: int, seed: int, frames: int) -> Result:
+    """sim_plant_node (real time): pressure_command. Valid commands include values below 0
+    and above the ceiling, and the bad ones values up to 1e308 (the regulator model clamps
+    them: tolerated, as the VTEM guard does). The plant answers
+    nothing per command, so "answered" = it went on publishing (a new pressure_measured after
+    the command); at the end the measured pressure must settle on the last valid command
+    (clamped), within 6 noise standard deviations."""
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from soft_dosmc_ros.nodes.common import SENSOR_QOS
+
+    CMD, MEASURED = "/soft_arm/pressure_command", "/soft_arm/pressure_measured"
+    TRUTH = "/soft_arm/ground_truth/joint_states"
+    arm = scenario.arm
+    p_max = _p_max(arm)
+    m = p_max.size
+    noise = 6.0 * float(scenario.plant.regulator["noise_std_pa"]) + 1.0
+    poses = [f"/vrpn_mocap/{seg.rigid_body}/pose" for seg in arm.segments]
+    schedule = draw(command_defects(m), examples, seed)
+    listener.wait_for_subscribers(CMD, Float64MultiArray)
+    listener.wait_for_publishers(MEASURED, Float64MultiArray)
+    listener.subscribe(TRUTH, JointState)
+    for topic in poses:
+        listener.subscribe(topic, PoseStamped, qos=SENSOR_QOS)
+    result = Result("sim_plant_node")
+    rng = np.random.default_rng(seed)
+    last = [np.zeros(m)]
+
+    def publish_bad(defect, _last, _next):
+        _count_bad(result, "pressure_command", defect, "command")
+        listener.publish(CMD, command_message(rng.uniform(0.0, 1.0, m) * p_max, defect))
+
+    def publish_valid(k, _stamp):
+        values = rng.uniform(0.0, 0.8, m) * p_max
+        if k % 4 == 1:                     # clamped by the regulator model, not a reject
+            values[k % m] = -2e4 if k % 8 == 1 else 3.0 * p_max[k % m]
+        last[0] = values
+        since = listener.count(MEASURED)
+        listener.publish(CMD, command_message(values))
+        return lambda: listener.count(MEASURED) > since
+
+    listener.subscribe(MEASURED, Float64MultiArray)
+    drive(result, schedule, frames, publish_bad, publish_valid)
+    target = np.clip(last[0], 0.0, p_max)
+
+    def settled():
+        listener.publish(CMD, command_message(last[0]))      # keep the command fresh
+        recent = listener.messages(MEASURED)[-1:]
+        return recent and np.all(np.abs(np.asarray(recent[0].data) - target) <= noise)
+
+    if not _wait(settled, 5.0):
+        result.violations.append(f"pressure_measured did not settle on {target.tolist()}")
+    for msg in listener.messages(MEASURED):
+        check_finite(result, "pressure_measured", msg.data, -noise, float(np.max(p_max)) + noise)
+    for msg in listener.messages(TRUTH):
+        check_finite(result, "ground_truth", list(msg.position) + list(msg.velocity))
+    for topic in poses:
+        for msg in listener.messages(topic):
+            p, q = msg.pose.position, msg.pose.orientation
+            check_finite(result, topic, [p.x, p.y, p.z, q.x, q.y, q.z, q.w])
+    return finish(result, listener, proc)
+
+
+def vtem_campaign(listener, proc, emu, valves: Sequence[int], ceiling_mbar: float,
+                  examples: int, seed: int, frames: int) -> Result:
+    """vtem_driver_node against the emulator (real Modbus/TCP on loopback): pressure_command.
+    A wrong length or a non-finite value latches the driver (all setpoints 0, counted by
+    reason); before the next valid frame the campaign re-arms it (a fresh command, then
+    ``~/rearm``), as an operator would. Values beyond the ceiling, up to 1e308, are clamped
+    (tolerated). Answered = the emulator's setpoints equal the valid command (mbar); every
+    setpoint written must be within [0, ceiling]."""
+    from std_msgs.msg import Float64MultiArray
+    from std_srvs.srv import Trigger
+    from soft_dosmc_ros.drivers.vtem import registers as R
+
+    CMD = "/soft_arm/pressure_command"
+    m = len(valves)
+    node = "vtem_driver_node"
+    schedule = draw(command_defects(m), examples, seed)
+    listener.wait_for_subscribers(CMD, Float64MultiArray)
+    result = Result(node)
+    rng = np.random.default_rng(seed)
+    latched = [False]
+    addresses = {R.setpoint_address(v, emu.convention) for v in valves}
+
+    def setpoints():
+        return [emu.model.setpoint_raw(v) for v in valves]
+
+    def publish_bad(defect, _last, _next):
+        _count_bad(result, "pressure_command", defect, "command")
+        listener.publish(CMD, command_message(rng.integers(10, 200, m) * 100.0, defect))
+        if expected_reason(defect, "command") is not None:
+            latched[0] = True
+            if not _wait(lambda: setpoints() == [0] * m, ANSWER_TIMEOUT_S):
+                result.violations.append(f"not vented after {defect}: {setpoints()}")
+
+    def publish_valid(k, _stamp):
+        mbar = rng.integers(10, int(ceiling_mbar), m)
+        if k % 4 == 1:                       # beyond the ceiling: clamped, not a reject
+            mbar[k % m] = int(ceiling_mbar) * 3
+        expected = [int(min(v, ceiling_mbar)) for v in mbar]
+        msg = command_message(mbar * 100.0)
+        if latched[0]:
+            listener.publish(CMD, msg)       # rearm wants a fresh command stream
+            answer = listener.call(Trigger, f"/{node}/rearm", Trigger.Request(), timeout=10.0)
+            if not answer.success:
+                result.violations.append(f"rearm refused: {answer.message}")
+            latched[0] = False
+        listener.publish(CMD, msg)
+        return lambda: setpoints() == expected
+
+    drive(result, schedule, frames, publish_bad, publish_valid)
+    for write in emu.model.writes():
+        if write.address in addresses:
+            if any(v < 0 or v > ceiling_mbar for v in write.values):
+                result.violations.append(f"setpoint write {write.values} beyond [0, {ceiling_mbar}]")
+    return finish(result, listener, proc)

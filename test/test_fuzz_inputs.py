@@ -1,0 +1,98 @@
+"""Every input of every node fuzzed over real DDS (issue 13, section 2).
+
+One test per node (or input group), each node started once. Hypothesis draws, with a fixed
+seed and a fixed number of examples, a schedule of bad messages (``fuzz_campaign``: NaN, inf,
+|x| up to 1e308, wrong lengths, unknown / missing / duplicated names, empty fields, zero and
+non-finite quaternions, stamps at 0, backward, repeated and far in the future); it is published
+interleaved with a valid stream whose frames take the tolerated forms (reordered and extra
+names, non-unit quaternions, any frame_id). Each test asserts: the node is alive and
+answering, no output is non-finite or out of range, >= 99 % of the valid frames are answered,
+``/diagnostics`` counts every bad message under ``rejects.<input>.<reason>`` (on the
+best-effort mocap link a lost one may be missing, at most 1 %), and no callback raised.
+``benchmarks/fuzz_inputs.py`` runs the same campaign with many more examples.
+"""
+from __future__ import annotations
+
+import pytest
+
+import fuzz_campaign as fc
+import ros_harness
+
+CONFIG = ros_harness.REPO_ROOT / "config" / "paper_experiment.yaml"
+SEED = 20260613
+EXAMPLES = 60            # bad messages per test
+FRAMES = 40              # valid frames per test
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    from soft_dosmc_ros.core.simulation.scenario import load_scenario
+
+    return load_scenario(CONFIG)
+
+
+def check(result: fc.Result, tolerance: float = 0.0) -> None:
+    assert result.alive, f"{result.node} died"
+    assert not result.violations, f"{result.node}: bad outputs {result.violations[:5]}"
+    assert result.answered_ratio >= 0.99, (
+        f"{result.node}: {result.answered}/{result.frames} valid frames answered")
+    missing = result.missing_counts(tolerance)
+    assert not missing, f"{result.node}: rejects (expected, counted) {missing}"
+    assert result.diagnostics.get("callback_exceptions") == "0", result.diagnostics
+    assert sum(result.expected.values()) >= 0.25 * EXAMPLES    # the schedule did reach the node
+
+
+@pytest.mark.parametrize("campaign, node", [
+    (fc.observer_campaign, "observer_node"),
+    (fc.controller_campaign, "controller_node"),
+    (fc.pressure_campaign, "pressure_node"),
+], ids=["observer", "controller", "pressure"])
+def test_chain_node_survives_fuzzed_inputs(start_node, listener, scenario, campaign, node):
+    proc = start_node(node, name=node, params=CONFIG, ready_timeout=60.0)
+    result = campaign(listener, proc, scenario, EXAMPLES, SEED, FRAMES)
+    check(result)
+    assert proc.stop(timeout=15.0) == 0, proc.tail()
+
+
+@pytest.mark.parametrize("kind", ["pose", "transform"])
+def test_ik_node_survives_fuzzed_mocap(start_node, listener, scenario, kind):
+    """Mocap is best effort: published with the node's QoS, a lost bad pose may go uncounted
+    (1 % tolerance); every answer must carry a stamp sent valid and its q."""
+    ros_args = ["-p", f"mocap.input:={kind}"]
+    if kind == "transform":
+        ros_args += ["-p", "topics.mocap_pattern:=/mocap/{rigid_body}/transform"]
+    proc = start_node("ik_node", name="ik_node", params=CONFIG, ros_args=ros_args,
+                      ready_timeout=60.0)
+    result = fc.ik_campaign(listener, proc, scenario, EXAMPLES, SEED, FRAMES, kind)
+    check(result, tolerance=0.01)
+    assert proc.stop(timeout=15.0) == 0, proc.tail()
+
+
+def test_sim_plant_survives_fuzzed_commands(start_node, listener, scenario):
+    """Real-time plant: bad commands vent and are counted, clamped ones are applied clamped,
+    every output stays finite and within the regulator's range, the last valid command is
+    what the measured pressure settles on."""
+    proc = start_node("sim_plant_node", name="sim_plant_node", params=CONFIG, ready_timeout=60.0)
+    result = fc.plant_campaign(listener, proc, scenario, EXAMPLES, SEED, FRAMES)
+    check(result)
+    assert proc.stop(timeout=15.0) == 0, proc.tail()
+
+
+def test_vtem_driver_survives_fuzzed_commands(start_node, listener):
+    """The hardware consumer: every latching command is counted by reason and vents, no
+    setpoint beyond the ceiling is ever written, each valid command after a re-arm lands."""
+    pytest.importorskip("pymodbus")
+    from soft_dosmc_ros.drivers.vtem.emulator import EmulatorServer
+
+    valves, ceiling = [0, 1, 4, 5], 300.0
+    with EmulatorServer("127.0.0.1", 0, time_constant_s=0.02, enable_delay_s=0.05,
+                        max_mbar=2000, rate_hz=200.0) as emu:
+        vtem = {"host": "127.0.0.1", "port": emu.port, "valves": valves, "timeout_s": 0.5,
+                "watchdog_timeout_s": 2.0, "max_pressure_mbar": ceiling,
+                "reconnect_backoff_initial_s": 0.05, "reconnect_backoff_max_s": 0.2}
+        proc = start_node("vtem_driver_node", name="vtem_driver_node",
+                          params={"vtem_driver_node": {"ros__parameters": {"vtem": vtem}}})
+        result = fc.vtem_campaign(listener, proc, emu, valves, ceiling, EXAMPLES // 2, SEED,
+                                  FRAMES)
+        check(result)
+        assert proc.stop(timeout=15.0) == 0, proc.tail()
