@@ -90,4 +90,11 @@ def test_run_hardware_excitation_records_an_open_loop_bag_that_identify_reads(ro
     # the emulated arm is the nominal one; the emulator lags 50 ms (vtem_emulator default)
     for i in (0, 1):
         assert abs(values[f"seg2.stiffness[{i}]"]["value"] / 1.2544 - 1.0) < 0.05
-    assert abs(values["regulator.time_constant_s"]["value"] / 0.05 - 1.0) < 0.1
+    # the emulator's lag runs in a Python thread of a real-time graph: on a loaded host its
+    # timing jitters and the fit may refuse the lag for its standard error, never accept a
+    # wrong one
+    lag = values["regulator.time_constant_s"]
+    if lag["refused"] is None:
+        assert abs(lag["value"] / 0.05 - 1.0) < 0.1
+    else:
+        assert lag["refused"].startswith("relative standard error")

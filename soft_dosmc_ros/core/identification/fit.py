@@ -385,7 +385,9 @@ def fit_regulator(t_grid: np.ndarray, p_meas: np.ndarray, valid: np.ndarray,
     se = float(math.sqrt(max(cov[0, 0], 0.0)))
     tq = float(student_t.ppf(0.975, max(e.size - 1, 1)))
     est.value, est.se, est.ci = tau, se, (tau - tq * se, tau + tq * se)
+    rms = float(np.sqrt(np.mean(e ** 2)))
     if se / tau > MAX_RELATIVE_SE:
-        est.refused = (f"relative standard error {se / tau:.1%} > {MAX_RELATIVE_SE:.0%}: too few "
-                       "command changes")
-    return RegulatorFit(est, float(np.sqrt(np.mean(e ** 2))), int(use.sum()))
+        est.refused = (f"relative standard error {se / tau:.1%} > {MAX_RELATIVE_SE:.0%} (residual "
+                       f"{rms:.0f} Pa rms): too few command changes, jittery timestamps, or a "
+                       "regulator that is not a first-order lag")
+    return RegulatorFit(est, rms, int(use.sum()))
