@@ -10,6 +10,11 @@ answering, no output is non-finite or out of range, >= 99 % of the valid frames 
 ``/diagnostics`` counts every bad message under ``rejects.<input>.<reason>`` (on the
 best-effort mocap link a lost one may be missing, at most 1 %), and no callback raised.
 ``benchmarks/fuzz_inputs.py`` runs the same campaign with many more examples.
+
+Nodes: observer, controller, pressure, ik_node (``pose`` and ``transform`` over DDS; ``tf``
+and ``rigid_bodies`` through the node's callback in this process, their message packages not
+being installed), sim_plant_node, vtem_driver_node (against the emulator). Not fuzzed here:
+shape_viz_node, recorder_node, reference_node's ``/clock``.
 """
 from __future__ import annotations
 
@@ -17,6 +22,9 @@ import pytest
 
 import fuzz_campaign as fc
 import ros_harness
+import test_nodes_ik_inputs as iki
+
+store = iki.store          # the fixture: a rosbags typestore with the mocap4r2 types
 
 CONFIG = ros_harness.REPO_ROOT / "config" / "paper_experiment.yaml"
 SEED = 20260613
@@ -96,3 +104,83 @@ def test_vtem_driver_survives_fuzzed_commands(start_node, listener):
                                   FRAMES)
         check(result)
         assert proc.stop(timeout=15.0) == 0, proc.tail()
+
+
+@pytest.mark.parametrize("kind", ["tf", "rigid_bodies"])
+def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, kind):
+    """tf2_msgs / mocap4r2_msgs are not installed here, so these two forms cannot go over
+    DDS: the same schedule goes through ik_node's own shared-topic callback in this process
+    (message type stubbed, messages decoded by rosbags as a bag reader gives them), each
+    valid frame one message with every segment plus a foreign body."""
+    import math
+
+    import numpy as np
+    import rclpy
+    from hypothesis import strategies as st
+    from rclpy.context import Context
+    from sensor_msgs.msg import JointState
+    from soft_dosmc_ros.core.simulation.scenario import load_scenario
+    from soft_dosmc_ros.nodes import ik_node
+
+    arm = load_scenario(CONFIG).arm
+    nseg = len(arm.segments)
+    names = [seg.rigid_body for seg in arm.segments]
+    schedule = fc.draw(st.tuples(st.integers(0, nseg - 1), fc.pose_defects()), EXAMPLES, SEED)
+    monkeypatch.setattr(ik_node, "_import_message", lambda k: JointState)
+    context = Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    node = None
+    try:
+        node = ik_node.IkNode(context=context, parameter_overrides=iki._overrides(**{
+            "mocap.input": kind}))
+        capture = node.pub = iki._Capture()
+        items = "transforms" if kind == "tf" else "rigidbodies"
+        extract = ik_node.tf_samples if kind == "tf" else ik_node.rigid_bodies_samples
+        callback = node.guard(node._shared_topic_callback(extract, items))
+
+        def entry(stamp, i, matrix, quaternion=None):
+            if kind == "tf":
+                return iki.rb_transform(store, stamp, names[i], matrix, quaternion)
+            return iki.rb_body(store, names[i], matrix, quaternion)
+
+        def message(stamp, entries):
+            if kind == "tf":
+                return iki.rb_tf(store, entries + [iki.rb_transform(store, stamp, "odom",
+                                                                    np.eye(4))])
+            return iki.rb_bodies(store, stamp, entries + [iki.rb_body(store, "wand", np.eye(4))])
+
+        expected, sent, answered = {}, 0, 0
+        q = np.array([0.05, -0.1, -0.2, 0.15])
+        poses = arm.mocap_from_tip_frames(arm.forward_kinematics(q))
+        last = fc.T0_NS
+        callback(message(last, [entry(last, i, poses[i]) for i in range(nseg)]))
+        for bad in fc.rounds(schedule, FRAMES):
+            nxt = last + fc.PERIOD_NS
+            for segment, defect in bad:
+                stamp = fc.stamp_for(defect, last, nxt)
+                matrix, quaternion = poses[segment].copy(), None
+                if defect[0] in ("non_finite", "out_of_range"):
+                    matrix[defect[1], 3] = defect[2]
+                elif defect[0] == "bad_quaternion":
+                    quaternion = [0.0] * 4 if defect[1] == "zero" else [0.0, 0.0, 0.0, 1.0]
+                    if defect[1] != "zero":
+                        quaternion[defect[2]] = math.nan if defect[1] == "nan" else math.inf
+                key = f"rejects.mocap.{fc.expected_reason(defect, 'ordered')}"
+                expected[key] = expected.get(key, 0) + 1
+                callback(message(stamp, [entry(stamp, segment, matrix, quaternion)]))
+            before = len(capture.messages)
+            callback(message(nxt, [entry(nxt, i, poses[i]) for i in reversed(range(nseg))]))
+            sent += 1
+            got = capture.messages[before:]
+            if got and fc.stamp_ns(got[-1]) == nxt and np.allclose(got[-1].position, q, atol=1e-6):
+                answered += 1
+            last = nxt
+        assert answered == sent == FRAMES
+        assert node.rejects.values() == dict(sorted(expected.items()))
+        assert node.callback_stats.exceptions == 0, node.callback_stats.last_error
+        for msg in capture.messages:
+            assert np.isfinite(list(msg.position) + list(msg.velocity)).all()
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
