@@ -111,3 +111,21 @@ def test_a_bag_without_pressures_is_refused(tmp_path, capsys):
     code = main(["identify", str(bag), "--scenario", SCENARIO, "--out", str(tmp_path / "id")])
     assert code == 1
     assert "identification needs the pressures" in capsys.readouterr().err
+
+
+def test_a_passive_segment_rests_on_its_dynamics_and_what_moves_with_the_smoothing_is_refused(
+        tmp_path):
+    """seg1 is passive: its stiffness comes from its own swinging alone (inertia and gravity
+    against K q), which the 100 Hz samples resolve poorly; a value that moves with the
+    smoothing window is refused, an accepted one has the truth in its interval."""
+    out = tmp_path / "id"
+    assert main(["identify", str(ROOT / "bags" / "excitation"), "--scenario", SCENARIO,
+                 "--out", str(out), "--segments", "seg1,seg2", "--fit", "stiffness"]) == 0
+    values = {v["name"]: v for v in json.loads((out / "report.json").read_text())["values"]}
+    seg1 = [values[f"seg1.stiffness[{i}]"] for i in (0, 1)]
+    assert any(v["refused"] and "smoothing window" in v["refused"] for v in seg1)
+    for v in seg1:
+        if v["refused"] is None:
+            assert v["ci95"][0] <= 1.4496 <= v["ci95"][1] and v["systematic"] > 0.0
+    assert values["seg1.area_scale"]["refused"].startswith("segment seg1 has no chambers") or \
+        values["seg1.area_scale"]["refused"] == "not requested (--fit)"

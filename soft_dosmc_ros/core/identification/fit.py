@@ -259,7 +259,7 @@ def fit_segment(arm, seg_index: int, q, qd, qdd, u_nominal, usable, fit: set[str
                 newly[j] = f"estimate {theta[a]:.4g} is not positive: the data do not fix it"
             elif rel > max_relative_se and 2 * k not in newly:
                 newly[j] = (f"relative standard error {rel:.1%} > {max_relative_se:.0%}: "
-                            f"{_why(kinds[j], excitation)}")
+                            f"{_why(kinds[j], excitation, has_area)}")
         if not newly:
             break
         refused.update(newly)
@@ -290,7 +290,10 @@ def fit_segment(arm, seg_index: int, q, qd, qdd, u_nominal, usable, fit: set[str
     return SegmentFit(seg.name, coords, estimates, residual, int(N), excitation)
 
 
-def _why(kind: str, excitation: dict) -> str:
+def _why(kind: str, excitation: dict, has_area: bool) -> str:
+    if kind == "stiffness" and not has_area:
+        return (f"too little motion of this segment (inertia/stiffness torque ratio "
+                f"{excitation['inertia_over_stiffness']:.2g}): record a longer excitation")
     if kind in ("stiffness", "area"):
         return (f"stiffness and chamber area are not separable (inertia/stiffness torque ratio "
                 f"{excitation['inertia_over_stiffness']:.2g}): quasi-static data fix only "

@@ -17,6 +17,10 @@ from .fit import (FIT_CHOICES, MAX_RELATIVE_SE, RegulatorFit, SegmentFit, comman
 DEFAULT_WINDOW_S = 0.09
 """Savitzky-Golay window (s): 9 samples at 100 Hz."""
 DEFAULT_ORDER = 4
+WINDOW_SPREAD = 4
+"""Every fit is repeated with the window this many samples shorter and longer: an estimate
+that moves with the smoothing more than the refusal threshold is refused (the smoothing
+distorts the dynamics it rests on), a smaller move widens its interval."""
 
 
 @dataclass
@@ -116,22 +120,47 @@ def identify(arm, rec: Recording, segments, fit: set[str], *, nominal_tau: float
         pressure_source = f"commanded, through a {tau * 1e3:.1f} ms first-order lag"
         notes.append("no measured pressure in the bag: the delivered pressure is modelled from "
                      "the commands")
-    q, q_usable = fill_gaps(rec.q, rec.q_valid, window)
+    q, q_usable = fill_gaps(rec.q, rec.q_valid, window + 2 * WINDOW_SPREAD)
     usable = q_usable & p_usable
-    qs = smooth(q, dt, window, order)
-    qd = smooth(q, dt, window, order, 1)
-    qdd = smooth(q, dt, window, order, 2)
-    ps = smooth(p, dt, window, order)
-    u = ps @ np.asarray(arm.A, dtype=float).T
-    terms = arm.dynamics_batch(qs, qd)
     dyn_fit = set(fit) - {"regulator"}
-    fits = []
-    for name in segments:
-        j = arm.segment_names.index(name)
-        fits.append(fit_segment(arm, j, qs, qd, qdd, u, usable, dyn_fit, lag=window, dt=dt,
-                                max_relative_se=max_relative_se, terms=terms))
+
+    def fit_all(w: int) -> list[SegmentFit]:
+        qs = smooth(q, dt, w, order)
+        qd = smooth(q, dt, w, order, 1)
+        qdd = smooth(q, dt, w, order, 2)
+        u = smooth(p, dt, w, order) @ np.asarray(arm.A, dtype=float).T
+        terms = arm.dynamics_batch(qs, qd)
+        return [fit_segment(arm, arm.segment_names.index(name), qs, qd, qdd, u, usable,
+                            dyn_fit, lag=w, dt=dt, max_relative_se=max_relative_se,
+                            terms=terms) for name in segments]
+
+    fits = fit_all(window)
+    others = [fit_all(w) for w in (window - WINDOW_SPREAD, window + WINDOW_SPREAD)
+              if w > order + 1]
+    for k, main in enumerate(fits):
+        _window_sensitivity(main, [o[k] for o in others], window, max_relative_se)
     return Identification(fits, regulator, regulator_refused, window, order, pressure_source,
                           notes)
+
+
+def _window_sensitivity(main: SegmentFit, others: list[SegmentFit], window: int,
+                        max_relative_se: float) -> None:
+    """Widen or refuse the estimates of ``main`` by their spread over ``others`` (the same
+    fit with other smoothing windows)."""
+    for est in main.estimates:
+        if est.refused:
+            continue
+        alt = [e for o in others for e in o.estimates if e.name == est.name and not e.refused]
+        if not alt:
+            continue
+        spread = max(abs(e.value - est.value) for e in alt)
+        if spread > max_relative_se * abs(est.value):
+            est.refused = (f"moves by {spread / abs(est.value):.1%} when the smoothing window "
+                           f"changes by {WINDOW_SPREAD} samples (window {window}): the fit rests "
+                           "on dynamics the samples resolve poorly")
+            continue
+        est.systematic += spread
+        est.ci = (est.ci[0] - spread, est.ci[1] + spread)
 
 
 def smoothed_state(rec: Recording, window: int, order: int):
