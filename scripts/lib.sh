@@ -23,6 +23,10 @@
 #                            start CMD in its own session/process group (setsid), stdout and
 #                            stderr to LOGDIR/NAME.log; records pid and process group. The
 #                            node gets SDR_PARENT_PID=$$: it stops when this shell dies.
+#                            Also writes LOGDIR/NAME.pid: one line "PID PGID" (the process
+#                            started and its process group), for tools that signal one node
+#                            of a running graph (benchmarks/fault_matrix.py); left in place
+#                            after the run.
 #   sdr_wait_ready NAME TIMEOUT [PATTERN]
 #                            wait until the log shows READY (or PATTERN, an ERE); status 1 if
 #                            the process died or TIMEOUT seconds passed (log tail to stderr).
@@ -175,6 +179,7 @@ sdr_start() {
     SDR_PGIDS[$name]=${pgid:-$pid}
     SDR_LOGS[$name]=$log
     SDR_ORDER+=("$name")
+    printf '%s %s\n' "$pid" "${pgid:-$pid}" >"$logdir/$name.pid"
     sdr_log "started $name (pid $pid, log $log): $*"
 }
 
