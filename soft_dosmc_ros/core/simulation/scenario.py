@@ -30,11 +30,13 @@ from .reference import ReferenceSchedule, load_reference
 
 CONTROLLERS = ("dosmc", "dosmc_nosat", "gc_pid", "ismc")
 # Keys a node reads itself (timing, safety, topics): allowed in the file, not used offline.
+# "fault": the chain nodes' test-only fault hook (nodes/common/faults.py), never in config/.
 _NODE_ONLY = {
-    "ik_node": ("topics", "use_sim_time"),
-    "observer_node": ("topics", "use_sim_time", "sync_input", "sync_input_timeout_s"),
-    "controller_node": ("topics", "use_sim_time", "sync_reference", "reference_timeout_s"),
-    "pressure_node": ("topics", "use_sim_time"),
+    "ik_node": ("topics", "use_sim_time", "fault"),
+    "observer_node": ("topics", "use_sim_time", "sync_input", "sync_input_timeout_s", "fault"),
+    "controller_node": ("topics", "use_sim_time", "sync_reference", "reference_timeout_s",
+                        "fault"),
+    "pressure_node": ("topics", "use_sim_time", "fault"),
     "reference_node": ("topics", "use_sim_time", "publish_mode", "time_origin"),
     "sim_plant_node": ("topics", "use_sim_time", "lockstep", "wait_for_graph"),
 }
