@@ -129,3 +129,26 @@ def test_a_passive_segment_rests_on_its_dynamics_and_what_moves_with_the_smoothi
             assert v["ci95"][0] <= 1.4496 <= v["ci95"][1] and v["systematic"] > 0.0
     assert values["seg1.area_scale"]["refused"].startswith("segment seg1 has no chambers") or \
         values["seg1.area_scale"]["refused"] == "not requested (--fit)"
+
+
+def test_a_closed_loop_bag_from_mocap_or_from_joint_states_alone(tmp_path):
+    """bags/paper_experiment_dosmc (DOSMC, two steps; nominal arm): through its mocap, and,
+    with the mocap topics stripped, through /soft_arm/joint_states."""
+    from soft_dosmc_ros.bags import BagWriter, open_bag
+    src = ROOT / "bags" / "paper_experiment_dosmc"
+    stripped = tmp_path / "joint_states_only"
+    with open_bag(src) as old, BagWriter(stripped) as new:
+        handles = {t: new.add_topic(t, s.msgtype, qos=s.reliability or "reliable")
+                   for t, s in old.topics.items() if not t.startswith("/vrpn_mocap/")}
+        for raw in old.messages(list(handles)):
+            new.write_serialized(handles[raw.topic], raw.data, recv_ns=raw.recv_ns,
+                                 pub_ns=raw.pub_ns)
+    for bag, source in ((src, "mocap"), (stripped, "/soft_arm/joint_states")):
+        out = tmp_path / f"id_{bag.name}"
+        assert main(["identify", str(bag), "--scenario", SCENARIO, "--out", str(out)]) == 0
+        report = json.loads((out / "report.json").read_text())
+        assert report["configuration_source"] == source
+        values = {v["name"]: v for v in report["values"]}
+        for i in (0, 1):
+            k = values[f"seg2.stiffness[{i}]"]
+            assert k["refused"] is None and k["ci95"][0] <= 1.2544 <= k["ci95"][1], k

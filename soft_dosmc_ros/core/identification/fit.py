@@ -242,8 +242,8 @@ def fit_segment(arm, seg_index: int, q, qd, qdd, u_nominal, usable, fit: set[str
                     notes[j] = ("at the nominal chamber area: only K/area is identified "
                                 "(the area is refused)")
         for a, j in enumerate(free):
-            if j in newly:
-                continue
+            if j in newly or (j in notes and 2 * k in newly):
+                continue        # refused, or a stiffness to refit once the area is fixed
             rel = se[a] / abs(theta[a]) if theta[a] != 0.0 else math.inf
             if kinds[j] == "damping" and j not in newly:
                 K_i = theta[free.index(j - k)] if (j - k) in free else nominal[j - k]
