@@ -50,18 +50,22 @@ STAMP_CLASSES = ("stamp_zero", "stamp_backward", "stamp_duplicate", "stamp_futur
 
 def draw(strategy, examples: int, seed: int) -> list:
     """``examples`` values of ``strategy``, the same ones for the same seed (Hypothesis
-    ``@seed``, generation phase only, no example database)."""
+    ``@seed``, generation phase only, no example database). Each value is drawn beside a
+    salt that is thrown away: Hypothesis does not repeat an example, so without it the classes
+    with few distinct values (a repeated name: one per coordinate) would be drawn once each
+    and the large ones (floats) would fill the schedule."""
     from hypothesis import HealthCheck, Phase, given, settings
     from hypothesis import seed as hseed
+    from hypothesis import strategies as st
 
     out: list = []
 
     @settings(max_examples=examples, deadline=None, database=None, phases=[Phase.generate],
               suppress_health_check=list(HealthCheck))
     @hseed(seed)
-    @given(strategy)
+    @given(st.tuples(strategy, st.integers(0, 2**62)))
     def collect(value):
-        out.append(value)
+        out.append(value[0])
 
     collect()
     return out
