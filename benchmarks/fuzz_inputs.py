@@ -107,6 +107,9 @@ def report(name: str, result) -> bool:
           f"({100.0 * result.answered_ratio:.2f} %)")
     print(f"  output violations: {len(result.violations)}"
           + (f" e.g. {result.violations[0]}" if result.violations else ""))
+    if result.node == "sim_plant_node":
+        print(f"  commands the plant's reader never took (KEEP_LAST 10 overflow, from its own "
+              f"count): {result.undelivered}")
     print(f"  count mismatches: {len(missing)}" + (f" {missing}" if missing else ""))
     print(f"  callback exceptions: {exceptions}; crashes: {crashed} (exit {result.exit_code})")
     return (not missing and not result.violations and result.answered_ratio >= 0.99

@@ -262,6 +262,9 @@ class Result:
     answered: int = 0
     violations: list = field(default_factory=list)          # bad outputs (text)
     alive: bool = True
+    #: messages the node's reader never handed over (its KEEP_LAST queue overflowed while it
+    #: was busy: the plant's 100 Hz tick), known from the node's own count of arrivals
+    undelivered: int = 0
 
     @property
     def answered_ratio(self) -> float:
@@ -269,12 +272,17 @@ class Result:
 
     def missing_counts(self, tolerance: float = 0.0) -> dict:
         """``key -> (expected, counted)`` where the node counted fewer than expected minus
-        ``tolerance`` (a fraction) or more than expected."""
+        ``tolerance`` (a fraction), or more than expected; the shortfalls together may not
+        exceed ``undelivered`` either."""
         out = {}
+        short = 0
         for key, n in self.expected.items():
             got = int(self.counted.get(key, 0))
-            if got > n or got < n - math.floor(tolerance * n):
+            if got > n or got < n - math.floor(tolerance * n) - self.undelivered:
                 out[key] = (n, got)
+            short += max(0, n - got)
+        if self.undelivered and short > self.undelivered:
+            out["undelivered"] = (self.undelivered, short)
         for key, got in self.counted.items():
             if key not in self.expected and int(got):
                 out[key] = (0, int(got))
@@ -674,7 +682,10 @@ def command_message(values, defect=None):
 
 
 def plant_campaign(listener, proc, scenario, examples: int, seed: int, frames: int) -> Result:
-    """sim_plant_node (real time): pressure_command. Valid commands include values below 0
+    """sim_plant_node (real time): pressure_command (reliable, but a KEEP_LAST queue of 10
+    that overflows while the plant ticks: a command it never took is ``undelivered``, known
+    from its ``commands`` count, and may be missing from the rejects). Valid commands include
+    values below 0
     and above the ceiling, and the bad ones values up to 1e308 (the regulator model clamps
     them: tolerated, as the VTEM guard does). The plant answers
     nothing per command, so "answered" = it went on publishing (a new pressure_measured after
@@ -701,10 +712,15 @@ def plant_campaign(listener, proc, scenario, examples: int, seed: int, frames: i
     result = Result("sim_plant_node")
     rng = np.random.default_rng(seed)
     last = [np.zeros(m)]
+    published = [0]
+
+    def publish(msg):
+        published[0] += 1
+        listener.publish(CMD, msg)
 
     def publish_bad(defect, _last, _next):
         _count_bad(result, "pressure_command", defect, "command")
-        listener.publish(CMD, command_message(rng.uniform(0.0, 1.0, m) * p_max, defect))
+        publish(command_message(rng.uniform(0.0, 1.0, m) * p_max, defect))
 
     def publish_valid(k, _stamp):
         values = rng.uniform(0.0, 0.8, m) * p_max
@@ -712,7 +728,7 @@ def plant_campaign(listener, proc, scenario, examples: int, seed: int, frames: i
             values[k % m] = -2e4 if k % 8 == 1 else 3.0 * p_max[k % m]
         last[0] = values
         since = listener.count(MEASURED)
-        listener.publish(CMD, command_message(values))
+        publish(command_message(values))
         return lambda: listener.count(MEASURED) > since
 
     listener.subscribe(MEASURED, Float64MultiArray)
@@ -720,7 +736,7 @@ def plant_campaign(listener, proc, scenario, examples: int, seed: int, frames: i
     target = np.clip(last[0], 0.0, p_max)
 
     def settled():
-        listener.publish(CMD, command_message(last[0]))      # keep the command fresh
+        publish(command_message(last[0]))      # keep the command fresh
         recent = listener.messages(MEASURED)[-1:]
         return recent and np.all(np.abs(np.asarray(recent[0].data) - target) <= noise)
 
@@ -734,6 +750,12 @@ def plant_campaign(listener, proc, scenario, examples: int, seed: int, frames: i
         for msg in listener.messages(topic):
             p, q = msg.pose.position, msg.pose.orientation
             check_finite(result, topic, [p.x, p.y, p.z, q.x, q.y, q.z, q.w])
+
+    def arrived(values):           # the plant counts every command it took from its queue
+        return int(values.get("commands", -1)) >= published[0] or None
+
+    values = node_status(listener, result.node, arrived, timeout=3.0)
+    result.undelivered = max(0, published[0] - int(values.get("commands", 0)))
     return finish(result, listener, proc)
 
 
