@@ -568,11 +568,15 @@ def pressure_campaign(listener, proc, scenario, examples: int, seed: int, frames
                             defect=defect)
         listener.publish(TAU, msg)
 
-    def publish_valid(k, stamp):
+    def publish_valid(k, _stamp):
         tau = rng.uniform(0.05, 0.3, n) * rng.choice((-1.0, 1.0), n)
         expected, _ = mapper.inputs(tau)
         since = listener.count(CMD)
-        listener.publish(TAU, joint_message(ctl, stamp, {"effort": tau}, form=forms[k + 1]))
+        # stamped with the wall clock, as the chain does: after a pause of this process longer
+        # than the watchdog, pressure_node drops a tau whose stamp advanced less than its
+        # clock did (a replayed backlog); stamps 10 ms apart would never catch up
+        listener.publish(TAU, joint_message(ctl, time.time_ns(), {"effort": tau},
+                                            form=forms[k + 1]))
         return lambda: any(np.allclose(m.data, expected, rtol=1e-9, atol=1e-6)
                            for m in listener.messages(CMD)[since:])
 
