@@ -1,0 +1,596 @@
+"""Fault matrix (issue 13, section 1): every node of the real-time graphs, every fault, the time
+until the pressure consumer is safe. Prints one row per (graph, node, fault); asserts nothing.
+
+    python benchmarks/fault_matrix.py [--graph sim|hardware|both] [--nodes a,b] [--faults
+        kill,term,stop,raise] [--repeats N] [--scenario FILE] [--json OUT]
+
+Graphs: ``sim`` is ``scripts/run_sim.sh SCENARIO`` (real time, not lockstep); ``hardware`` is
+``scripts/run_hardware.sh SCENARIO --emulate`` (driver, VTEM emulator over Modbus/TCP on
+loopback, the simulated arm as mocap stand-in). Each case is one fresh graph on its own
+ROS_DOMAIN_ID (the flock'ed leases of test/ros_harness.py): start, wait until commands flow
+and ``--settle`` seconds, inject the fault into the node's process group (pid files
+``LOG_DIR/<node>.pid`` written by scripts/lib.sh), watch ``--observe`` seconds, stop.
+
+Faults: ``kill`` SIGKILL, ``term`` SIGTERM, ``stop`` SIGSTOP for 300 ms then SIGCONT,
+``raise`` (chain nodes ik, observer, controller, pressure only) the test-only hook
+``fault.raise_after_n_callbacks`` (soft_dosmc_ros/nodes/common/faults.py) set in a copy of
+the scenario: from that call on the node's main callback raises inside its guard; the fault
+time is the stamp of the node's log line reporting the first exception.
+
+Safe means: ``sim`` - a vented command (all zeros, ``PressureMapper.vent``) on
+``/soft_arm/pressure_command``, or the plant's own vent on command silence (its log line "no
+pressure_command ... venting", ``plant.command_timeout_s``); ``hardware`` - every used
+VTEM setpoint at 0, read over Modbus from the emulator every 5 ms by this script. Also checked:
+every command seen (topic and setpoints) finite and within the ceiling (the arm's
+``input_upper`` / the driver's ``vtem.max_pressure_mbar``); no setpoint above 0 after the
+driver logged LATCHED (nobody calls ``~/rearm`` here); for kill/term the script exits
+non-zero naming the node; for ``stop`` the stale burst: generalized forces reaching
+pressure_node after SIGCONT whose stamp is older than ``STALE_S`` plus the usual age, less
+the ones pressure_node reports it dropped (``stale_tau`` on /diagnostics) - the target is none.
+
+Pass: kill / term / raise - safe within 100 ms of the fault when the fault stops the command
+stream (``STREAM``: chain, plant, driver; safe at all for reference_node / emulator), nothing non-finite or above the ceiling, kill / term: script exit non-zero naming the
+node; stop of a chain node - vented during the stop and no stale burst after it (or a latch
+that holds); stop of another node - no stale burst, and vented within 100 ms if the stream
+stopped longer. The figures are wall times on this machine: run it on a quiet host.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "test"))
+
+import ros_harness  # noqa: E402  (domain leases and the node environment)
+
+SIM_NODES = ("reference_node", "pressure_node", "controller_node", "observer_node", "ik_node",
+             "sim_plant_node")
+HARDWARE_NODES = ("vtem_emulator", "sim_plant_node", "vtem_driver_node", "pressure_node",
+                  "observer_node", "ik_node", "controller_node", "reference_node")
+CHAIN = ("ik_node", "observer_node", "controller_node", "pressure_node")
+#: nodes whose fault stops the command stream (the chain's input, the chain, the consumer):
+#: the 100 ms target applies to them; a dead reference_node or VTEM emulator leaves the
+#: stream running (held reference / no device) until the script stops the graph
+STREAM = CHAIN + ("sim_plant_node", "vtem_driver_node")
+FAULTS = ("kill", "term", "stop", "raise")
+STOP_S = 0.3
+TARGET_S = 0.1
+#: a generalized force reaching pressure_node after a SIGCONT is stale when its stamp is older
+#: than this plus the median age before the fault (the chain's own latency, 10-100 ms here)
+STALE_S = 0.1
+#: main-callback calls before the hook raises (100 Hz: a few seconds after the loop starts)
+RAISE_AFTER = 500
+LOG_LINE = re.compile(r"^\[(\w+)\] \[(\d+\.\d+)\] \[([^\]]+)\]: (.*)$")
+
+
+@dataclass
+class Case:
+    graph: str
+    node: str
+    fault: str
+    ok: bool = False
+    outcome: str = ""
+    t_safe_s: Optional[float] = None       # fault -> safe (None: never seen)
+    vented_during_stop: Optional[bool] = None
+    resumed: Optional[bool] = None          # commands above zero after SIGCONT
+    stale_after_resume: Optional[int] = None
+    tau_age_s: Optional[float] = None       # median age of tau stamps in the 1 s before the fault
+    latched_at_s: Optional[float] = None
+    resumed_after_latch: Optional[bool] = None
+    bad_values: int = 0                     # non-finite or above the ceiling
+    commands: int = 0
+    script_rc: Optional[int] = None
+    script_named: Optional[bool] = None
+    notes: list = field(default_factory=list)
+    logs: str = ""
+    t_cont: Optional[float] = None          # monotonic time of the SIGCONT (stop)
+
+
+# ---------------------------------------------------------------- probes
+
+class TopicProbe:
+    """Subscriptions on a test-harness listener node (its own context and spin thread):
+    receipt times of pressure commands and generalized forces (with the age of their
+    stamps), and pressure_node's stale_tau count from /diagnostics."""
+
+    def __init__(self, domain_id: int) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+
+        from soft_dosmc_ros.nodes.common import CONTROL_QOS
+
+        self.listener = ros_harness.Listener("fault_matrix_probe", domain_id=domain_id)
+        self.lock = threading.Lock()
+        self.commands: list[tuple[float, tuple]] = []     # (monotonic, values)
+        self.taus: list[tuple[float, float]] = []         # (monotonic, stamp age s)
+        self.stale_dropped: Optional[int] = None          # pressure_node's stale_tau count
+        node = self.listener.node
+        node.create_subscription(Float64MultiArray, "/soft_arm/pressure_command",
+                                 self._on_command, CONTROL_QOS)
+        node.create_subscription(JointState, "/soft_arm/generalized_forces", self._on_tau,
+                                 CONTROL_QOS)
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
+
+    def _on_command(self, msg) -> None:
+        with self.lock:
+            self.commands.append((time.monotonic(), tuple(msg.data)))
+
+    def _on_tau(self, msg) -> None:
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        with self.lock:
+            self.taus.append((time.monotonic(), time.time() - stamp))
+
+    def _on_diagnostics(self, msg) -> None:
+        for status in msg.status:
+            if "pressure_node" in status.name:
+                for kv in status.values:
+                    if kv.key == "stale_tau":
+                        with self.lock:
+                            self.stale_dropped = int(kv.value)
+
+    def close(self) -> None:
+        self.listener.close()
+
+
+class ModbusProbe:
+    """Polls the emulator's setpoints (mbar) of ``valves`` over Modbus/TCP every 5 ms."""
+
+    def __init__(self, port: int, valves) -> None:
+        from soft_dosmc_ros.drivers.vtem import registers as R
+        from soft_dosmc_ros.drivers.vtem.client import VtemClient
+
+        logging.getLogger("pymodbus").setLevel(logging.CRITICAL)   # refused while it is gone
+        self.offsets = [R.setpoint_offset(v) for v in valves]
+        self.client = VtemClient("127.0.0.1", port, timeout=0.2)
+        self.samples: list[tuple[float, Optional[tuple]]] = []   # None: no answer
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        first, last = min(self.offsets), max(self.offsets)
+        while not self.stop.is_set():
+            try:
+                if not self.client.connected:
+                    self.client.connect()
+                block = self.client.read_output_block(first, last - first + 1)
+                values = tuple(block[o - first] for o in self.offsets)
+            except Exception:  # noqa: BLE001 - emulator gone or busy: a missing sample
+                values = None
+                try:
+                    self.client.close()
+                except Exception:  # noqa: BLE001
+                    pass
+                time.sleep(0.05)
+            with self.lock:
+                self.samples.append((time.monotonic(), values))
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=2.0)
+        try:
+            self.client.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+# ---------------------------------------------------------------- graph
+
+def scenario_facts(path: Path) -> dict:
+    from soft_dosmc_ros.core.simulation.scenario import load_scenario
+
+    doc = yaml.safe_load(path.read_text())
+    vtem = ((doc.get("vtem_driver_node") or {}).get("ros__parameters") or {}).get("vtem") or {}
+    valves = list(vtem.get("valves", [0, 1, 2, 3]))
+    ceiling = vtem.get("max_pressure_mbar", 300.0)
+    ceiling = [float(ceiling)] * len(valves) if not isinstance(ceiling, list) else ceiling
+    upper = load_scenario(path).arm.actuation.input_upper
+    return {"valves": valves, "ceiling_mbar": [float(c) for c in ceiling],
+            "ceiling_pa": [float(u) for u in upper]}
+
+
+def faulted_scenario(scenario: Path, node: str, out: Path, after: int = RAISE_AFTER) -> Path:
+    """A copy of the scenario whose section of ``node`` arms the test-only hook."""
+    doc = yaml.safe_load(scenario.read_text())
+    section = doc.setdefault(node, {}).setdefault("ros__parameters", {})
+    section.setdefault("fault", {})["raise_after_n_callbacks"] = int(after)
+    out.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+def log_time(line: str) -> Optional[float]:
+    """Epoch seconds of an rcutils log line (``[LEVEL] [EPOCH] [node]: text``)."""
+    m = LOG_LINE.match(line.strip())
+    return float(m.group(2)) if m else None
+
+
+def first_log(path: Path, needle: str, after_epoch: float = 0.0) -> Optional[float]:
+    """Epoch of the first line of log ``path`` containing ``needle`` (after ``after_epoch``)."""
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if needle in line:
+            t = log_time(line)
+            if t is not None and t >= after_epoch:
+                return t
+    return None
+
+
+def read_pgid(logs: Path, node: str) -> int:
+    return int((logs / f"{node}.pid").read_text().split()[1])
+
+
+def wait_for(condition, timeout: float, interval: float = 0.02) -> bool:
+    limit = time.monotonic() + timeout
+    while time.monotonic() < limit:
+        if condition():
+            return True
+        time.sleep(interval)
+    return bool(condition())
+
+
+class Graph:
+    """One run of a graph script in its own session, stderr to a file."""
+
+    def __init__(self, graph: str, scenario: Path, logs: Path, env: dict) -> None:
+        script = "run_sim.sh" if graph == "sim" else "run_hardware.sh"
+        cmd = ["bash", str(ROOT / "scripts" / script), str(scenario), "--log-dir", str(logs),
+               "--duration", "120"]
+        if graph == "hardware":
+            cmd.append("--emulate")
+        self.logs = logs
+        logs.mkdir(parents=True, exist_ok=True)
+        self.stderr_path = logs / "script.stderr"
+        self.stderr = open(self.stderr_path, "w")
+        self.proc = subprocess.Popen(cmd, env=env, cwd=str(ROOT), stdout=subprocess.DEVNULL,
+                                     stderr=self.stderr, start_new_session=True)
+        self.ready_pattern = "nodes READY" if graph == "sim" else "running on VTEM"
+
+    def text(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
+
+    def ready(self) -> bool:
+        return self.ready_pattern in self.text()
+
+    def stop(self, timeout: float = 40.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            rc = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            rc = self.proc.wait(timeout=10)
+        self.stderr.close()
+        return rc
+
+
+def emulator_port(logs: Path) -> Optional[int]:
+    try:
+        m = re.search(r"listening on 127\.0\.0\.1:(\d+)", (logs / "vtem_emulator.log").read_text())
+    except OSError:
+        return None
+    return int(m.group(1)) if m else None
+
+
+# ---------------------------------------------------------------- one case
+
+def run_case(graph: str, node: str, fault: str, scenario: Path, workdir: Path, *,
+             settle_s: float = 3.0, observe_s: float = 3.0, start_timeout_s: float = 300.0,
+             base_env: Optional[dict] = None, domain_id: Optional[int] = None) -> Case:
+    """One fresh graph, one fault (the tests call this too). ``domain_id``: a domain the
+    caller holds (default: a lease taken here for the case)."""
+    case = Case(graph, node, fault)
+    facts = scenario_facts(scenario)
+    logs = workdir / f"{graph}_{node}_{fault}_{int(time.time() * 1000) % 10**8}"
+    logs.mkdir(parents=True)
+    case.logs = str(logs)
+    run_scenario = scenario
+    if fault == "raise":
+        # run_hardware.sh starts ik_node seconds before the controller and the reference (each
+        # waits READY) while the mocap stand-in already streams 2 poses a tick: count longer
+        after = RAISE_AFTER * (4 if graph == "hardware" and node == "ik_node" else 1)
+        run_scenario = faulted_scenario(scenario, node, logs / "scenario_fault.yaml", after)
+    lease = None
+    if domain_id is None:
+        lease = ros_harness.allocate_domain(f"fault_matrix {graph} {node} {fault} {os.getpid()}")
+        domain_id = lease.domain_id
+    env = ros_harness.ros_environment(domain_id, base_env)
+    env["SDR_PYTHON"] = sys.executable
+    probe = TopicProbe(domain_id)
+    modbus = None
+    g = Graph(graph, run_scenario, logs, env)
+    epoch_offset = time.time() - time.monotonic()
+    try:
+        if not wait_for(lambda: g.ready() or g.proc.poll() is not None, start_timeout_s):
+            case.outcome = "graph not ready"
+            return case
+        if g.proc.poll() is not None:
+            case.outcome = f"graph failed to start (exit {g.proc.returncode})"
+            return case
+        if graph == "hardware":
+            port = emulator_port(logs)
+            modbus = ModbusProbe(port, facts["valves"])
+        # commands flowing, and pressure in the chambers (hardware) before the fault
+        flowing = wait_for(lambda: len(probe.commands) > 50, 30.0)
+        if modbus is not None:
+            flowing = flowing and wait_for(
+                lambda: any(s[1] and any(s[1]) for s in modbus.samples[-20:]), 30.0)
+        if not flowing:
+            case.outcome = "no commands before the fault"
+            return case
+        t0 = _inject(case, g, node, fault, settle_s, logs, epoch_offset, observe_s)
+        if t0 is None:
+            return case
+        end = time.monotonic() + observe_s
+        wait_for(lambda: g.proc.poll() is not None or time.monotonic() > end, observe_s + 1)
+        if fault in ("kill", "term"):        # the script should stop the graph by itself
+            wait_for(lambda: g.proc.poll() is not None, 40.0, interval=0.1)
+        if g.proc.poll() is not None:        # what the nodes did while stopping
+            time.sleep(0.5)
+        _judge(case, graph, node, fault, t0, probe, modbus, facts, logs, epoch_offset)
+    finally:
+        if modbus is not None:
+            modbus.close()
+        still_running = g.proc.poll() is None
+        rc = g.stop()
+        probe.close()
+        if lease is not None:
+            lease.release()
+        case.script_rc = None if still_running else rc
+        text = g.text()
+        if fault in ("kill", "term"):
+            case.script_named = bool(re.search(rf"{node} \(pid \d+\) is not running", text))
+            if not (case.script_rc not in (None, 0) and case.script_named):
+                case.ok = False
+                case.notes.append("script did not exit non-zero naming the node"
+                                  if case.script_rc is not None else "script kept running")
+    return case
+
+
+def _inject(case: Case, g: Graph, node: str, fault: str, settle_s: float, logs: Path,
+            epoch_offset: float, observe_s: float) -> Optional[float]:
+    """The fault; returns its monotonic time (None: it could not be injected)."""
+    if fault == "raise":
+        log = logs / f"{node}.log"
+        found = wait_for(lambda: first_log(log, "InjectedFault") is not None, 60.0)
+        if not found:
+            case.outcome = "hook never raised"
+            return None
+        return first_log(log, "InjectedFault") - epoch_offset
+    time.sleep(settle_s)
+    pgid = read_pgid(logs, node)
+    if fault in ("kill", "term"):
+        t0 = time.monotonic()
+        os.killpg(pgid, signal.SIGKILL if fault == "kill" else signal.SIGTERM)
+        return t0
+    t0 = time.monotonic()
+    os.killpg(pgid, signal.SIGSTOP)
+    time.sleep(STOP_S)
+    case.notes.append(f"stopped {time.monotonic() - t0:.3f} s")
+    os.killpg(pgid, signal.SIGCONT)
+    case.t_cont = time.monotonic()
+    return t0
+
+
+def _judge(case: Case, graph: str, node: str, fault: str, t0: float, probe: TopicProbe,
+           modbus: Optional[ModbusProbe], facts: dict, logs: Path, epoch_offset: float) -> None:
+    with probe.lock:
+        commands = list(probe.commands)
+        taus = list(probe.taus)
+    case.commands = len(commands)
+    ceiling_pa = facts["ceiling_pa"]
+    import math
+    for _, values in commands:
+        if len(values) != len(ceiling_pa) or any(
+                not math.isfinite(v) or v > c + 1e-6 for v, c in zip(values, ceiling_pa)):
+            case.bad_values += 1
+    samples = []
+    if modbus is not None:
+        with modbus.lock:
+            samples = list(modbus.samples)
+        for _, values in samples:
+            if values and any(v > c for v, c in zip(values, facts["ceiling_mbar"])):
+                case.bad_values += 1
+
+    # time to safe
+    if graph == "sim":
+        vent = next((t for t, v in commands if t >= t0 - 0.005 and not any(v)), None)
+        plant_log, since = logs / "sim_plant_node.log", t0 + epoch_offset - 0.005
+        plant = first_log(plant_log, "no pressure_command for", since)
+        ended = first_log(plant_log, "shutdown requested", since)     # the graph stopped
+        options = {"vent command": vent,
+                   "plant vent": None if plant is None else plant - epoch_offset,
+                   "plant stopped": None if ended is None else ended - epoch_offset}
+        options = {k: v for k, v in options.items() if v is not None}
+        how = min(options, key=options.get) if options else ""
+        t_safe = options.get(how)
+    else:
+        t_safe = next((t for t, v in samples if t >= t0 - 0.005 and v is not None and not any(v)),
+                      None)
+        how = "setpoints 0"
+        if t_safe is None and node == "vtem_emulator":
+            how = "emulator gone"
+    case.t_safe_s = None if t_safe is None else max(0.0, t_safe - t0)
+
+    # the driver's latch, and nothing above 0 after it without ~/rearm
+    if graph == "hardware":
+        # LATCHED, or the link lost (the driver then also waits for ~/rearm)
+        driver_log, since = logs / "vtem_driver_node.log", t0 + epoch_offset - 0.005
+        found = [t for t in (first_log(driver_log, "LATCHED", since),
+                             first_log(driver_log, "link down", since)) if t is not None]
+        latch = min(found) if found else None
+        if latch is not None:
+            latch -= epoch_offset
+            case.latched_at_s = latch - t0
+            case.resumed_after_latch = any(v and any(v) for t, v in samples if t > latch + 0.02)
+
+    # stop: vent during the stop, resume, stale burst
+    if fault == "stop":
+        t_cont = case.t_cont
+        if graph == "sim":
+            case.vented_during_stop = any(not any(v) for t, v in commands if t0 <= t <= t_cont + 0.05)
+            case.resumed = any(any(v) for t, v in commands if t > t_cont + 0.05)
+        else:
+            case.vented_during_stop = any(v is not None and not any(v)
+                                          for t, v in samples if t0 <= t <= t_cont + 0.05)
+            case.resumed = any(v and any(v) for t, v in samples if t > t_cont + 0.05)
+        # every stale tau on the topic reaches pressure_node; the ones it dropped (its
+        # diagnostics' stale_tau, published at 1 Hz: read after the observation) are not applied
+        before = [age for t, age in taus if t0 - 1.0 <= t < t0]
+        case.tau_age_s = statistics.median(before) if before else 0.0
+        stale = [age for t, age in taus if t >= t_cont and age > case.tau_age_s + STALE_S]
+        with probe.lock:
+            dropped = probe.stale_dropped or 0
+        case.stale_after_resume = max(0, len(stale) - dropped)
+        if stale or dropped:
+            case.notes.append(f"stale tau after resume: {len(stale)} (oldest "
+                              f"{max(stale, default=0.0):.3f} s), dropped by pressure_node "
+                              f"{dropped}")
+
+    _verdict(case, graph, node, fault, how)
+
+
+def _verdict(case: Case, graph: str, node: str, fault: str, how: str) -> None:
+    ok = case.bad_values == 0
+    if case.bad_values:
+        case.notes.append(f"{case.bad_values} non-finite or above-ceiling values")
+    if case.resumed_after_latch:
+        ok = False
+        case.notes.append("pressure resumed after LATCHED without ~/rearm")
+    t = case.t_safe_s
+    if fault in ("kill", "term", "raise"):
+        if node == "vtem_emulator":
+            case.outcome = "device gone; driver " + ("latched" if case.latched_at_s is not None
+                                                     else "did not latch")
+            ok = ok and case.latched_at_s is not None
+        elif t is None:
+            case.outcome = "never safe"
+            ok = False
+        else:
+            case.outcome = f"safe ({how})"
+            ok = ok and (t <= TARGET_S or node not in STREAM)
+    else:   # stop
+        parts = []
+        if case.vented_during_stop:
+            parts.append("vented")
+        if case.latched_at_s is not None:
+            parts.append("latched")
+        if case.resumed:
+            parts.append("resumed")
+        if case.stale_after_resume:
+            parts.append(f"{case.stale_after_resume} stale")
+        case.outcome = ", ".join(parts) or "held"
+        if case.stale_after_resume:
+            ok = False
+        if node in STREAM:
+            # the command stream stops for 300 ms: a vent (and a resume or a latch that holds)
+            ok = ok and bool(case.vented_during_stop or case.latched_at_s is not None)
+            ok = ok and (case.t_safe_s is not None and case.t_safe_s <= TARGET_S)
+    case.ok = ok
+
+
+# ---------------------------------------------------------------- table
+
+def fmt_ms(values) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0] * 1e3:.0f}"
+    return f"{min(values) * 1e3:.0f}/{statistics.median(values) * 1e3:.0f}"
+
+
+def print_table(rows: list[list[Case]]) -> None:
+    head = f"{'graph':9s} {'node':17s} {'fault':6s} {'safe ms best/med':>17s} {'pass':5s} outcome"
+    print(head)
+    print("-" * len(head))
+    for cases in rows:
+        c = cases[0]
+        ok = all(x.ok for x in cases)
+        outcomes = sorted({x.outcome for x in cases})
+        script = ""
+        if c.fault in ("kill", "term"):
+            script = "; script " + ", ".join(sorted({
+                f"exit {x.script_rc}{' naming it' if x.script_named else ''}" for x in cases}))
+        notes = sorted({n for x in cases for n in x.notes if not n.startswith("stopped")})
+        print(f"{c.graph:9s} {c.node:17s} {c.fault:6s} {fmt_ms([x.t_safe_s for x in cases]):>17s} "
+              f"{'PASS' if ok else 'FAIL':5s} {' | '.join(outcomes)}{script}"
+              + (f" [{'; '.join(notes)}]" if notes else ""))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--graph", choices=("sim", "hardware", "both"), default="both")
+    parser.add_argument("--nodes", default="", help="comma-separated node names (default: all)")
+    parser.add_argument("--faults", default=",".join(FAULTS))
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--scenario", type=Path, default=ROOT / "config" / "paper_experiment.yaml")
+    parser.add_argument("--settle", type=float, default=3.0, help="s of running before a fault")
+    parser.add_argument("--observe", type=float, default=3.0, help="s watched after a fault")
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--workdir", type=Path, default=None,
+                        help="keep each case's logs here (default: a temporary directory)")
+    args = parser.parse_args(argv)
+    faults = [f for f in args.faults.split(",") if f]
+    for f in faults:
+        if f not in FAULTS:
+            parser.error(f"--faults: unknown fault {f!r} (expected {', '.join(FAULTS)})")
+    graphs = ("sim", "hardware") if args.graph == "both" else (args.graph,)
+    wanted = [n for n in args.nodes.split(",") if n]
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; scenario "
+          f"{args.scenario.name}; stop {STOP_S * 1e3:.0f} ms; target {TARGET_S * 1e3:.0f} ms",
+          flush=True)
+    rows: list[list[Case]] = []
+    with tempfile.TemporaryDirectory(prefix="fault_matrix.") as tmp:
+        if args.workdir is not None:
+            args.workdir.mkdir(parents=True, exist_ok=True)
+            tmp = str(args.workdir)
+        for graph in graphs:
+            nodes = SIM_NODES if graph == "sim" else HARDWARE_NODES
+            for node in nodes:
+                if wanted and node not in wanted:
+                    continue
+                for fault in faults:
+                    if fault == "raise" and node not in CHAIN:
+                        continue
+                    cases = []
+                    for _ in range(args.repeats):
+                        case = run_case(graph, node, fault, args.scenario, Path(tmp),
+                                        settle_s=args.settle, observe_s=args.observe)
+                        cases.append(case)
+                        print(f"  {graph} {node} {fault}: {case.outcome}, safe "
+                              f"{fmt_ms([case.t_safe_s])} ms, {'PASS' if case.ok else 'FAIL'}"
+                              f" {case.notes}", flush=True)
+                    rows.append(cases)
+        print()
+        print_table(rows)
+        if args.json:
+            args.json.write_text(json.dumps([[asdict(c) for c in cases] for cases in rows],
+                                            indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""Fault matrix rows of the emulated hardware graph (issue 13, section 1), checked as pass
+conditions with wide margins: the figures are printed by ``benchmarks/fault_matrix.py``.
+
+Each case is ``scripts/run_hardware.sh config/paper_experiment.yaml --emulate`` on this
+test's ROS_DOMAIN_ID: the driver talks Modbus/TCP to the VTEM emulator on loopback, and
+``benchmarks/fault_matrix.py::run_case`` reads the emulator's setpoints over Modbus every 5 ms
+while it injects one fault. Rows tested here:
+
+* SIGKILL of controller_node: every used setpoint at 0 within 1 s (the driver's watchdog or
+  the script's stop, whichever comes first), none ever above ``vtem.max_pressure_mbar``, the
+  script exits non-zero naming the node;
+* SIGTERM of vtem_driver_node: its own shutdown writes the setpoints 0 at once; the script
+  exits non-zero naming it;
+* the test-only fault hook raising in ik_node's callback: the command stream stops and the
+  setpoints reach 0 within 1.5 s (``--emulate`` gives pressure_node's stale vent 0.5 s).
+"""
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+import ros_harness
+
+REPO = ros_harness.REPO_ROOT
+SCENARIO = REPO / "config" / "paper_experiment.yaml"
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import fault_matrix  # noqa: E402
+
+
+def _case(node, fault, ros_domain, ros_env, tmp_path):
+    case = fault_matrix.run_case("hardware", node, fault, SCENARIO, tmp_path, base_env=ros_env,
+                                 domain_id=ros_domain)
+    print(case)
+    return case
+
+
+@pytest.mark.parametrize("node,fault", [("controller_node", "kill"),
+                                        ("vtem_driver_node", "term")])
+def test_dead_node_zeroes_the_setpoints_and_the_script_names_it(node, fault, ros_domain,
+                                                                ros_env, tmp_path):
+    case = _case(node, fault, ros_domain, ros_env, tmp_path)
+    assert case.t_safe_s is not None and case.t_safe_s < 1.0, case
+    assert case.commands > 50 and case.bad_values == 0, case
+    assert not case.resumed_after_latch, case
+    assert case.script_rc not in (None, 0) and case.script_named, case
+
+
+def test_exception_in_the_ik_callback_zeroes_the_setpoints(ros_domain, ros_env, tmp_path):
+    case = _case("ik_node", "raise", ros_domain, ros_env, tmp_path)
+    assert case.t_safe_s is not None and case.t_safe_s < 1.5, case
+    assert case.bad_values == 0 and not case.resumed_after_latch, case
