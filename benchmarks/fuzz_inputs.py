@@ -38,6 +38,7 @@ CAMPAIGNS = {
     "controller": ("controller_node", [], fc.controller_campaign, 0.0),
     "pressure": ("pressure_node", [], fc.pressure_campaign, 0.0),
     "sim_plant": ("sim_plant_node", [], fc.plant_campaign, 0.0),
+    "shape_viz": ("shape_viz_node", [], fc.shape_viz_campaign, 1.0),   # depth 1: may miss
     "vtem": ("vtem_driver_node", None, None, 0.0),       # needs the emulator: run_vtem
 }
 VTEM_VALVES, VTEM_CEILING_MBAR = [0, 1, 4, 5], 300.0

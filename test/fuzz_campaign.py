@@ -428,15 +428,15 @@ def arm_state(k: int) -> dict:
 
 
 def _bad_joint_publisher(result: Result, listener, topics: dict, rules: dict, full, ctl,
-                         content: dict) -> Callable:
-    """``publish_bad`` for JointState inputs: ``joint_states`` carries the ``full`` arm (the
-    defect moved onto the node's coordinates ``ctl``), the others ``ctl``; ``content[key]()``
-    gives the fields the defect breaks."""
+                         content: dict, full_keys=("joint_states",)) -> Callable:
+    """``publish_bad`` for JointState inputs: those of ``full_keys`` carry the ``full`` arm
+    (the defect moved onto the node's coordinates ``ctl``), the others ``ctl``;
+    ``content[key]()`` gives the fields the defect breaks."""
     def publish_bad(item, last, nxt):
         key, defect = item
         _count_bad(result, key, defect, rules[key])
         stamp = stamp_for(defect, last, nxt)
-        if key == "joint_states":
+        if key in full_keys:
             msg = joint_message(full, stamp, content[key](), defect=_retarget(defect, full, ctl))
         else:
             msg = joint_message(ctl, stamp, content[key](), defect=defect)
@@ -817,3 +817,75 @@ def vtem_campaign(listener, proc, emu, valves: Sequence[int], ceiling_mbar: floa
             if any(v < 0 or v > ceiling_mbar for v in write.values):
                 result.violations.append(f"setpoint write {write.values} beyond [0, {ceiling_mbar}]")
     return finish(result, listener, proc)
+
+
+def shape_viz_campaign(listener, proc, scenario, examples: int, seed: int,
+                       frames: int) -> Result:
+    """shape_viz_node: joint_states and ground_truth (full arm, position), reference
+    (any subset of the arm; here all of it), pressure_command; all best effort with depth 1 (it draws the
+    newest sample, stamps unchecked), so a bad message that the next one overwrote before the
+    node took it is never seen: counts may fall short (never exceed). Answered = a
+    MarkerArray stamped with the valid frame's stamp; every marker finite."""
+    from hypothesis import strategies as st
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from visualization_msgs.msg import MarkerArray
+    from soft_dosmc_ros.nodes.shape_viz_node import INPUT_QOS
+
+    JS, TRUTH, REF = "/soft_arm/joint_states", "/soft_arm/ground_truth/joint_states", "/soft_arm/reference"
+    CMD, MARKERS = "/soft_arm/pressure_command", "/soft_arm/markers"
+    full = list(scenario.arm.coordinate_names)
+    m = _p_max(scenario.arm).size
+    rules = {"joint_states": "none", "ground_truth": "none", "reference": "none"}
+    topics = {"joint_states": JS, "ground_truth": TRUTH, "reference": REF}
+    schedule = draw(st.one_of(
+        st.tuples(st.just("joint_states"), joint_defects(len(full), ("position",))),
+        st.tuples(st.just("ground_truth"), joint_defects(len(full), ("position",))),
+        st.tuples(st.just("reference"), joint_defects(len(full), ("position",))),
+        st.tuples(st.just("pressure_command"), command_defects(m))), examples, seed)
+    forms = draw(valid_forms(), frames + 1, seed + 1)
+    for topic, kind in ((JS, JointState), (TRUTH, JointState), (REF, JointState),
+                        (CMD, Float64MultiArray)):
+        listener.wait_for_subscribers(topic, kind, qos=INPUT_QOS)
+    listener.wait_for_publishers(MARKERS, MarkerArray)
+    result = Result("shape_viz_node")
+    rng = np.random.default_rng(seed)
+    joint_bad = _bad_joint_publisher(result, _QosPublisher(listener, INPUT_QOS), topics, rules,
+                                     full, full, {"joint_states": lambda: arm_state(0),
+                                                  "ground_truth": lambda: arm_state(1),
+                                                  "reference": lambda: arm_state(2)})
+
+    def publish_bad(item, last, nxt):
+        key, defect = item
+        if key != "pressure_command":
+            return joint_bad(item, last, nxt)
+        _count_bad(result, key, defect, "command")
+        listener.publish(CMD, command_message(rng.uniform(0, 1, m) * _p_max(scenario.arm), defect),
+                         qos=INPUT_QOS)
+
+    def publish_valid(k, stamp):
+        listener.publish(JS, joint_message(full, stamp, arm_state(k), form=forms[k + 1]),
+                         qos=INPUT_QOS)
+        return lambda: any(m.markers and stamp_ns(m.markers[0]) == stamp
+                           for m in listener.messages(MARKERS)[-5:])
+
+    listener.subscribe(MARKERS, MarkerArray)
+    drive(result, schedule, frames, publish_bad, publish_valid)
+    for msg in listener.messages(MARKERS):
+        for marker in msg.markers:
+            values = [v for p in marker.points for v in (p.x, p.y, p.z)]
+            values += [v for c in marker.colors for v in (c.r, c.g, c.b, c.a)]
+            pose = marker.pose
+            values += [pose.position.x, pose.position.y, pose.position.z]
+            check_finite(result, f"marker {marker.ns}", values)
+    return finish(result, listener, proc, tolerance=1.0)
+
+
+class _QosPublisher:
+    """``publish(topic, msg)`` of a listener with a fixed QoS."""
+
+    def __init__(self, listener, qos) -> None:
+        self._listener, self._qos = listener, qos
+
+    def publish(self, topic, msg) -> None:
+        self._listener.publish(topic, msg, qos=self._qos)

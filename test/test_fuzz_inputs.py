@@ -13,8 +13,9 @@ best-effort mocap link a lost one may be missing, at most 1 %), and no callback 
 
 Nodes: observer, controller, pressure, ik_node (``pose`` and ``transform`` over DDS; ``tf``
 and ``rigid_bodies`` through the node's callback in this process, their message packages not
-being installed), sim_plant_node, vtem_driver_node (against the emulator). Not fuzzed here:
-shape_viz_node, recorder_node, reference_node's ``/clock``.
+being installed), sim_plant_node, vtem_driver_node (against the emulator), shape_viz_node
+(best effort depth 1: its counts are checked from above only). Not fuzzed here:
+recorder_node (it records what is on the wire, by design) and ``/clock``.
 """
 from __future__ import annotations
 
@@ -184,3 +185,14 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_shape_viz_survives_fuzzed_inputs(start_node, listener, scenario):
+    """Best effort, depth 1: a bad message may be overwritten before the node takes it, so
+    its rejects may fall short of what was sent (never exceed it; about half arrive in the
+    benchmark, a bad joint_states just before a valid one is mostly overwritten): at least a
+    quarter must be counted."""
+    proc = start_node("shape_viz_node", name="shape_viz_node", params=CONFIG, ready_timeout=60.0)
+    result = fc.shape_viz_campaign(listener, proc, scenario, EXAMPLES, SEED, FRAMES)
+    check(result, tolerance=1.0)
+    assert sum(result.counted.values()) >= 0.25 * sum(result.expected.values()), result.counted

@@ -34,8 +34,9 @@ reports ``tf: unavailable`` at WARN in its diagnostics (install ``ros-jazzy-tf2-
 
 Rate: a steady-clock timer at ``viz.rate_hz`` (30 Hz) publishes when a new configuration
 arrived since the last publication; the callbacks only store the newest message. A
-non-finite or malformed input is dropped and counted (``<input>.rejected`` in the
-diagnostics); a rejected configuration publishes nothing.
+non-finite, out-of-range or malformed input is dropped and counted (``<input>.rejected`` in
+the diagnostics, and by reason ``rejects.<input>.<reason>``, ``common.rejects``); a rejected
+configuration publishes nothing. Stamps are not checked (the newest sample is drawn).
 
 Parameters: ``/**`` ``scenario.*``, ``arm.*``; own ``viz.*`` and ``topics.*``; start-up only.
 
@@ -58,7 +59,8 @@ from ..core.errors import ConfigError
 from ..core.params import ParamSpec
 from ..viz import ArmShapes, compose_configuration, pressure_rgba, relative_tip_transforms
 from .common import Diagnostics, SoftArmNode, read_only_except, reject_unknown_groups, run_node
-from .conversions import from_joint_state, stamp_to_ns, transform_stamped
+from .common import InputRejected, check_command, read_joint_state
+from .conversions import stamp_to_ns, transform_stamped
 
 NODE_NAME = "shape_viz_node"
 GROUPS = {"scenario", "arm", "viz", "topics", "use_sim_time", "qos_overrides",
@@ -261,43 +263,43 @@ class ShapeVizNode(SoftArmNode):
         self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
 
     # ------------------------------------------------------------------ inputs
-    def _full_q(self, msg: JointState) -> Optional[np.ndarray]:
+    def _full_q(self, key: str, msg: JointState) -> Optional[np.ndarray]:
         try:
-            q = from_joint_state(msg, self.names).position
-        except ValueError:
+            return read_joint_state(msg, self.names, need=("position",)).position
+        except InputRejected as error:
+            self.rejected[key] += 1
+            self.reject(key, error)
             return None
-        if q is None or not np.isfinite(q).all():
-            return None
-        return q
 
     def _on_joint_states(self, msg: JointState) -> None:
-        q = self._full_q(msg)
-        if q is None:
-            self.rejected["joint_states"] += 1
-            return
-        self.latest["joint_states"] = (msg.header.stamp, q)
-        self.fresh = True
+        q = self._full_q("joint_states", msg)
+        if q is not None:
+            self.latest["joint_states"] = (msg.header.stamp, q)
+            self.fresh = True
 
     def _on_ground_truth(self, msg: JointState) -> None:
-        q = self._full_q(msg)
-        if q is None:
-            self.rejected["ground_truth"] += 1
-            return
-        self.latest["ground_truth"] = q
+        q = self._full_q("ground_truth", msg)
+        if q is not None:
+            self.latest["ground_truth"] = q
 
     def _on_reference(self, msg: JointState) -> None:
-        values = np.asarray(msg.position, dtype=float)
-        names = list(msg.name)
-        if (values.shape != (len(names),) or not len(names) or not np.isfinite(values).all()
-                or any(n not in self.names for n in names)):
+        names = list(dict.fromkeys(msg.name))   # any subset of the arm's coordinates
+        try:
+            if not names or any(n not in self.names for n in names):
+                raise InputRejected("missing_name", f"expected names of {self.names}, got {names}")
+            values = read_joint_state(msg, names, need=("position",)).position
+        except InputRejected as error:
             self.rejected["reference"] += 1
+            self.reject("reference", error)
             return
         self.latest["reference"] = (names, values)
 
     def _on_pressure_command(self, msg: Float64MultiArray) -> None:
-        p = np.asarray(msg.data, dtype=float)
-        if p.shape != (self.shapes.n_actuators,) or not np.isfinite(p).all():
+        try:
+            p = check_command(msg.data, self.shapes.n_actuators)
+        except InputRejected as error:
             self.rejected["pressure_command"] += 1
+            self.reject("pressure_command", error)
             return
         self.latest["pressure_command"] = p
 
