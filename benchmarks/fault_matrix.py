@@ -25,7 +25,8 @@ every command seen (topic and setpoints) finite and within the ceiling (the arm'
 ``input_upper`` / the driver's ``vtem.max_pressure_mbar``); no setpoint above 0 after the
 driver logged LATCHED (nobody calls ``~/rearm`` here); for kill/term the script exits
 non-zero naming the node; for ``stop`` the stale burst: generalized forces reaching
-pressure_node after SIGCONT whose stamp is older than ``STALE_S`` plus the usual age, less
+pressure_node after SIGCONT whose stamp is more than ``STALE_S`` plus the usual age older than
+the SIGCONT (by stamp: this probe's receipt lags under load), less
 the ones pressure_node reports it dropped (``stale_tau`` on /diagnostics) - the target is none.
 
 Pass: kill / term / raise - safe within 100 ms of the fault when the fault stops the command
@@ -120,7 +121,7 @@ class TopicProbe:
         self.listener = ros_harness.Listener("fault_matrix_probe", domain_id=domain_id)
         self.lock = threading.Lock()
         self.commands: list[tuple[float, tuple]] = []     # (monotonic, values)
-        self.taus: list[tuple[float, float]] = []         # (monotonic, stamp age s)
+        self.taus: list[tuple[float, float, float]] = []  # (monotonic, stamp age s, stamp)
         self.stale_dropped: Optional[int] = None          # pressure_node's stale_tau count
         node = self.listener.node
         node.create_subscription(Float64MultiArray, "/soft_arm/pressure_command",
@@ -136,7 +137,7 @@ class TopicProbe:
     def _on_tau(self, msg) -> None:
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         with self.lock:
-            self.taus.append((time.monotonic(), time.time() - stamp))
+            self.taus.append((time.monotonic(), time.time() - stamp, stamp))
 
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
@@ -458,15 +459,20 @@ def _judge(case: Case, graph: str, node: str, fault: str, t0: float, probe: Topi
             case.resumed = any(v and any(v) for t, v in samples if t > t_cont + 0.05)
         # every stale tau on the topic reaches pressure_node; the ones it dropped (its
         # diagnostics' stale_tau, published at 1 Hz: read after the observation) are not applied
-        before = [age for t, age in taus if t0 - 1.0 <= t < t0]
+        before = [age for t, age, _ in taus if t0 - 1.0 <= t < t0]
         case.tau_age_s = statistics.median(before) if before else 0.0
-        stale = [age for t, age in taus if t >= t_cont and age > case.tau_age_s + STALE_S]
+        # by stamp, not by the age at this probe's receipt (this process lags under load):
+        # a state from more than STALE_S before the SIGCONT, reaching pressure_node after it
+        cont_epoch = t_cont + epoch_offset
+        stale = [cont_epoch - stamp for t, _, stamp in taus
+                 if t >= t_cont and stamp < cont_epoch - case.tau_age_s - STALE_S]
         with probe.lock:
             dropped = probe.stale_dropped or 0
         case.stale_after_resume = max(0, len(stale) - dropped)
         if stale or dropped:
-            case.notes.append(f"stale tau after resume: {len(stale)} (oldest "
-                              f"{max(stale, default=0.0):.3f} s), dropped by pressure_node "
+            case.notes.append(f"stale tau after resume: {len(stale)} (stamped up to "
+                              f"{max(stale, default=0.0):.3f} s before SIGCONT), dropped by "
+                              f"pressure_node "
                               f"{dropped}")
 
     _verdict(case, graph, node, fault, how)
