@@ -36,7 +36,11 @@
 #     reference_node; with --record the bag also gets /soft_arm/markers, /tf, /tf_static.
 #   * Runs for --duration seconds (default: until Ctrl-C). On Ctrl-C, SIGTERM, SIGHUP or
 #     when any node dies it stops everything; the driver's shutdown vents all chambers,
-#     waits for them to exhaust and switches regulation off before it exits.
+#     waits for them to exhaust and switches regulation off before it exits. When the driver
+#     is gone without that switch-off (SIGKILL, a crash, the link down at its stop), the
+#     script writes it itself (python -m soft_dosmc_ros.drivers.vtem.vent, log vtem_vent.log)
+#     and exits 1 if even that fails. (A SIGKILL of the script itself runs no trap: its
+#     driver then stops on SIGTERM from the kernel and vents as at Ctrl-C.)
 #   * Stopping: Ctrl-C at a terminal, SIGTERM or SIGHUP stop the run (exit 130 / 143 / 129
 #     unless a node failed). Started in the background by another script or a supervisor,
 #     this script has SIGINT ignored (POSIX: a non-interactive shell starts background jobs
@@ -102,6 +106,21 @@ finish() {
     if [[ -n "$pid" ]] && kill -0 "$pid" 2>/dev/null; then
         kill -TERM -- "-${SDR_PGIDS[vtem_driver_node]}" 2>/dev/null || true
         for (( i = 0; i < 200; i++ )); do kill -0 "$pid" 2>/dev/null || break; sleep 0.05; done
+    fi
+    # A driver gone without its own switch-off (SIGKILL, a crash, a failed switch-off) leaves
+    # the terminal at its last setpoints, and nothing else writes to it: vent from here (after
+    # making sure the driver cannot write after us).
+    if [[ -n "$pid" && -n "${HOST:-}" ]] \
+            && ! grep -q "setpoints 0, exhausted .* regulation off" "${SDR_LOGS[vtem_driver_node]}" 2>/dev/null; then
+        kill -KILL -- "-${SDR_PGIDS[vtem_driver_node]}" 2>/dev/null || true
+        sdr_log "vtem_driver_node did not switch the VTEM off; venting $HOST:$PORT from the script"
+        if "$SDR_PYTHON" -m soft_dosmc_ros.drivers.vtem.vent --host "$HOST" --port "$PORT" \
+                --params-file "$SCENARIO" >"$LOG_DIR/vtem_vent.log" 2>&1; then
+            sdr_log "$(tail -n 1 "$LOG_DIR/vtem_vent.log")"
+        else
+            sdr_log "$(tail -n 1 "$LOG_DIR/vtem_vent.log")"
+            status=1
+        fi
     fi
     sdr_stop_all 15 || stop_rc=$?
     [[ "$status" != 0 || "$stop_rc" == 0 ]] || status=1

@@ -491,3 +491,54 @@ def test_emulator_executable_runs_and_exits_on_sigterm():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_one_shot_vent_zeros_every_valve_and_switches_off(emu, tmp_path):
+    """drivers/vtem/vent.py, what run_hardware.sh runs when the driver died without its own
+    switch-off: every setpoint 0, all slots off, settings read from the scenario file."""
+    from soft_dosmc_ros.drivers.vtem import vent
+
+    drv = make_driver(emu, exhaust_s=0.0)
+    drv.start()
+    drv.command(None, [10000.0] * 4)
+    wait_until(lambda: emu.model.actual_mbar(0) > 50.0, what="pressure in chamber 0")
+    params = tmp_path / "scenario.yaml"
+    params.write_text("vtem_driver_node:\n  ros__parameters:\n    vtem:\n"
+                      "      exhaust_s: 0.05\n      address_convention: offset\n")
+    assert vent.driver_settings(str(params)) == {"exhaust_s": 0.05,
+                                                 "address_convention": "offset"}
+    emu.model.clear_log()
+    assert vent.main(["--host", LOOPBACK, "--port", str(emu.port),
+                      "--params-file", str(params)]) == 0
+    conv = emu.convention
+    log = emu.model.writes()
+    zeroed = {a for w in log for a in range(w.address, w.address + len(w.values))
+              if all(v == 0 for v in w.values)}
+    assert {R.setpoint_address(v, conv) for v in range(16)} <= zeroed
+    assert all(emu.model.status(s).valve_state == R.STATE_OFF for s in range(8))
+    wait_until(lambda: emu.model.actual_mbar(0) < 1.0, what="chambers exhausted")
+
+
+def test_one_shot_vent_that_cannot_connect_says_so_and_exits_1(capsys):
+    from soft_dosmc_ros.drivers.vtem import vent
+
+    with socket_on_loopback() as port:      # a port nobody listens on
+        pass
+    assert vent.main(["--host", LOOPBACK, "--port", str(port), "--attempts", "2",
+                      "--timeout", "0.2"]) == 1
+    assert "vent FAILED" in capsys.readouterr().err
+
+
+def socket_on_loopback():
+    import socket
+
+    class _Free:
+        def __enter__(self):
+            self.sock = socket.socket()
+            self.sock.bind((LOOPBACK, 0))
+            return self.sock.getsockname()[1]
+
+        def __exit__(self, *exc):
+            self.sock.close()
+
+    return _Free()

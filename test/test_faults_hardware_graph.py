@@ -11,12 +11,15 @@ while it injects one fault. Rows tested here:
   script exits non-zero naming the node;
 * SIGTERM of vtem_driver_node: its own shutdown writes the setpoints 0 at once; the script
   exits non-zero naming it;
+* SIGKILL of vtem_driver_node: the script writes the vent itself (every setpoint 0 within 5 s:
+  it notices the death, then starts ``python -m soft_dosmc_ros.drivers.vtem.vent``);
 * the test-only fault hook raising in ik_node's callback: the command stream stops and the
   setpoints reach 0 within 1.5 s (``--emulate`` gives pressure_node's stale vent 0.5 s).
 """
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -45,6 +48,18 @@ def test_dead_node_zeroes_the_setpoints_and_the_script_names_it(node, fault, ros
     assert case.commands > 50 and case.bad_values == 0, case
     assert not case.resumed_after_latch, case
     assert case.script_rc not in (None, 0) and case.script_named, case
+
+
+def test_sigkilled_driver_is_vented_by_the_script(ros_domain, ros_env, tmp_path):
+    """A SIGKILLed vtem_driver_node cannot switch the terminal off, and a VTEM keeps its last
+    setpoints: the script notices the death and writes the vent itself (drivers/vtem/vent.py).
+    Before, the setpoints stayed at their last value for good."""
+    case = _case("vtem_driver_node", "kill", ros_domain, ros_env, tmp_path)
+    assert case.t_safe_s is not None and case.t_safe_s < 5.0, case
+    assert case.bad_values == 0 and not case.resumed_after_latch, case
+    assert case.script_rc not in (None, 0) and case.script_named, case
+    vent_log = Path(case.logs) / "vtem_vent.log"
+    assert vent_log.exists() and "all setpoints 0" in vent_log.read_text(), case
 
 
 def test_exception_in_the_ik_callback_zeroes_the_setpoints(ros_domain, ros_env, tmp_path):
