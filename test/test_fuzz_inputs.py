@@ -15,7 +15,8 @@ Nodes: observer, controller, pressure, ik_node (``pose`` and ``transform`` over 
 and ``rigid_bodies`` through the node's callback in this process, their message packages not
 being installed), sim_plant_node, vtem_driver_node (against the emulator), shape_viz_node
 (best effort depth 1: its counts are checked from above only). Not fuzzed here:
-recorder_node (it records what is on the wire, by design) and ``/clock``.
+recorder_node (it records what is on the wire, by design); ``/clock`` is fuzzed in
+``test_fuzz_clock.py``.
 """
 from __future__ import annotations
 
