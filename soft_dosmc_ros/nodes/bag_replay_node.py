@@ -103,7 +103,7 @@ from ..bags import BagError, open_bag
 from ..bags.errors import bag_error
 from ..core.errors import ConfigError
 from ..core.params import ParamSpec
-from .common import CONTROL_QOS, Diagnostics, MatchGate, SoftArmNode, read_only_except, run_node
+from .common import CONTROL_QOS, Diagnostics, MatchGate, SoftArmNode, run_node
 from .conversions import ns_to_stamp
 from .recorder_node import check_unknown_keys, declare_string_list, message_class
 
@@ -389,8 +389,7 @@ class BagReplayNode(SoftArmNode):
         self.diagnostics = Diagnostics(self)
         # nothing here is applied live: a change is refused with the reason, never accepted
         # and silently ignored
-        self.add_on_set_parameters_callback(read_only_except(self.NODE_NAME,
-                                                             declared=self.has_parameter))
+        self.refuse_live_changes()
         self.diagnostics.add_task(self._diagnose)
 
     def _setup_flow_control(self, p: dict) -> None:

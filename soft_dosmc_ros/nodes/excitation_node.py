@@ -29,7 +29,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ..core.config import Section
 from ..core.params import ParamSpec
-from .common import (OUTPUT_QOS, Diagnostics, SoftArmNode, read_only_except,
+from .common import (OUTPUT_QOS, Diagnostics, SoftArmNode,
                      reject_unknown_groups, run_node)
 from .conversions import float_array
 
@@ -71,7 +71,7 @@ class ExcitationNode(SoftArmNode):
         self.every(1.0 / self.rate_hz, self._tick, name="excitation timer")
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
+        self.refuse_live_changes()
 
     def _tick(self) -> None:
         now = self.get_clock().now().nanoseconds

@@ -66,7 +66,7 @@ from ..core.errors import ConfigError
 from ..core.estimation.configuration import ConfigurationEstimator
 from ..core.model import arm_from_section
 from ..core.simulation.scenario import MOCAP_INPUT_TYPES, MocapInput
-from .common import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
+from .common import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
 from .common import InputRejected, check_stamp, check_values
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns, transform_to_matrix
@@ -243,7 +243,7 @@ class IkNode(SoftArmNode):
         for watch in self.segment_watches:
             self.diagnostics.add_watch(watch)
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
+        self.refuse_live_changes()
         self.get_logger().info(f"mocap input {self.mocap_input} on " + ", ".join(self.pose_topics))
 
     # ------------------------------------------------------------------ inputs

@@ -53,7 +53,7 @@ from sensor_msgs.msg import JointState
 
 from ..core.errors import ConfigError
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
-from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, read_only_except, reject_unknown_groups
+from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
 from .common import InputRejected, check_stamp, read_joint_state
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, stamp_to_ns
@@ -125,7 +125,7 @@ class ObserverNode(SoftArmNode):
         self.diagnostics.add_watch(self.watches["joint_states"])
         self.diagnostics.add_watch(self.watches["control_input"])
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(read_only_except(NODE_NAME, LIVE_PREFIXES))
+        self.refuse_live_changes(LIVE_PREFIXES)
 
     # ------------------------------------------------------------------ inputs
     def _on_input(self, msg: JointState) -> None:

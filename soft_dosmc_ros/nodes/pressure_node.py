@@ -48,7 +48,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ..core.actuation.mapper import PressureMapper
 from ..core.params import ParamSpec
-from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
+from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
 from .common import InputRejected, read_joint_state
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import float_array, stamp_to_ns
@@ -107,7 +107,7 @@ class PressureNode(SoftArmNode):
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add_watch(self.watches["generalized_forces"])
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
+        self.refuse_live_changes()
 
     # ------------------------------------------------------------------ output
     def _publish(self, command: np.ndarray) -> None:

@@ -68,7 +68,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ..bags import BagError, BagWriter
 from ..core.errors import ConfigError
 from ..core.params import ParamSpec
-from .common import Diagnostics, SoftArmNode, read_only_except, run_node
+from .common import Diagnostics, SoftArmNode, run_node
 
 SPECS = (
     ParamSpec("output", "str", "", "bag directory to create"),
@@ -184,8 +184,7 @@ class RecorderNode(SoftArmNode):
         self.diagnostics = Diagnostics(self)
         # nothing here is applied live: a change is refused with the reason, never accepted
         # and silently ignored
-        self.add_on_set_parameters_callback(read_only_except(self.NODE_NAME,
-                                                             declared=self.has_parameter))
+        self.refuse_live_changes()
         self.diagnostics.add_task(self._diagnose)
         self._discover()
         self.every(p["discover_period_s"], self._discover, steady=True, name="discover")

@@ -38,7 +38,7 @@ from sensor_msgs.msg import JointState
 from ..core.config import Section
 from ..core.errors import ConfigError
 from ..core.simulation.reference import load_reference
-from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, read_only_except, reject_unknown_groups
+from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "reference_node"
@@ -91,7 +91,7 @@ class ReferenceNode(SoftArmNode):
         if "clock" in self.watches:
             self.diagnostics.add_watch(self.watches["clock"])
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
+        self.refuse_live_changes()
 
     def _publish_at(self, now_ns: int) -> None:
         if self.last_ns is not None and now_ns < self.last_ns:

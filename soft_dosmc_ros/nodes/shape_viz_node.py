@@ -58,7 +58,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from ..core.errors import ConfigError
 from ..core.params import ParamSpec
 from ..viz import ArmShapes, compose_configuration, pressure_rgba, relative_tip_transforms
-from .common import Diagnostics, SoftArmNode, read_only_except, reject_unknown_groups, run_node
+from .common import Diagnostics, SoftArmNode, reject_unknown_groups, run_node
 from .common import InputRejected, check_command, read_joint_state
 from .conversions import stamp_to_ns, transform_stamped
 
@@ -260,7 +260,7 @@ class ShapeVizNode(SoftArmNode):
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add_watch(self.watches["joint_states"])
         self.diagnostics.add_task(self._diag)
-        self.add_on_set_parameters_callback(read_only_except(NODE_NAME))
+        self.refuse_live_changes()
 
     # ------------------------------------------------------------------ inputs
     def _full_q(self, key: str, msg: JointState) -> Optional[np.ndarray]:

@@ -105,7 +105,7 @@ from ..core.params import ParamSpec
 from ..core.simulation.closed_loop import make_plant
 from ..core.simulation.mocap import MocapEmulator
 from ..core.simulation.scenario import load_scenario
-from .common import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS, Diagnostics, MatchGate, SoftArmNode, read_only_except, run_node
+from .common import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS, Diagnostics, MatchGate, SoftArmNode, run_node
 from .common import InputRejected, check_command
 from .conversions import float_array, joint_state, matrix_to_pose, ns_to_stamp, stamp_to_ns
 
@@ -255,8 +255,7 @@ class SimPlantNode(SoftArmNode):
         self.diagnostics = Diagnostics(self, hardware_id="sim_plant")
         # nothing here is applied live: a change is refused with the reason, never accepted
         # and silently ignored
-        self.add_on_set_parameters_callback(read_only_except(self.NODE_NAME,
-                                                             declared=self.has_parameter))
+        self.refuse_live_changes()
         self.diagnostics.add_watch(self.watches["pressure_command"])
         self.diagnostics.add_task(self._diagnostic_values)
 

@@ -16,7 +16,8 @@ from ...core.config import nest_dotted
 from ...core.errors import ConfigError
 from ...core.params import ParamSpec, parse_params
 from .callbacks import CallbackStats, guarded
-from .parameters import _STRICT_HINT, _ParamGroup, _descriptor, _plain, _ros_default
+from .parameters import (_STRICT_HINT, _ParamGroup, _descriptor, _plain, _ros_default,
+                         read_only_except)
 from .qos import _STEADY, CONTROL_QOS
 from .rejects import InputRejected, Rejects
 from .watch import InputWatch
@@ -285,6 +286,14 @@ class SoftArmNode(Node):
 
     #: process exit status :func:`run_node` returns for this node (set by :meth:`fail`)
     exit_code = 0
+
+    def refuse_live_changes(self, live_prefixes: tuple = ()) -> None:
+        """Refuse, with the reason, every run-time change of a parameter except
+        ``use_sim_time`` and names under ``live_prefixes`` (which the node validates and
+        applies itself). Declarations made after this call still pass (rclpy runs the
+        callback for them too), so a node may install it before its last declaration."""
+        self.add_on_set_parameters_callback(read_only_except(
+            self.get_name(), live_prefixes, declared=self.has_parameter))
 
     def fail(self, message: str, code: int = 1) -> None:
         """A fatal condition: log ``message`` once, stop spinning, exit with ``code``."""
