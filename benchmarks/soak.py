@@ -25,8 +25,8 @@ outside:
 Conditions, printed as "held" or "FAILED": resident memory growth after the first minute
 <= 2 MB per process (``--growth-mb``), file descriptors and threads the same at the end as at
 the first minute, and every reliable topic's bag content equal to what
-was published (stamps identical; counts within one message at the window's edges for the
-unstamped pressure command); the run is then stopped as a supervisor would, with SIGTERM to
+was published (stamped topics: the same set of stamps; unstamped ones: counts within
+``EDGE_TOLERANCE`` messages over the window less 0.5 s at each end); the run is then stopped as a supervisor would, with SIGTERM to
 the script, which must exit 143 with no node left running. Figures: ``OUT/soak_<layout>.png`` (memory per process and latency
 per minute over time) and ``OUT/soak.json``.
 """
@@ -61,6 +61,8 @@ RELIABLE = (("/soft_arm/joint_states", True), ("/soft_arm/reference", True),
             ("/soft_arm/generalized_forces", True), ("/soft_arm/pressure_command", False),
             ("/soft_arm/pressure_measured", False),
             ("/soft_arm/ground_truth/joint_states", True))
+#: unstamped topics: count difference allowed at the window's two edges
+EDGE_TOLERANCE = 3
 NODE_NAMES = ("recorder_node", "reference_node", "pressure_node", "controller_node",
               "observer_node", "ik_node", "chain_container", "sim_plant_node")
 
@@ -189,22 +191,26 @@ def compare_bag(bag_path: Path, counter: Counter, t0: float, t1: float) -> list[
     with counter.lock:
         heard = {t: list(v) for t, v in counter.received.items()}
     for topic, is_stamped in RELIABLE:
-        bag_in = [s for r, s in in_bag[topic] if t0 <= r <= t1]
         ours = [s for r, s in heard[topic] if t0 <= r <= t1]
-        row = {"topic": topic, "bag": len(bag_in), "listener": len(ours)}
         if is_stamped and ours:
-            # the same messages by stamp, away from the window's edges (a message received by
-            # one side just inside and by the other just outside the window is not a loss)
-            lo, hi = sorted(ours)[1], sorted(ours)[-2]
-            a = {s for s in bag_in if lo <= s <= hi}
-            b = {s for s in ours if lo <= s <= hi}
-            row["missing_in_bag"] = len(b - a)
-            row["extra_in_bag"] = len(a - b)
-            row["equal"] = a == b
+            # the same messages by stamp: every stamp this listener received in the window,
+            # against the whole bag (the recorder's receive time, taken by DDS, is earlier
+            # than this listener's callback, so a receive-time window would cut differently)
+            lo, hi = min(ours), max(ours)
+            a = {s for _r, s in in_bag[topic] if lo <= s <= hi}
+            b = set(ours)
+            row = {"topic": topic, "bag": len(a), "listener": len(b),
+                   "missing_in_bag": len(b - a), "extra_in_bag": len(a - b), "equal": a == b}
         else:
-            row["missing_in_bag"] = max(len(ours) - len(bag_in), 0)
-            row["extra_in_bag"] = max(len(bag_in) - len(ours), 0)
-            row["equal"] = abs(len(ours) - len(bag_in)) <= 1
+            # unstamped: counts inside the window trimmed by 0.5 s at both ends; a few
+            # messages straddle each edge by the listener's own callback delay
+            lo, hi = t0 + 0.5, t1 - 0.5
+            n_bag = sum(1 for r, _s in in_bag[topic] if lo <= r <= hi)
+            n_ours = sum(1 for r, _s in heard[topic] if lo <= r <= hi)
+            row = {"topic": topic, "bag": n_bag, "listener": n_ours,
+                   "missing_in_bag": max(n_ours - n_bag, 0),
+                   "extra_in_bag": max(n_bag - n_ours, 0),
+                   "equal": abs(n_ours - n_bag) <= EDGE_TOLERANCE}
         rows.append(row)
     return rows
 
