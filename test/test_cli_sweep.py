@@ -269,3 +269,51 @@ def test_pool_workers_get_one_blas_thread_and_the_parent_keeps_its_environment(m
         pool.close(False)
     assert results == [["1", "1"]]
     assert dict(os.environ) == before
+
+
+def test_a_killed_sweep_leaves_no_worker(study, tmp_path):
+    """SIGKILL of the sweep (no handler runs): its pool workers get SIGTERM from the kernel
+    and end, instead of waiting on their queue for good (seen: two 355 MB workers alive two
+    hours after their parent was killed)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "soft_dosmc_ros.cli.main", "sweep", "--scenario", str(study),
+           "--out", str(out), "--samples", "40", "--workers", "2", "--no-progress",
+           "--no-figures"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    deadline = time.monotonic() + 120.0
+    workers: list[int] = []
+    while time.monotonic() < deadline and proc.poll() is None:
+        workers = [pid for pid in _descendants(proc.pid)
+                   if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")]
+        if len(workers) >= 2 and (out / "samples.csv").exists():
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None and len(workers) >= 2, "the sweep ended before the kill"
+    proc.kill()
+    proc.wait(timeout=10)
+
+    def alive() -> list[int]:
+        left = []
+        for pid in workers:
+            try:
+                if "zombie" not in Path(f"/proc/{pid}/status").read_text():
+                    left.append(pid)
+            except FileNotFoundError:
+                pass
+        return left
+
+    end = time.monotonic() + 30.0
+    while alive() and time.monotonic() < end:
+        time.sleep(0.05)
+    left = alive()
+    for pid in left:                       # do not leave them to the next test
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"pool workers {left} outlived the killed sweep"

@@ -73,11 +73,22 @@ def run_sample(base: dict, plan, index: int, bound: float) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------- engines
-def _ignore_interrupts() -> None:
+def _ignore_interrupts(parent_pid: int = 0) -> None:
     """In a pool worker: Ctrl-C reaches the whole process group, but only the parent acts on
     it (it stops submitting and waits for the samples running), so a worker never dies
-    half-way and the pool stays usable for the shutdown."""
+    half-way and the pool stays usable for the shutdown. And a worker ends with its parent
+    (SIGTERM from the kernel, Linux ``prctl(PR_SET_PDEATHSIG)``): a sweep killed outright
+    (SIGKILL, a crash) would otherwise leave its workers waiting on their queue for good."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if parent_pid and os.getppid() != parent_pid:       # it died before the prctl
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 class LocalPool:
@@ -92,7 +103,8 @@ class LocalPool:
     def __init__(self, workers: int) -> None:
         self.pool = ProcessPoolExecutor(max_workers=workers,
                                         mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_ignore_interrupts)
+                                        initializer=_ignore_interrupts,
+                                        initargs=(os.getpid(),))
         self.name = f"local pool of {workers} worker(s)"
 
     def run(self, tasks):
