@@ -170,6 +170,27 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
+def _still_running(pids, timeout_s: float) -> list[int]:
+    """The processes of ``pids`` still alive (zombies count as gone) after waiting up to
+    ``timeout_s`` for all of them to end."""
+    import time
+
+    def alive() -> list[int]:
+        out = []
+        for pid in pids:
+            try:
+                if "zombie" not in Path(f"/proc/{pid}/status").read_text():
+                    out.append(pid)
+            except FileNotFoundError:
+                pass
+        return out
+
+    end = time.monotonic() + timeout_s
+    while alive() and time.monotonic() < end:
+        time.sleep(0.05)
+    return alive()
+
+
 def test_ctrl_c_at_a_terminal_keeps_whole_samples_and_resume_completes(study, tmp_path):
     """A real SIGINT to the command's process group (what Ctrl-C at a terminal sends: the
     CLI and its two pool workers alike) in the middle of a sweep: exit 130, only whole
@@ -215,23 +236,10 @@ def test_ctrl_c_at_a_terminal_keeps_whole_samples_and_resume_completes(study, tm
     assert proc.returncode == 130, stderr
     assert "interrupted" in stderr and "--resume" in stderr
 
-    def left() -> list[str]:
-        alive = []
-        for pid in workers:
-            try:
-                status = Path(f"/proc/{pid}/status").read_text()
-                if "zombie" not in status:
-                    alive.append(Path(f"/proc/{pid}/cmdline").read_text().replace("\0", " "))
-            except FileNotFoundError:
-                pass
-        return alive
-
     # the pool's workers and multiprocessing's resource tracker notice the parent's end
     # through their pipes: give them a moment
-    end = time.monotonic() + 20.0
-    while left() and time.monotonic() < end:
-        time.sleep(0.05)
-    assert not left(), f"left running after the sweep exited: {left()}"
+    left = _still_running(workers, 20.0)
+    assert not left, f"left running after the sweep exited: {left}"
     kept = list(csv.DictReader(csv_path.open(newline="")))
     assert 0 < len(kept) < int(samples) * len(CONTROLLERS)
     per_sample: dict[str, int] = {}
@@ -300,20 +308,7 @@ def test_a_killed_sweep_leaves_no_worker(study, tmp_path):
     proc.kill()
     proc.wait(timeout=10)
 
-    def alive() -> list[int]:
-        left = []
-        for pid in workers:
-            try:
-                if "zombie" not in Path(f"/proc/{pid}/status").read_text():
-                    left.append(pid)
-            except FileNotFoundError:
-                pass
-        return left
-
-    end = time.monotonic() + 30.0
-    while alive() and time.monotonic() < end:
-        time.sleep(0.05)
-    left = alive()
+    left = _still_running(workers, 30.0)
     for pid in left:                       # do not leave them to the next test
         os.kill(pid, signal.SIGKILL)
     assert not left, f"pool workers {left} outlived the killed sweep"
