@@ -159,6 +159,34 @@ def test_guard_watchdog_latches_and_vents():
     assert d.accepted and d.latched and np.all(d.output_pa == 0)
 
 
+def test_guard_command_after_an_unticked_silence_latches_and_is_not_output():
+    """A command that comes after a silence longer than the timeout, with no tick in between
+    (the driver was stopped or starved: its poll timer never ran), is a backlog: the guard
+    latches at that command and outputs zeros, never the command. Before, it was output as
+    fresh and the late tick found the watchdog satisfied."""
+    g = make_guard(max_rate_pa_per_s=math.inf)
+    assert not g.accept(0.0, [1000.0] * 4).latched
+    d = g.accept(0.1, [1500.0] * 4)                # exactly the timeout: still fresh
+    np.testing.assert_array_equal(d.output_pa, 1500.0)
+    assert not d.latched
+    d = g.accept(0.4, [2000.0] * 4)                # 0.3 s of silence, never ticked
+    np.testing.assert_array_equal(d.output_pa, 0)
+    np.testing.assert_array_equal(g.output_pa, 0)
+    assert d.latched and "watchdog" in d.reason and "0.300 s" in d.reason and d.stale
+    # the rest of the queue: latched, not counted again, never output
+    d = g.accept(0.41, [2000.0] * 4)
+    assert d.latched and not d.stale
+    np.testing.assert_array_equal(d.output_pa, 0)
+    np.testing.assert_array_equal(g.tick(0.42).output_pa, 0)
+    # a latch like any other: pressure only after a rearm and the next command
+    assert g.rearm(0.43).ok
+    np.testing.assert_array_equal(g.accept(0.44, [2000.0] * 4).output_pa, 2000.0)
+    # a silence the tick already acted on is not counted as stale at the next command
+    g.tick(0.7)
+    d = g.accept(0.71, [2000.0] * 4)
+    assert d.latched and not d.stale and np.all(d.output_pa == 0)
+
+
 def test_guard_no_watchdog_before_first_command():
     g = make_guard()
     assert not g.tick(100.0).latched
@@ -325,6 +353,27 @@ def test_watchdog_silence_vents_over_the_wire(emu):
     assert emu.model.setpoint_raw(5) == 100
     d = drv.command(t0 + 0.24, [10000.0, float("nan"), 0.0, 0.0])
     assert d.latched and [emu.model.setpoint_raw(v) for v in VALVES] == [0, 0, 0, 0]
+    drv.shutdown()
+
+
+def test_backlog_after_a_silence_without_poll_is_never_written(emu):
+    """The driver stopped between two commands (no poll ran): the first command after the
+    silence vents and latches over the wire instead of being written."""
+    drv = make_driver(emu, watchdog_timeout_s=0.1)
+    drv.start()
+    t0 = time.monotonic()
+    drv.command(t0, [10000.0] * 4)
+    assert [emu.model.setpoint_raw(v) for v in VALVES] == [100] * 4
+    emu.model.clear_log()
+    d = drv.command(t0 + 0.3, [20000.0] * 4)       # injected time: 0.3 s later, no poll
+    assert [emu.model.setpoint_raw(v) for v in VALVES] == [0] * 4
+    assert d.latched and "watchdog" in d.reason and d.stale
+    drv.command(t0 + 0.31, [20000.0] * 4)
+    drv.poll(t0 + 0.32)
+    written = [value for w in emu.model.writes() for value in w.values
+               if w.address in {R.setpoint_address(v, emu.convention) for v in VALVES}]
+    assert written and 200 not in written and set(written) == {0}, written
+    assert drv.diagnostics()["latched_reason"].startswith("watchdog")
     drv.shutdown()
 
 

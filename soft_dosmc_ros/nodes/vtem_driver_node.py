@@ -8,6 +8,15 @@ this node only wires it to ROS:
   every message goes through ``driver.command(t, p)``. The guard clamps to
   ``[0, vtem.max_pressure_mbar]`` and latches (vents: all used setpoints 0) on a non-finite
   value, a wrong length or a jump faster than ``vtem.max_rate_bar_per_s``;
+* stale commands are never applied: a command received more than ``vtem.watchdog_timeout_s``
+  (steady clock) after the previous one latches the watchdog itself and is not written,
+  whether or not the poll timer got to run during the silence. This is the queue of a
+  driver that was stopped or starved (a 300 ms SIGSTOP of this node applied its backlog
+  after SIGCONT when the commands ran before the poll timer, benchmarks/fault_matrix.py).
+  The message has no header stamp, and the DDS source timestamp is not delivered by the
+  EventsExecutor the nodes use (a subscription callback taking message info makes its
+  ``spin_once`` raise ``SystemError``), so the driver's receipts are the clock. Counted as
+  ``rejects.pressure_command.stale``;
 * a steady-clock timer at ``vtem.poll_rate_hz`` calls ``driver.poll(t)`` (watchdog on command
   silence > ``vtem.watchdog_timeout_s``, reconnect with backoff, read-back of the actual
   pressures and slot states) and publishes ``topics.pressure_measured`` (Pa, reliable);
@@ -16,8 +25,9 @@ this node only wires it to ROS:
   never by itself - also after a reconnect or a slot recovery;
 * ``/diagnostics``: state (running / latched / disconnected), latched reason, connection,
   last write age, clamped count, latching commands by reason
-  (``rejects.pressure_command.wrong_length`` / ``non_finite``, ``common.rejects``); ERROR while latched or disconnected. A state change is
-  published at once, not only at the 1 Hz period.
+  (``rejects.pressure_command.wrong_length`` / ``non_finite`` / ``stale``,
+  ``common.rejects``); ERROR while latched or disconnected. A state change is published at
+  once, not only at the 1 Hz period.
 
 Every time that matters for safety is ``time.monotonic()``: ``use_sim_time`` changes message
 stamps only, never the watchdog or the poll timer.
@@ -278,6 +288,11 @@ class VtemDriverNode(SoftArmNode):
         self.commands += 1
         if decision.clamped:
             self.clamped_count += 1
+        if decision.stale:
+            self.reject("pressure_command", InputRejected(
+                "stale", f"received after a silence longer than the watchdog "
+                         f"({self.cfg['watchdog_timeout_s']} s) that no poll had acted on: "
+                         f"not applied, latched"))
         self._note_state()
 
     def _on_poll(self) -> None:

@@ -11,6 +11,14 @@ Rules
   latches a fault.
 * ``tick(t)``: more than ``watchdog_timeout_s`` since the last command latches a fault. The
   watchdog runs from the first command (before any command the output is zero anyway).
+* ``accept(t, p)`` runs the same watchdog check first: a command that arrives after a silence
+  longer than the timeout finds the guard latched and is not output (``stale`` in its
+  decision when this call, not an earlier ``tick``, latched). Such a command was queued
+  while the caller could not run (its process stopped or starved, a callback blocked): the
+  tick that should have vented during the silence never ran, and applying the queue would
+  replay stale commands after the resume. The pressure command carries no stamp
+  (``std_msgs/Float64MultiArray``), so the silence is judged on the caller's steady clock,
+  between receipts.
 * While latched, the output is zero (vent) until :meth:`CommandGuard.rearm` succeeds; rearm
   needs the link up and the last command fresh (or no command ever). After a rearm the output
   stays zero until the next accepted command: pressure never comes back by itself.
@@ -38,6 +46,8 @@ class GuardDecision:
     ``accepted``: the command was valid (``accept`` only; ``tick`` reports False).
     ``latched``/``reason``: fault state after this call, reason of the latch (else None).
     ``clamped``: some channel of this command was outside ``[0, max]`` and was clamped.
+    ``stale``: this command came after a silence longer than the watchdog timeout that no
+    ``tick`` had acted on; this call latched (the watchdog) and the command is not output.
     """
 
     output_pa: np.ndarray
@@ -45,6 +55,7 @@ class GuardDecision:
     latched: bool
     reason: str | None
     clamped: bool = False
+    stale: bool = False
 
 
 @dataclass(frozen=True)
@@ -126,10 +137,10 @@ class CommandGuard:
             "faults": self._faults,
         }
 
-    def _decision(self, accepted: bool, clamped: bool = False) -> GuardDecision:
+    def _decision(self, accepted: bool, clamped: bool = False, stale: bool = False) -> GuardDecision:
         out = self._output.copy()
         out.setflags(write=False)
-        return GuardDecision(out, accepted, self.latched, self._latched_reason, clamped)
+        return GuardDecision(out, accepted, self.latched, self._latched_reason, clamped, stale)
 
     def latch(self, t: float, reason: str) -> GuardDecision:
         """Latch a fault (keeps the first reason if already latched); output zeros."""
@@ -157,6 +168,11 @@ class CommandGuard:
             return self.latch(t, f"command: non-finite time {t}")
         clamped_p = np.clip(p, 0.0, self.max_pressure_pa)
         clamped = bool(np.any(clamped_p != p))
+        # the watchdog first: after a silence no tick acted on, this command is a backlog
+        stale = not self.latched and self._expired(t)
+        if stale:
+            self.latch(t, f"watchdog: no command for {t - self._last_cmd_t:.3f} s "
+                          f"(> {self.watchdog_timeout_s:.3f} s), found at the next command")
         prev_t, prev = self._last_cmd_t, self._last_cmd
         if prev_t is not None:
             dt = t - prev_t
@@ -171,14 +187,16 @@ class CommandGuard:
                                      f"({rate:.1f} Pa/s > max {self.max_rate_pa_per_s:.1f} Pa/s)")
         self._last_cmd_t, self._last_cmd = float(t), clamped_p
         if self.latched:
-            return self._decision(True, clamped)
+            return self._decision(True, clamped, stale)
         self._output = clamped_p.copy()
         return self._decision(True, clamped)
 
+    def _expired(self, t: float) -> bool:
+        return self._last_cmd_t is not None and t - self._last_cmd_t > self.watchdog_timeout_s
+
     def tick(self, t: float) -> GuardDecision:
         """Watchdog check at time ``t``; -> what to send now."""
-        if (not self.latched and self._last_cmd_t is not None
-                and t - self._last_cmd_t > self.watchdog_timeout_s):
+        if not self.latched and self._expired(t):
             return self.latch(t, f"watchdog: no command for {t - self._last_cmd_t:.3f} s "
                                  f"(> {self.watchdog_timeout_s:.3f} s)")
         return self._decision(False)
