@@ -839,3 +839,122 @@ def test_mocap_from_bag_hands_other_topics_to_visit_in_the_same_pass():
             mocap_from_bag(bag, mapping, also=["/not/there"], visit=seen.append)
         with pytest.raises(BagError, match="visit"):
             mocap_from_bag(bag, mapping, also=others)
+
+
+# --------------------------------------------------------------------------- split bags
+
+def test_split_bag_lists_every_file_and_reads_back_in_order(tmp_path):
+    # 300 frames of 10 ms split every 1 s of receive time: files of 100 frames (200 messages)
+    _write_small(tmp_path / "bag", n=300, max_file_duration_s=1.0)
+    bag_dir = tmp_path / "bag"
+    info = yaml.safe_load((bag_dir / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    names = [f"bag_{k}.mcap" for k in range(3)]
+    assert info["relative_file_paths"] == names
+    assert sorted(p.name for p in bag_dir.glob("*.mcap")) == names
+    assert [f["path"] for f in info["files"]] == names
+    assert [f["message_count"] for f in info["files"]] == [200, 200, 200]
+    assert info["message_count"] == 600
+    starts = [f["starting_time"]["nanoseconds_since_epoch"] for f in info["files"]]
+    assert starts == [T0 + 900_000 + k * 100 * PERIOD for k in range(3)]
+    for name in names:  # each file is a complete MCAP with its own schemas and channels
+        with (bag_dir / name).open("rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            assert {c.topic for c in summary.channels.values()} == {
+                "/vrpn_mocap/seg1/pose", "/soft_arm/joint_states"}
+            assert sum(summary.statistics.channel_message_counts.values()) == 200
+            meta = [m for m in reader.iter_metadata() if m.name == "rosbag2"]
+            assert yaml.safe_load(meta[0].metadata["serialized_metadata"])["ros_distro"] == \
+                "jazzy"
+    with open_bag(bag_dir) as bag:
+        assert bag.clean and bag.message_count == 600
+        assert bag.topics["/vrpn_mocap/seg1/pose"].count == 300
+        messages = list(bag.messages())
+        assert [m.recv_ns for m in messages] == sorted(m.recv_ns for m in messages)
+        q = [msg.position[0] for _raw, msg in bag.decoded("/soft_arm/joint_states")]
+        assert q == pytest.approx([0.01 * i for i in range(300)])
+        assert {m.pub_ns - m.recv_ns for m in messages} == {-800_000, -10_000}
+
+
+def test_split_by_size_and_file_count(tmp_path):
+    with BagWriter(tmp_path / "bag", max_file_size=10_000) as bag:
+        h = bag.add_topic("/x", "std_msgs/msg/Float64MultiArray")
+        sizes = []
+        for i in range(100):
+            msg = mf.float64_multi_array(np.full(100, float(i)))
+            sizes.append(len(bag.typestore.serialize_cdr(msg, h.msgtype)))
+            bag.write_message(h, msg, recv_ns=T0 + i * PERIOD)
+    # a file takes messages until its data reaches the limit; the next message opens a file
+    per_file = math.ceil(10_000 / sizes[0])
+    assert len(set(sizes)) == 1 and 10 <= per_file <= 15
+    assert bag.file_count == math.ceil(100 / per_file) and bag.message_count == 100
+    info = yaml.safe_load((tmp_path / "bag" / "metadata.yaml").read_text())
+    counts = [f["message_count"] for f in info["rosbag2_bagfile_information"]["files"]]
+    assert counts[:-1] == [per_file] * (len(counts) - 1) and sum(counts) == 100
+    with open_bag(tmp_path / "bag") as read:
+        values = [msg.data[0] for _raw, msg in read.decoded("/x")]
+    assert values == [float(i) for i in range(100)]
+
+
+def test_killed_split_bag_recovers_every_file_in_numeric_order(tmp_path):
+    # 12 files: a name sort would read bag_10 and bag_11 before bag_2
+    writer = BagWriter(tmp_path / "bag", max_file_duration_s=0.1).open()
+    h = writer.add_topic("/x", "std_msgs/msg/Float64MultiArray")
+    for i in range(115):
+        writer.write_message(h, mf.float64_multi_array([float(i)]), recv_ns=T0 + i * PERIOD)
+    writer.flush()
+    for i in range(115, 118):  # pending in the last file's chunk when the writer "dies"
+        writer.write_message(h, mf.float64_multi_array([float(i)]), recv_ns=T0 + i * PERIOD)
+    assert writer.file_count == 12
+    bag = quiet_open(tmp_path / "bag")
+    with bag:
+        assert not bag.clean and "no MCAP footer in bag_11.mcap" in bag.warnings[0]
+        values = [msg.data[0] for _raw, msg in bag.decoded("/x")]
+    assert values == [float(i) for i in range(115)]
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"max_file_duration_s": -1.0}, "max_file_duration_s: expected seconds >= 0"),
+    ({"max_file_duration_s": math.nan}, "max_file_duration_s: expected seconds >= 0"),
+    ({"max_file_duration_s": math.inf}, "max_file_duration_s: expected seconds >= 0"),
+    ({"max_file_size": -5}, "max_file_size: expected bytes >= 0"),
+])
+def test_split_limits_are_checked(tmp_path, kw, match):
+    with pytest.raises(BagError, match=match):
+        BagWriter(tmp_path / "bag", **kw)
+
+
+def test_splitting_bounds_the_writers_memory(tmp_path):
+    """The MCAP writer keeps an index entry per chunk of its open file, and every flush
+    closes a chunk: a long recording flushed often grows without bound unless it is split
+    (the recorder's soak found 3.3 MB in 10 minutes)."""
+    import gc
+    import tracemalloc
+
+    def growth(name: str, split_s: float) -> float:
+        writer = BagWriter(tmp_path / name, max_file_duration_s=split_s).open()
+        h = writer.add_topic("/x", "std_msgs/msg/Float64MultiArray")
+        data = bytes(writer.typestore.serialize_cdr(mf.float64_multi_array([1.0]),
+                                                    "std_msgs/msg/Float64MultiArray"))
+        tracemalloc.start()
+        try:
+            t = T0
+            for k in range(1500):  # 1500 flushes of 2 messages 10 ms apart
+                for _ in range(2):
+                    t += PERIOD
+                    writer.write_serialized(h, data, recv_ns=t)
+                writer.flush()
+                if k == 100:
+                    gc.collect()
+                    start = tracemalloc.get_traced_memory()[0]
+            gc.collect()
+            return tracemalloc.get_traced_memory()[0] - start
+        finally:
+            tracemalloc.stop()
+            writer.close()
+
+    unsplit = growth("one", 0.0)
+    split = growth("split", 1.0)  # a file per 50 chunks
+    assert unsplit > 500_000, unsplit  # ~0.5 kB a chunk of one channel
+    # what stays with splitting: at most one file's index (50 chunks) and a line per file
+    assert split < 0.2 * unsplit, (split, unsplit)

@@ -17,6 +17,7 @@ import warnings
 
 import numpy as np
 import pytest
+import yaml
 
 import ros_harness
 
@@ -96,7 +97,9 @@ def test_replay_then_record_round_trip(tmp_path, start_node, listener):
 
     source = mocap_and_joints_bag(tmp_path / "source")
     recorded = tmp_path / "recorded"
-    recorder = start_node(REC, name=REC, params=rec_params(recorded, [MOCAP, JOINTS]))
+    # split into MCAP files of 0.3 s of receive time: the 1 s replay spans at least 3 of them
+    recorder = start_node(REC, name=REC, params=rec_params(recorded, [MOCAP, JOINTS],
+                                                           max_bag_duration_s=0.3))
 
     listener.subscribe(MOCAP, PoseStamped, best_effort())
     listener.subscribe(JOINTS, JointState, reliable())
@@ -124,6 +127,9 @@ def test_replay_then_record_round_trip(tmp_path, start_node, listener):
     assert recorder.stop(signal.SIGINT, timeout=10) == 0, recorder.tail()
     assert "RECORDER CLOSED" in recorder.log()
 
+    files = yaml.safe_load((recorded / "metadata.yaml").read_text())[
+        "rosbag2_bagfile_information"]["relative_file_paths"]
+    assert len(files) >= 3 and files == [f"recorded_{k}.mcap" for k in range(len(files))]
     with quiet_open(source) as original, open_bag(recorded) as copy:
         assert copy.clean and not copy.warnings
         assert copy.topics[MOCAP].reliability == "best_effort"

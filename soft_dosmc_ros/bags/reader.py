@@ -503,6 +503,15 @@ class Bag:
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
+def _split_order(path: Path) -> tuple[str, int, str]:
+    """Sort key of a bag's storage files: ``run_2.mcap`` before ``run_10.mcap`` (the index
+    ``ros2 bag record`` appends to each split file), other names by name."""
+    stem, _, number = path.stem.rpartition("_")
+    if stem and number.isdigit():
+        return (stem, int(number), path.name)
+    return (path.stem, -1, path.name)
+
+
 def _storage_files(bag: Path, directory: Path) -> tuple[str | None, list[Path], dict[str, Any]]:
     """Storage id, files and parsed metadata (``{}`` if metadata.yaml is missing)."""
     meta_path = directory / "metadata.yaml"
@@ -516,8 +525,8 @@ def _storage_files(bag: Path, directory: Path) -> tuple[str | None, list[Path], 
             raise bag_error(bag, f"metadata.yaml is corrupt: {type(err).__name__}: "
                                  f"{err}") from err
         return storage, files, info
-    mcaps = sorted(directory.glob("*.mcap"))
-    db3s = sorted(directory.glob("*.db3"))
+    mcaps = sorted(directory.glob("*.mcap"), key=_split_order)
+    db3s = sorted(directory.glob("*.db3"), key=_split_order)
     if mcaps:
         return "mcap", mcaps, {}
     if db3s:

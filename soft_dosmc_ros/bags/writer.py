@@ -14,7 +14,14 @@ storage (built on the ``mcap`` library's writer) into it:
   ``publish_time``. :meth:`BagWriter.write_serialized` takes both.
 - channel metadata: ``offered_qos_profiles`` (as rosbags writes it) plus ``topic_type_hash``
   (as rosbag2 on Jazzy writes it).
-- file name ``<bag>_0.mcap`` as ``ros2 bag record`` names the first file.
+- file names ``<bag>_0.mcap``, ``<bag>_1.mcap``, ... as ``ros2 bag record`` names them, and
+  splitting like its ``--max-bag-duration`` / ``--max-bag-size``: with ``max_file_duration_s``
+  or ``max_file_size`` the writer finishes the current file (summary, footer) before a message
+  that would exceed the limit and starts the next one, repeating schemas and channels;
+  ``metadata.yaml`` lists every file. Besides bounding each file, this bounds the writer's
+  memory: the MCAP writer keeps one chunk-index entry (about 1.3 kB) per chunk of the open
+  file until it is finished, so an unsplit recording flushed 4 times a second grows by about
+  0.37 MB a minute.
 - crash safety: messages are buffered in a chunk of ``chunk_size`` bytes; a killed process
   loses at most the pending chunk (rosbags' own storage keeps 1 MiB chunks and writes the
   schemas inside the first chunk). :meth:`BagWriter.flush` closes the pending chunk on demand.
@@ -71,6 +78,7 @@ DEFAULT_CHUNK_SIZE = 256 * 1024
 """Bytes buffered before a chunk is written; a killed writer loses at most this much."""
 
 _MAX_NS = 2**64 - 1
+_NEVER = 2**64  # above every uint64 time and size: "no split"
 _INFINITE = QosTime(9223372036, 854775807)  # rmw "infinite" duration as rosbag2 dumps it
 _BAG_FILE_SUFFIXES = (".mcap", ".db3", ".db3-shm", ".db3-wal", ".zstd", ".yaml", ".tmp")
 
@@ -122,40 +130,72 @@ def _yaml() -> YAML:
 
 
 class _McapStorage:
-    """rosbags storage plugin (its ``StorageWriter`` protocol) on the ``mcap`` library."""
+    """rosbags storage plugin (its ``StorageWriter`` protocol) on the ``mcap`` library.
+
+    Holds one open MCAP file at a time; :meth:`split` finishes it and opens the next one with
+    the same schemas and channels (and therefore the same ids)."""
 
     def __init__(self, bag_dir: Path, chunk_size: int, ros_distro: str) -> None:
-        self.path = bag_dir / f"{bag_dir.name}_0.mcap"
+        self.bag_dir = bag_dir
+        self.chunk_size = chunk_size
         self.ros_distro = ros_distro
-        self._file = self.path.open("xb")
-        self._mcap = _McapLibWriter(
-            self._file, chunk_size=chunk_size, compression=CompressionType.NONE
-        )
-        self._mcap.start(profile="ros2", library=_LIBRARY)
-        self.add_message = self._mcap.add_message  # bound once: hot path
+        self.paths: list[Path] = []
+        self.file_infos: list[dict[str, Any]] = []  # metadata.yaml ``files`` entries, set at close
+        self._schemas: list[tuple[str, str, bytes]] = []
+        self._channels: list[tuple[int, dict[str, Any]]] = []
         self._schema_ids: dict[str, int] = {}
         self.channel_ids: dict[int, int] = {}
+        self._open_file()
+
+    def _open_file(self) -> None:
+        path = self.bag_dir / f"{self.bag_dir.name}_{len(self.paths)}.mcap"
+        self._file = path.open("xb")
+        self._mcap = _McapLibWriter(
+            self._file, chunk_size=self.chunk_size, compression=CompressionType.NONE
+        )
+        self._mcap.start(profile="ros2", library=_LIBRARY)
+        for name, encoding, data in self._schemas:
+            schema_id = self._mcap.register_schema(name=name, encoding=encoding, data=data)
+            self._same_id("schema", name, self._schema_ids[name], schema_id)
+        for connection_id, channel in self._channels:
+            channel_id = self._mcap.register_channel(**channel)
+            self._same_id("channel", channel["topic"], self.channel_ids[connection_id],
+                          channel_id)
+        self.add_message = self._mcap.add_message  # bound once per file: hot path
+        self.path = path
+        self.paths.append(path)
+
+    @staticmethod
+    def _same_id(kind: str, name: str, before: int, now: int) -> None:
+        # TopicHandles keep the channel id of the first file: a split must not renumber
+        if before != now:
+            msg = f"{kind} {name!r} got id {now} in the next file, {before} in the first"
+            raise WriterError(msg)
 
     # rosbags StorageWriter protocol --------------------------------------------------------
     def add_msgtype(self, connection: Connection) -> None:
         encoding = "ros2msg" if connection.msgdef.format == MessageDefinitionFormat.MSG else (
             "ros2idl"
         )
+        data = connection.msgdef.data.encode()
         self._schema_ids[connection.msgtype] = self._mcap.register_schema(
-            name=connection.msgtype, encoding=encoding, data=connection.msgdef.data.encode()
+            name=connection.msgtype, encoding=encoding, data=data
         )
+        self._schemas.append((connection.msgtype, encoding, data))
 
     def add_connection(self, connection: Connection, offered_qos_profiles: str) -> None:
         ext = connection.ext
-        self.channel_ids[connection.id] = self._mcap.register_channel(
-            topic=connection.topic,
-            message_encoding=getattr(ext, "serialization_format", "cdr"),
-            schema_id=self._schema_ids[connection.msgtype],
-            metadata={
+        channel = {
+            "topic": connection.topic,
+            "message_encoding": getattr(ext, "serialization_format", "cdr"),
+            "schema_id": self._schema_ids[connection.msgtype],
+            "metadata": {
                 "offered_qos_profiles": offered_qos_profiles,
                 "topic_type_hash": connection.digest,
             },
-        )
+        }
+        self.channel_ids[connection.id] = self._mcap.register_channel(**channel)
+        self._channels.append((connection.id, channel))
 
     def write(self, connection: Connection, timestamp: int, data: bytes | memoryview) -> None:
         self.add_message(self.channel_ids[connection.id], timestamp, bytes(data), timestamp)
@@ -163,8 +203,13 @@ class _McapStorage:
     def flush(self) -> None:
         self._mcap.flush()
 
-    def close(self, version: int, metadata: str) -> None:  # noqa: ARG002 - protocol signature
-        info = _yaml().load(metadata) or {}
+    def split(self, metadata: dict[str, Any]) -> None:
+        """Finish the open file (its ``rosbag2`` metadata record: ``metadata``) and open the
+        next one."""
+        self._finish_file(metadata)
+        self._open_file()
+
+    def _finish_file(self, info: dict[str, Any]) -> None:
         info["ros_distro"] = self.ros_distro
         text = StringIO()
         _yaml().dump(info, text)
@@ -172,18 +217,38 @@ class _McapStorage:
         self._mcap.finish()
         self._file.close()
 
+    def close(self, version: int, metadata: str) -> None:  # noqa: ARG002 - protocol signature
+        info = _yaml().load(metadata) or {}
+        if self.file_infos:
+            info["relative_file_paths"] = [f["path"] for f in self.file_infos]
+            info["files"] = self.file_infos
+        self._finish_file(info)
+
     def abort(self) -> None:
         self._file.close()
 
 
 class _JazzyWriter(Writer):
-    """rosbags ``Writer`` (version 9, MCAP) with :class:`_McapStorage` and both timestamps."""
+    """rosbags ``Writer`` (version 9, MCAP) with :class:`_McapStorage`, both timestamps and
+    file splitting (``max_duration_ns`` / ``max_bytes``; 0 = never)."""
 
-    def __init__(self, path: Path, *, chunk_size: int, ros_distro: str) -> None:
+    def __init__(self, path: Path, *, chunk_size: int, ros_distro: str,
+                 max_duration_ns: int = 0, max_bytes: int = 0) -> None:
         super().__init__(path, version=9, storage_plugin=StoragePlugin.MCAP)
         self._chunk_size = chunk_size
         self._ros_distro = ros_distro
+        self._max_duration_ns = max_duration_ns
+        self._max_bytes = max_bytes if max_bytes > 0 else _NEVER
         self.mcap: _McapStorage | None = None
+        self.closed_files: list[dict[str, Any]] = []
+        self._start_file_stats()
+
+    def _start_file_stats(self) -> None:
+        self._file_count = 0
+        self._file_bytes = 0
+        self._file_min = _NEVER
+        self._file_max = 0
+        self._split_at = _NEVER  # set by the file's first message
 
     def open(self) -> None:
         try:
@@ -197,19 +262,62 @@ class _JazzyWriter(Writer):
     def write_pair(
         self, connection: Connection, channel: int, recv_ns: int, pub_ns: int, data: bytes
     ) -> None:
-        """Write one message; keeps the counters rosbags uses for ``metadata.yaml``."""
+        """Write one message (into the next file if this one is full); keeps the counters
+        rosbags uses for ``metadata.yaml``."""
+        if recv_ns >= self._split_at or self._file_bytes >= self._max_bytes:
+            self._split()
         self.mcap.add_message(channel, recv_ns, data, pub_ns)  # type: ignore[union-attr]
         self.counts[connection.id] += 1
         if recv_ns < self.min_timestamp:
             self.min_timestamp = recv_ns
         if recv_ns > self.max_timestamp:
             self.max_timestamp = recv_ns
+        if not self._file_count and self._max_duration_ns:
+            self._split_at = recv_ns + self._max_duration_ns
+        self._file_count += 1
+        self._file_bytes += len(data)
+        if recv_ns < self._file_min:
+            self._file_min = recv_ns
+        if recv_ns > self._file_max:
+            self._file_max = recv_ns
+
+    def _file_info(self) -> dict[str, Any]:
+        start = self._file_min if self._file_count else 0
+        return {
+            "path": self.mcap.path.name,  # type: ignore[union-attr]
+            "starting_time": {"nanoseconds_since_epoch": start},
+            "duration": {"nanoseconds": max(0, self._file_max - start)},
+            "message_count": self._file_count,
+        }
+
+    def _split(self) -> None:
+        info = self._file_info()
+        self.closed_files.append(info)
+        self.mcap.split({  # type: ignore[union-attr]
+            "version": self.version,
+            "storage_identifier": "mcap",
+            "relative_file_paths": [f["path"] for f in self.closed_files],
+            "files": list(self.closed_files),
+        })
+        self._start_file_stats()
+
+    @property
+    def file_count(self) -> int:
+        """Storage files written so far, the open one included."""
+        return len(self.mcap.paths) if self.mcap is not None else 0
 
     def close(self) -> None:
+        files = [*self.closed_files, self._file_info()]
+        if self.mcap is not None and len(files) > 1:
+            self.mcap.file_infos = files
         super().close()
         yaml = _yaml()
         meta = yaml.load(self.metapath.read_text("utf8"))
-        meta["rosbag2_bagfile_information"]["ros_distro"] = self._ros_distro
+        info = meta["rosbag2_bagfile_information"]
+        info["ros_distro"] = self._ros_distro
+        if len(files) > 1:
+            info["relative_file_paths"] = [f["path"] for f in files]
+            info["files"] = files
         text = StringIO()
         yaml.dump(meta, text)
         tmp = self.metapath.with_suffix(".yaml.tmp")
@@ -259,6 +367,10 @@ class BagWriter:
     Timestamps are integer nanoseconds; ``pub_ns=None`` records the receive time as the
     publish time.
 
+    ``max_file_duration_s`` (receive time) and ``max_file_size`` (bytes of message data)
+    split the bag into several MCAP files as ``ros2 bag record --max-bag-duration /
+    --max-bag-size`` does; 0 (the default) writes one file.
+
     Leaving the ``with`` block through an exception still finishes the file (index, footer,
     ``metadata.yaml``) so that what was recorded stays readable; the exception propagates.
     """
@@ -271,6 +383,8 @@ class BagWriter:
         typestore: Typestore | None = None,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         ros_distro: str = JAZZY_DISTRO,
+        max_file_duration_s: float = 0.0,
+        max_file_size: int = 0,
     ) -> None:
         self.path = Path(path)
         self.overwrite = overwrite
@@ -282,8 +396,19 @@ class BagWriter:
         self._handles: dict[str, TopicHandle] = {}
         self._closed = False
         self._final_count = 0
+        self._final_files = 0
         if self.chunk_size <= 0:
             msg = f"chunk_size: expected a positive number of bytes, got {chunk_size!r}"
+            raise bag_error(self.path, msg)
+        duration = float(max_file_duration_s)
+        if not (duration >= 0.0 and duration < 1e9):  # also refuses NaN and inf
+            msg = (f"max_file_duration_s: expected seconds >= 0 (0: one file), got "
+                   f"{max_file_duration_s!r}")
+            raise bag_error(self.path, msg)
+        self.max_file_duration_ns = round(duration * 1e9)
+        self.max_file_size = int(max_file_size)
+        if self.max_file_size < 0:
+            msg = f"max_file_size: expected bytes >= 0 (0: one file), got {max_file_size!r}"
             raise bag_error(self.path, msg)
         self._check_target()
 
@@ -310,7 +435,9 @@ class BagWriter:
             if self.path.exists():
                 shutil.rmtree(self.path)
             writer = _JazzyWriter(self.path, chunk_size=self.chunk_size,
-                                  ros_distro=self.ros_distro)
+                                  ros_distro=self.ros_distro,
+                                  max_duration_ns=self.max_file_duration_ns,
+                                  max_bytes=self.max_file_size)
             writer.open()
         except (OSError, WriterError) as err:
             raise bag_error(self.path, f"cannot create bag: {err}") from err
@@ -324,6 +451,7 @@ class BagWriter:
         if writer is None:
             return
         self._final_count = sum(writer.counts.values())
+        self._final_files = writer.file_count
         try:
             writer.close()
         except Exception as err:
@@ -448,6 +576,12 @@ class BagWriter:
         topic = getattr(handle, "topic", None)
         raise bag_error(self.path, f"{handle!r} was not returned by add_topic of this writer",
                         topic=topic)
+
+    @property
+    def file_count(self) -> int:
+        """MCAP files of the bag so far (the open one included)."""
+        writer = self._writer
+        return self._final_files if writer is None else writer.file_count
 
     @property
     def message_count(self) -> int:

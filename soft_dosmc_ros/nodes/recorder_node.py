@@ -46,9 +46,16 @@ Parameters (``recorder_node`` section or ``/**``):
                                        messages per topic) the recorder may fall behind
                                        before DDS drops the oldest (10 s at 100 Hz)
     recorder.chunk_size_kib      256   MCAP chunk size (a chunk is also closed at each flush)
+    recorder.max_bag_duration_s  60    split: a new MCAP file (``<bag>_1.mcap``, ...) after
+                                       this much receive time, as ``ros2 bag record
+                                       --max-bag-duration``; 0 = one file. Splitting bounds
+                                       the recorder's memory: the MCAP writer keeps ~1.3 kB
+                                       of index per flushed chunk of the open file (0.37 MB a
+                                       minute at the default flush period)
+    recorder.max_bag_size_mib    0     split after this much message data as well; 0 = off
 
 Diagnostics (``/diagnostics``, 1 Hz): ``<topic>.messages``, ``<topic>.bytes``, totals,
-``flush_age_s``, ``flushed_messages``, the topics still waiting for a publisher.
+``flush_age_s``, ``flushed_messages``, ``files``, the topics still waiting for a publisher.
 
 Run: ``python -m soft_dosmc_ros.nodes.recorder_node --ros-args -p recorder.output:=/tmp/run1
 -p "recorder.topics:=[/vrpn_mocap/seg1/pose, /soft_arm/joint_states]"``.
@@ -79,6 +86,12 @@ SPECS = (
     ParamSpec("queue_depth", "int", 1000, "KEEP_LAST depth of each subscription", low=1,
               high=100000),
     ParamSpec("chunk_size_kib", "int", 256, "MCAP chunk size [KiB]", low=1, high=1 << 20),
+    ParamSpec("max_bag_duration_s", "float", 60.0,
+              "start a new MCAP file after this much receive time [s]; 0: one file",
+              low=0.0, high=1e6),
+    ParamSpec("max_bag_size_mib", "float", 0.0,
+              "start a new MCAP file after this much message data [MiB]; 0: no limit",
+              low=0.0, high=1e6),
 )
 LISTS = ("topics",)
 
@@ -167,7 +180,9 @@ class RecorderNode(SoftArmNode):
         self._depth = p["queue_depth"]
         self._with_info = executor_passes_message_info()
         self._writer = BagWriter(self._output, overwrite=p["overwrite"],
-                                 chunk_size=p["chunk_size_kib"] * 1024)
+                                 chunk_size=p["chunk_size_kib"] * 1024,
+                                 max_file_duration_s=p["max_bag_duration_s"],
+                                 max_file_size=round(p["max_bag_size_mib"] * (1 << 20)))
         self._writer.open()
         self._stats: dict[str, _TopicStats] = {}
         self._subs: dict[str, Any] = {}
@@ -346,6 +361,7 @@ class RecorderNode(SoftArmNode):
         values["bytes"] = total_bytes
         values["flushed_messages"] = self._flushed_messages
         values["flush_age_s"] = f"{time.monotonic() - self._last_flush:.3f}"
+        values["files"] = str(self._writer.file_count)
         values["output"] = str(self._output)
         level, message = Diagnostics.OK, ""
         missing = [t for t in self._topics if t not in self._subs]
