@@ -57,6 +57,24 @@ tick in one call, ``dosmc_step_box``, when ``saturate`` is the clip of a box
 
 Stability conditions from the paper checked on parsing: ``0.5 < nu < 1``, ``0 < rho < 1``,
 ``hbar1 > 1/2`` (``hbar1_bar = 2 hbar1 - 1 > 0`` in (19)), all other gains positive.
+
+The reaching-gain rule ``kappa1: "auto"`` (issue 14)
+----------------------------------------------------
+``kappa1 = KAPPA1_PER_WN * wn = 2 wn`` on every coordinate, with ``wn`` the largest natural
+frequency of the controlled model's elastic part at ``q = 0``, ``sqrt(max eig(B(0)^-1 K))``
+(:func:`bending_frequency`). Why: law (15) cancels the drift ``F`` (the elastic force among
+it) at the sample and holds its command for the control period ``h``; with ``wn h`` of order
+one (1.35 on the experiment's model at 100 Hz) the elastic force changes within the hold by as
+much as the law's whole reaching demand, so part of the bending mode acts uncancelled. On the
+error, the linear reaching term ``kappa1 s = kappa1 ed + kappa1 alpha e`` is then the damping of
+that mode: ``e'' + (kappa1 + alpha) e' + (wn^2 + kappa1 alpha) e = ...`` when none of it is
+cancelled, which ``kappa1 = 2 wn`` makes critically damped (``alpha`` only adds damping). The
+paper's own simulation gains sit at this scale (5.4 against ``wn`` 8.2 and 17 rad/s of its
+one- and two-segment arms); its experiment reused them on an arm with ``wn`` 135 rad/s. The
+rule needs the loop to resolve the mode: it is refused when ``wn h >= pi`` (the mode aliases),
+and on a model without stiffness. The gains are resolved once, from the nominal model and the
+control period, by :func:`resolve_gain_rules` (``DosmcGains.from_mapping(..., model=, dt=)``);
+``"auto"`` without a model is refused, naming the parameter.
 """
 from __future__ import annotations
 
@@ -64,6 +82,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
+import scipy.linalg
 
 from ..errors import ConfigError
 from ..params import ParamSpec, parse_params
@@ -89,7 +108,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("delta", "float", 0.01, "Half-width delta of the C1 blend of s_nu near e = 0, "
               "in units of q; paper 0.01", low=0.0, high=1e3, positive=True),
     ParamSpec("kappa1", "vector", 5.4, "Linear reaching gain kappa1 of (15), 1/s (per "
-              "coordinate); paper sim 5.4, exp diag(5.1, 4.7)", low=0.0, high=1e4,
+              "coordinate); paper sim 5.4, exp diag(5.1, 4.7); offline also \"auto\": 2 wn, "
+              "wn = sqrt(max eig(B^-1 K)) of the model at q = 0", low=0.0, high=1e4,
               positive=True),
     ParamSpec("kappa2", "vector", 1.7, "Power reaching gain kappa2 of (15) (per coordinate); "
               "paper sim diag(1.7, 1.3, 1.1, 2.3, 2.5, 2.0), exp diag(2.3, 3.0)",
@@ -125,6 +145,54 @@ PAPER_EXPERIMENT = {
 #: Floor on |e| in ``|e|^(nu-1)`` (only reached on the s_bar = 0 branch, where ed ~ 0 too).
 _E_FLOOR = K.E_FLOOR
 
+#: ``kappa1: "auto"``: kappa1 = KAPPA1_PER_WN * wn (module doc: critical damping of the
+#: bending mode that the hold leaves uncancelled, ``kappa1 + alpha >= 2 wn``)
+KAPPA1_AUTO = "auto"
+KAPPA1_PER_WN = 2.0
+
+
+def bending_frequency(model) -> float:
+    """``wn = sqrt(max eig(B(0)^-1 K))`` of ``model`` (an ``Arm``: ``mass_matrix(q)`` and the
+    stiffness diagonal ``K``) at ``q = 0``, in rad/s: the generalized symmetric eigenproblem
+    ``K v = lambda B v``, solved without inverting ``B``."""
+    n = int(model.n)
+    B = np.asarray(model.mass_matrix(np.zeros(n)), dtype=float)
+    stiffness = np.diag(np.asarray(model.K, dtype=float))
+    lam = scipy.linalg.eigh(stiffness, B, eigvals_only=True)
+    top = float(np.max(lam))
+    if not (np.isfinite(top) and top > 0.0):
+        raise ConfigError(f"{PREFIX}kappa1: \"auto\" needs a model with stiffness (largest "
+                          f"eig(B^-1 K) at q = 0 is {top!r})")
+    return float(np.sqrt(top))
+
+
+def resolve_gain_rules(mapping: Mapping[str, Any] | None, model=None, dt: float | None = None,
+                       *, prefix: str = PREFIX) -> dict:
+    """A copy of the gains ``mapping`` with ``kappa1: "auto"`` replaced by its value
+    ``KAPPA1_PER_WN * bending_frequency(model)`` (module doc); numbers pass unchanged. ``dt``
+    is the control period: the rule is refused when ``wn dt >= pi``."""
+    out = dict(mapping or {})
+    value = out.get("kappa1")
+    if not isinstance(value, str):
+        return out
+    key = prefix + "kappa1"
+    if value != KAPPA1_AUTO:
+        raise ConfigError(f"{key}: expected a list of floats or \"{KAPPA1_AUTO}\", got {value!r}")
+    if model is None or dt is None:
+        raise ConfigError(f"{key}: \"{KAPPA1_AUTO}\" is derived from the model and the control "
+                          f"period; the gains were built without them (make_gains(..., model=, "
+                          f"dt=))")
+    dt = float(dt)
+    if not (np.isfinite(dt) and dt > 0.0):
+        raise ConfigError(f"{key}: \"{KAPPA1_AUTO}\" needs a positive control period, got {dt!r}")
+    wn = bending_frequency(model)
+    if wn * dt >= np.pi:
+        raise ConfigError(f"{key}: \"{KAPPA1_AUTO}\" needs a loop that resolves the model's "
+                          f"bending mode (wn h < pi); got wn = {wn:.4g} rad/s, h = {dt:.4g} s, "
+                          f"wn h = {wn * dt:.3g}")
+    out["kappa1"] = KAPPA1_PER_WN * wn
+    return out
+
 
 @dataclass(frozen=True)
 class DosmcGains:
@@ -158,10 +226,16 @@ class DosmcGains:
 
     @classmethod
     def from_mapping(cls, mapping: Mapping[str, Any] | None, n: int, *,
-                     prefix: str = PREFIX) -> "DosmcGains":
-        """Parse and check a gains mapping (missing keys take defaults, unknown keys fail)."""
+                     prefix: str = PREFIX, model=None, dt: float | None = None) -> "DosmcGains":
+        """Parse and check a gains mapping (missing keys take defaults, unknown keys fail).
+        ``kappa1: "auto"`` is resolved from ``model`` (the law's nominal ``Arm``) and the
+        control period ``dt`` (:func:`resolve_gain_rules`)."""
         if int(n) < 1:
             raise ConfigError(f"{prefix}n: expected at least one coordinate, got {n}")
+        if model is not None and int(model.n) != int(n):
+            raise ConfigError(f"{prefix}model: expected a model with n={int(n)} coordinates, "
+                              f"got n={int(model.n)}")
+        mapping = resolve_gain_rules(mapping, model, dt, prefix=prefix)
         v = parse_params(PARAMS, mapping, size=int(n), prefix=prefix)
         if not 0.5 < v["nu"] < 1.0:
             raise ConfigError(f"{prefix}nu: expected a value in (0.5, 1), got {v['nu']!r}")

@@ -14,10 +14,14 @@ GAIN_SECTIONS = {"dosmc": ("dosmc", DOSMC_PARAMS), "dosmc_nosat": ("dosmc", DOSM
                  "gc_pid": ("gc_pid", GC_PID_PARAMS), "ismc": ("ismc", ISMC_PARAMS)}
 
 
-def make_gains(name: str, mapping: Mapping[str, Any] | None, n: int):
-    """Validated gains of law ``name`` (``dosmc_nosat`` shares the ``dosmc`` gains)."""
+def make_gains(name: str, mapping: Mapping[str, Any] | None, n: int, *, model=None,
+               dt: float | None = None):
+    """Validated gains of law ``name`` (``dosmc_nosat`` shares the ``dosmc`` gains).
+    ``model`` (the law's nominal ``Arm``) and ``dt`` (the control period) resolve the gain
+    rules (``dosmc.kappa1: "auto"``, :func:`.dosmc.resolve_gain_rules`); without them a rule
+    is refused, naming the parameter."""
     if name in ("dosmc", "dosmc_nosat"):
-        return DosmcGains.from_mapping(mapping, n)
+        return DosmcGains.from_mapping(mapping, n, model=model, dt=dt)
     if name == "gc_pid":
         return GcPidGains.from_mapping(mapping, n)
     if name == "ismc":
