@@ -24,6 +24,14 @@ time for this arm). Groups:
 - the two readings of the saturation law (16) where the command saturates;
 - the one-segment simulation (``paper_sim_1seg.yaml``) with the observer scaled.
 
+``--gain-rule`` prints only the study of DOSMC's reaching-gain rule ``kappa1: "auto"``
+(``kappa1 = 2 wn``, ``core.control.dosmc.resolve_gain_rules``; the overlay
+``config/overlays/paper_experiment_auto.yaml``): the experiment with the file's gains and
+with the rule (and the rule's constant halved and doubled), DOSMC with and without (16) and
+both baselines, per step in both bands, the saturation fraction within 1 s of the 8 s switch
+and max |zeta| there; the same on a mismatched true arm (mass x1.2, stiffness x0.8) and on
+the one-segment simulation, nominal and mismatched (a second arm: ``wn`` 8.2 rad/s at 500 Hz).
+
 Figures (written by this script): ``experiment_study_paper_style.png`` (configuration and
 the four pressures per controller as in the paper's Figs. 7-10, DOSMC's observer output
 and ``zeta``), ``experiment_study_mechanism.png`` (the response with the loop rate and the
@@ -36,6 +44,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -46,12 +55,15 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from soft_dosmc_ros.core.control.dosmc import (KAPPA1_PER_WN, bending_frequency,  # noqa: E402
+                                               resolve_gain_rules)
 from soft_dosmc_ros.core.simulation import closed_loop  # noqa: E402
 from soft_dosmc_ros.core.simulation.closed_loop import run_closed_loop  # noqa: E402
 from soft_dosmc_ros.core.simulation.metrics import metrics_of_run  # noqa: E402
 from soft_dosmc_ros.core.simulation.scenario import load_scenario  # noqa: E402
 
 EXPERIMENT = ROOT / "config" / "paper_experiment.yaml"
+AUTO_OVERLAY = ROOT / "config" / "overlays" / "paper_experiment_auto.yaml"
 ONE_SEGMENT = ROOT / "config" / "paper_sim_1seg.yaml"
 CAD_AREA_M2 = 210e-6
 PAPER_K1, PAPER_K2 = 9.4, 5.6
@@ -250,6 +262,111 @@ def run_row(document: dict, group: str, label: str, overrides: dict, controllers
     return rows
 
 
+# ----------------------------------------------------------------------------- gain rule
+MISMATCH = {PLANT + "scale.mass": 1.2, PLANT + "scale.stiffness": 0.8}
+RULE = {"controller_node.dosmc.kappa1": "auto"}
+BOTH_DOSMC = ("dosmc", "dosmc_nosat")
+
+# (scenario file, run label, overrides, controllers, factor on the rule's kappa1 or None)
+GAIN_RULE_STUDY = [
+    (EXPERIMENT, "experiment, file gains (kappa1 5.1 / 4.7)", {}, ALL, None),
+    (EXPERIMENT, "experiment, rule kappa1 = 2 wn", RULE, BOTH_DOSMC, 1.0),
+    (EXPERIMENT, "experiment, kappa1 = 1 wn (rule / 2)", RULE, ("dosmc",), 0.5),
+    (EXPERIMENT, "experiment, kappa1 = 4 wn (rule x 2)", RULE, ("dosmc",), 2.0),
+    (EXPERIMENT, "experiment, mismatched plant, file gains", MISMATCH, ALL, None),
+    (EXPERIMENT, "experiment, mismatched plant, rule", {**MISMATCH, **RULE}, BOTH_DOSMC, 1.0),
+    (ONE_SEGMENT, "1-segment sim, file gains (kappa1 5.4)", {}, ALL, None),
+    (ONE_SEGMENT, "1-segment sim, rule kappa1 = 2 wn", RULE, BOTH_DOSMC, 1.0),
+    (ONE_SEGMENT, "1-segment sim, mismatched plant, file gains", MISMATCH,
+     ("dosmc", "gc_pid"), None),
+    (ONE_SEGMENT, "1-segment sim, mismatched plant, rule", {**MISMATCH, **RULE}, ("dosmc",), 1.0),
+]
+
+
+def merge(document: dict, overlay: dict) -> dict:
+    """``document`` with the parameter file ``overlay`` laid over it (mappings merged key by
+    key, anything else replaced), as a second ``--params-file`` would."""
+    out = copy.deepcopy(document)
+    for key, value in overlay.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def with_gain_rules(scenario, factor: float = 1.0):
+    """The scenario with its DOSMC gain rules resolved (``resolve_gain_rules``: the offline
+    loop does not pass the model to ``make_gains`` yet), ``kappa1`` times ``factor``."""
+    gains = dict(scenario.gains)
+    dosmc = resolve_gain_rules(gains.get("dosmc"), scenario.controlled, scenario.dt)
+    dosmc["kappa1"] = np.asarray(dosmc["kappa1"], dtype=float) * factor
+    gains["dosmc"] = dosmc
+    return dataclasses.replace(scenario, gains=gains)
+
+
+def window_stats(result, start: float, length: float = 1.0):
+    """Saturation fraction and max |zeta| within ``[start, start + length)``."""
+    s = result.series
+    w = (s["time"] >= start) & (s["time"] < start + length)
+    sat = float(np.mean(np.asarray(s["saturated"], dtype=bool)[w].any(axis=1)))
+    return sat, float(np.nanmax(np.abs(s["zeta"][w])))
+
+
+GAIN_RULE_HEADER = ("| run | controller | kappa1 | 5 % per step s | 2 % per step s | "
+                    "overshoot per step % | rmse | dist. window rmse | saturated | "
+                    "saturated, 1 s from the last switch | max abs zeta there |")
+
+
+def gain_rule_rows():
+    for path, label, overrides, controllers, factor in GAIN_RULE_STUDY:
+        scenario = load_scenario(with_overrides(yaml.safe_load(path.read_text()), overrides))
+        if factor is not None:
+            scenario = with_gain_rules(scenario, factor)
+        kappa1 = np.asarray(scenario.gains["dosmc"].get("kappa1", 5.4), dtype=float).ravel()
+        for controller in controllers:
+            result = run_closed_loop(scenario, controller)
+            m = metrics_of_run(result)
+            switch = result.step_times[-1]
+            sat_w, zeta_w = window_stats(result, switch)
+            yield {"label": label, "controller": controller, "kappa1": kappa1, "metrics": m,
+                   "switch": switch, "sat_window": sat_w, "zeta_window": zeta_w,
+                   "wn": bending_frequency(scenario.controlled), "dt": scenario.dt}
+
+
+def gain_rule_line(row) -> str:
+    m = row["metrics"]
+    per = lambda key: " / ".join(fmt(s["settling_time_s"]) for s in m[key])  # noqa: E731
+    over = " / ".join(f"{o['overshoot_pct']:.1f}" for o in m["overshoot_pct"])
+    k1 = (" / ".join(f"{v:.4g}" for v in np.unique(row["kappa1"]))
+          if row["controller"].startswith("dosmc") else "-")
+    dwr = m["disturbance_window_rmse"]
+    cells = [row["label"], row["controller"], k1, per("settling_time_5pct_s"),
+             per("settling_time_s"), over, f"{m['rmse']:.4f}",
+             "-" if dwr is None else f"{dwr:.3g}", f"{m['saturation_fraction']:.3f}",
+             f"{row['sat_window']:.3f}", f"{row['zeta_window']:.3g}"]
+    return "| " + " | ".join(cells) + " |"
+
+
+def gain_rule_study() -> list:
+    """Print the gain-rule table (module doc, ``--gain-rule``); returns its rows."""
+    overlay = yaml.safe_load(AUTO_OVERLAY.read_text())
+    check = load_scenario(merge(yaml.safe_load(EXPERIMENT.read_text()), overlay))
+    wn = bending_frequency(check.controlled)
+    print(f"rule: kappa1 = {KAPPA1_PER_WN:g} wn, wn = sqrt(max eig(B(0)^-1 K)); experiment wn "
+          f"{wn:.1f} rad/s, wn h {wn * check.dt:.2f}, kappa1 "
+          f"{resolve_gain_rules(check.gains['dosmc'], check.controlled, check.dt)['kappa1']:.1f} "
+          f"(from {AUTO_OVERLAY.relative_to(ROOT)})")
+    print()
+    print(GAIN_RULE_HEADER)
+    print("|" + "---|" * (GAIN_RULE_HEADER.count("|") - 1))
+    rows = []
+    for row in gain_rule_rows():
+        rows.append(row)
+        print(gain_rule_line(row), flush=True)
+    return rows
+
+
 # ----------------------------------------------------------------------------- printing
 def fmt(value, digits=3) -> str:
     if value is None:
@@ -397,8 +514,14 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
     parser.add_argument("--no-figures", action="store_true")
+    parser.add_argument("--gain-rule", action="store_true",
+                        help="print only the study of the reaching-gain rule kappa1: auto")
     args = parser.parse_args(argv)
     start = time.perf_counter()
+    if args.gain_rule:
+        gain_rule_study()
+        print(f"wall time {time.perf_counter() - start:.0f} s")
+        return 0
 
     document = yaml.safe_load(EXPERIMENT.read_text())
     rows = []
