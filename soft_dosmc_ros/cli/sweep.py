@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from ..core.errors import ConfigError
+from ..processes import end_with_parent
 
 EXIT_OK, EXIT_ERROR, EXIT_INTERRUPTED = 0, 1, 130
 SWEEP_KEYS = ("scenario", "samples", "seed", "controllers", "bound", "vary")
@@ -80,15 +81,7 @@ def _ignore_interrupts(parent_pid: int = 0) -> None:
     (SIGTERM from the kernel, Linux ``prctl(PR_SET_PDEATHSIG)``): a sweep killed outright
     (SIGKILL, a crash) would otherwise leave its workers waiting on their queue for good."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PDEATHSIG
-    except (OSError, AttributeError):
-        return
-    if parent_pid and os.getppid() != parent_pid:       # it died before the prctl
-        os.kill(os.getpid(), signal.SIGTERM)
+    end_with_parent(parent_pid)
 
 
 class LocalPool:

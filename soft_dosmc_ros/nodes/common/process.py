@@ -1,7 +1,6 @@
 """Process main: run_node / run_nodes (part of :mod:`soft_dosmc_ros.nodes.common`)."""
 from __future__ import annotations
 
-import ctypes
 import faulthandler
 import os
 import signal
@@ -16,31 +15,24 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from ...processes import end_with_parent
+
 
 #: environment variable naming the process whose death must stop this one (scripts/lib.sh)
 PARENT_ENV = "SDR_PARENT_PID"
-_PR_SET_PDEATHSIG = 1
 
 
 def follow_parent() -> bool:
     """Stop (SIGTERM, handled like any other) when the process named by ``SDR_PARENT_PID``
     dies, even by SIGKILL: the orchestration scripts start every node in a session of its own
     (so that no signal meant for the script reaches it unasked), and without this a killed
-    script would leave its nodes, and the valves they drive, running. Linux only (``prctl
-    PR_SET_PDEATHSIG``); when the parent is already gone, the SIGTERM is sent at once.
-    Returns whether the process follows a parent."""
+    script would leave its nodes, and the valves they drive, running. Linux only
+    (:func:`soft_dosmc_ros.processes.end_with_parent`). Returns whether the process follows a
+    parent."""
     parent = os.environ.get(PARENT_ENV, "")
-    if not parent.isdigit() or not sys.platform.startswith("linux"):
+    if not parent.isdigit():
         return False
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
-            return False
-    except (OSError, AttributeError):
-        return False
-    if os.getppid() != int(parent):      # it died before the prctl took effect
-        os.kill(os.getpid(), signal.SIGTERM)
-    return True
+    return end_with_parent(int(parent))
 
 
 def make_executor(context=None):
