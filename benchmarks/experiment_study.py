@@ -273,6 +273,11 @@ GAIN_RULE_STUDY = [
     (EXPERIMENT, "experiment, rule kappa1 = 2 wn", RULE, BOTH_DOSMC, 1.0),
     (EXPERIMENT, "experiment, kappa1 = 1 wn (rule / 2)", RULE, ("dosmc",), 0.5),
     (EXPERIMENT, "experiment, kappa1 = 4 wn (rule x 2)", RULE, ("dosmc",), 2.0),
+    (EXPERIMENT, "experiment, 2x CAD area (saturates), rule", {**area(2.0), **RULE},
+     BOTH_DOSMC, 1.0),
+    (EXPERIMENT, "experiment, 2x CAD area, rule, sigma 1", {**area(2.0), **RULE,
+                                                            "controller_node.dosmc.sigma": 1.0},
+     BOTH_DOSMC, 1.0),
     (EXPERIMENT, "experiment, mismatched plant, file gains", MISMATCH, ALL, None),
     (EXPERIMENT, "experiment, mismatched plant, rule", {**MISMATCH, **RULE}, BOTH_DOSMC, 1.0),
     (ONE_SEGMENT, "1-segment sim, file gains (kappa1 5.4)", {}, ALL, None),
@@ -330,6 +335,7 @@ def gain_rule_rows():
             switch = result.step_times[-1]
             sat_w, zeta_w = window_stats(result, switch)
             yield {"label": label, "controller": controller, "kappa1": kappa1, "metrics": m,
+                   "result": result,
                    "switch": switch, "sat_window": sat_w, "zeta_window": zeta_w,
                    "wn": bending_frequency(scenario.controlled), "dt": scenario.dt}
 
@@ -346,6 +352,18 @@ def gain_rule_line(row) -> str:
              "-" if dwr is None else f"{dwr:.3g}", f"{m['saturation_fraction']:.3f}",
              f"{row['sat_window']:.3f}", f"{row['zeta_window']:.3g}"]
     return "| " + " | ".join(cells) + " |"
+
+
+def gain_rule_figure(rows, folder: Path) -> Path:
+    """``experiment_study_gain_rule.png``: the experiment with the rule (DOSMC with and
+    without (16)) beside the baselines with the file's gains, in the paper's layout."""
+    keep = {"experiment, file gains (kappa1 5.1 / 4.7)": ("gc_pid", "ismc"),
+            "experiment, rule kappa1 = 2 wn": BOTH_DOSMC}
+    picked = [r for r in rows if r["controller"] in keep.get(r["label"], ())]
+    path = folder / "experiment_study_gain_rule.png"
+    paper_style_figure(picked, path, title="experiment: DOSMC kappa1 = 2 wn, baselines as "
+                       "shipped")
+    return path
 
 
 def gain_rule_study() -> list:
@@ -416,7 +434,8 @@ def one_segment_line(row) -> str:
 
 
 # ----------------------------------------------------------------------------- figures
-def paper_style_figure(rows, path: Path) -> None:
+def paper_style_figure(rows, path: Path,
+                       title: str = "paper_experiment.yaml as shipped") -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -455,10 +474,10 @@ def paper_style_figure(rows, path: Path) -> None:
     ax = axes[4, 1]
     for i, name in enumerate(by_ctl["dosmc"].coordinate_names):
         ax.plot(t, s["zeta"][:, i], label=f"zeta {name}")
-    ax.set_title("DOSMC: saturation law zeta (cf. Fig. 10(d)): never leaves 0 here")
+    ax.set_title("DOSMC: saturation law zeta (cf. Fig. 10(d))")
     ax.set_xlabel("t (s)")
     ax.legend(loc="best", fontsize=8)
-    fig.suptitle("paper_experiment.yaml as shipped, in the layout of the paper's Figs. 7-10")
+    fig.suptitle(f"{title}, in the layout of the paper's Figs. 7-10")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -519,7 +538,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     start = time.perf_counter()
     if args.gain_rule:
-        gain_rule_study()
+        rows = gain_rule_study()
+        if not args.no_figures:
+            args.figures.mkdir(parents=True, exist_ok=True)
+            print(f"\nfigure: {gain_rule_figure(rows, args.figures)}")
         print(f"wall time {time.perf_counter() - start:.0f} s")
         return 0
 
