@@ -59,7 +59,7 @@ from ..core.control.common import Reference
 from ..core.control.factory import GAIN_SECTIONS, LAWS, make_gains, make_law
 from ..core.errors import ConfigError
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
-from .common import InputRejected, check_stamp, read_joint_state
+from .common import InputRejected, read_joint_state
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
@@ -199,12 +199,10 @@ class ControllerNode(SoftArmNode):
         self.fault.check()
         stamp = stamp_to_ns(msg.header.stamp)
         self._latency("joint_states", stamp)
-        try:
-            arrays = read_joint_state(msg, self.names, need=("position", "velocity"))
-            check_stamp(stamp, self.get_clock().now().nanoseconds)
-        except InputRejected as error:
+        arrays = self.read_stamped("joint_states", msg, self.names, ("position", "velocity"),
+                                   stamp)
+        if arrays is None:
             self.counts["bad_state"] += 1
-            self.reject("joint_states", error)
             self.ticks.pop(stamp, None)
             return
         q, qd = arrays.position, arrays.velocity
@@ -216,14 +214,12 @@ class ControllerNode(SoftArmNode):
     def _on_d_hat(self, msg: JointState) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
         self._latency("disturbance_estimate", stamp)
-        try:
-            d_hat = read_joint_state(msg, self.names, need=("effort",)).effort
-            check_stamp(stamp, self.get_clock().now().nanoseconds)
-        except InputRejected as error:
+        arrays = self.read_stamped("disturbance_estimate", msg, self.names, ("effort",), stamp)
+        if arrays is None:
             self.counts["bad_d_hat"] += 1
-            self.reject("disturbance_estimate", error)
             self.ticks.pop(stamp, None)
             return
+        d_hat = arrays.effort
         entry = self._entry(stamp, "disturbance_estimate")
         if entry is not None:
             entry["d_hat"] = d_hat

@@ -54,7 +54,7 @@ from sensor_msgs.msg import JointState
 from ..core.errors import ConfigError
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
-from .common import InputRejected, check_stamp, read_joint_state
+from .common import InputRejected
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, stamp_to_ns
 
@@ -130,13 +130,11 @@ class ObserverNode(SoftArmNode):
     # ------------------------------------------------------------------ inputs
     def _on_input(self, msg: JointState) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
-        try:
-            effort = read_joint_state(msg, self.names, need=("effort",)).effort
-            check_stamp(stamp, self.get_clock().now().nanoseconds)
-        except InputRejected as error:
+        arrays = self.read_stamped("control_input", msg, self.names, ("effort",), stamp)
+        if arrays is None:
             self.counts["bad_input"] += 1
-            self.reject("control_input", error)
             return
+        effort = arrays.effort
         if not self.sync:
             self.u, self.u_stamp = effort, stamp
             return
@@ -153,12 +151,10 @@ class ObserverNode(SoftArmNode):
         stamp = stamp_to_ns(msg.header.stamp)
         ewma_latency(self.watches["joint_states"],
                       (self.get_clock().now().nanoseconds - stamp) * 1e-9)
-        try:
-            arrays = read_joint_state(msg, self.names, need=("position", "velocity"))
-            check_stamp(stamp, self.get_clock().now().nanoseconds)
-        except InputRejected as error:
+        arrays = self.read_stamped("joint_states", msg, self.names, ("position", "velocity"),
+                                   stamp)
+        if arrays is None:
             self.counts["bad_measurement"] += 1
-            self.reject("joint_states", error)
             return
         q, qd = arrays.position, arrays.velocity
         if (self.last_ns is not None and stamp <= self.last_ns) or stamp in self.pending:

@@ -19,7 +19,7 @@ from .callbacks import CallbackStats, guarded
 from .parameters import (_STRICT_HINT, _ParamGroup, _descriptor, _plain, _ros_default,
                          read_only_except)
 from .qos import _STEADY, CONTROL_QOS
-from .rejects import InputRejected, Rejects
+from .rejects import InputRejected, JointArrays, Rejects, check_stamp, read_joint_state
 from .watch import InputWatch
 
 
@@ -238,6 +238,19 @@ class SoftArmNode(Node):
         total = self.rejects.total(input_name)
         if total == 1 or total % 100 == 0:
             self.get_logger().warn(f"{input_name}: dropped ({error}) (x{total})")
+
+    def read_stamped(self, input_name: str, msg, names: Sequence[str], need: Sequence[str],
+                     stamp_ns: int) -> Optional[JointArrays]:
+        """The checked fields of a stamped ``JointState`` input (:func:`read_joint_state`,
+        and a stamp not ahead of the node's clock: :func:`check_stamp`), or None when it is
+        dropped; a drop is counted by reason (:meth:`reject`)."""
+        try:
+            arrays = read_joint_state(msg, names, need=need)
+            check_stamp(stamp_ns, self.get_clock().now().nanoseconds)
+        except InputRejected as error:
+            self.reject(input_name, error)
+            return None
+        return arrays
 
     def watch(self, name: str, timeout_s: Optional[float] = None) -> InputWatch:
         """Get or create the :class:`InputWatch` called ``name``."""
