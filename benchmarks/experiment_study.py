@@ -30,7 +30,8 @@ time for this arm). Groups:
 with the rule (and the rule's constant halved and doubled), DOSMC with and without (16) and
 both baselines, per step in both bands, the saturation fraction within 1 s of the 8 s switch
 and max |zeta| there; the same on a mismatched true arm (mass x1.2, stiffness x0.8) and on
-the one-segment simulation, nominal and mismatched (a second arm: ``wn`` 8.2 rad/s at 500 Hz).
+the one-segment simulation, nominal and mismatched (a second arm: ``wn`` 8.2 rad/s at 500 Hz),
+and on ``circle_tracking.yaml``.
 
 Figures (written by this script): ``experiment_study_paper_style.png`` (configuration and
 the four pressures per controller as in the paper's Figs. 7-10, DOSMC's observer output
@@ -65,6 +66,7 @@ from soft_dosmc_ros.core.simulation.scenario import load_scenario  # noqa: E402
 EXPERIMENT = ROOT / "config" / "paper_experiment.yaml"
 AUTO_OVERLAY = ROOT / "config" / "overlays" / "paper_experiment_auto.yaml"
 ONE_SEGMENT = ROOT / "config" / "paper_sim_1seg.yaml"
+CIRCLE = ROOT / "config" / "circle_tracking.yaml"
 CAD_AREA_M2 = 210e-6
 PAPER_K1, PAPER_K2 = 9.4, 5.6
 BAR = 1e5
@@ -280,6 +282,9 @@ GAIN_RULE_STUDY = [
      BOTH_DOSMC, 1.0),
     (EXPERIMENT, "experiment, mismatched plant, file gains", MISMATCH, ALL, None),
     (EXPERIMENT, "experiment, mismatched plant, rule", {**MISMATCH, **RULE}, BOTH_DOSMC, 1.0),
+    (CIRCLE, "circle tracking (true arm 10/5/30 % off), file gains", {}, ("dosmc", "gc_pid"),
+     None),
+    (CIRCLE, "circle tracking, rule", RULE, ("dosmc",), 1.0),
     (ONE_SEGMENT, "1-segment sim, file gains (kappa1 5.4)", {}, ALL, None),
     (ONE_SEGMENT, "1-segment sim, rule kappa1 = 2 wn", RULE, BOTH_DOSMC, 1.0),
     (ONE_SEGMENT, "1-segment sim, mismatched plant, file gains", MISMATCH,
@@ -332,8 +337,8 @@ def gain_rule_rows():
         for controller in controllers:
             result = run_closed_loop(scenario, controller)
             m = metrics_of_run(result)
-            switch = result.step_times[-1]
-            sat_w, zeta_w = window_stats(result, switch)
+            switch = result.step_times[-1] if result.step_times else None
+            sat_w, zeta_w = (None, None) if switch is None else window_stats(result, switch)
             yield {"label": label, "controller": controller, "kappa1": kappa1, "metrics": m,
                    "result": result,
                    "switch": switch, "sat_window": sat_w, "zeta_window": zeta_w,
@@ -342,15 +347,16 @@ def gain_rule_rows():
 
 def gain_rule_line(row) -> str:
     m = row["metrics"]
-    per = lambda key: " / ".join(fmt(s["settling_time_s"]) for s in m[key])  # noqa: E731
-    over = " / ".join(f"{o['overshoot_pct']:.1f}" for o in m["overshoot_pct"])
+    per = lambda key: " / ".join(fmt(s["settling_time_s"]) for s in m[key]) or "-"  # noqa: E731
+    over = " / ".join(f"{o['overshoot_pct']:.1f}" for o in m["overshoot_pct"]) or "-"
     k1 = (" / ".join(f"{v:.4g}" for v in np.unique(row["kappa1"]))
           if row["controller"].startswith("dosmc") else "-")
     dwr = m["disturbance_window_rmse"]
     cells = [row["label"], row["controller"], k1, per("settling_time_5pct_s"),
              per("settling_time_s"), over, f"{m['rmse']:.4f}",
              "-" if dwr is None else f"{dwr:.3g}", f"{m['saturation_fraction']:.3f}",
-             f"{row['sat_window']:.3f}", f"{row['zeta_window']:.3g}"]
+             "-" if row["sat_window"] is None else f"{row['sat_window']:.3f}",
+             "-" if row["zeta_window"] is None else f"{row['zeta_window']:.3g}"]
     return "| " + " | ".join(cells) + " |"
 
 
