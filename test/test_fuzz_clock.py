@@ -18,7 +18,7 @@ import signal
 
 import numpy as np
 
-import fuzz_campaign as fc
+import fuzz_engine as fe  # noqa: E402
 import ros_harness
 
 CONFIG = ros_harness.REPO_ROOT / "config" / "paper_experiment.yaml"
@@ -69,7 +69,7 @@ def test_reference_node_survives_a_fuzzed_clock(start_node, listener):
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    schedule = fc.draw(clock_defects(), EXAMPLES, SEED)
+    schedule = fe.draw(clock_defects(), EXAMPLES, SEED)
     proc = start_node("reference_node", name="reference_node", params=CONFIG,
                       ros_args=["-p", "use_sim_time:=true"])
     listener.subscribe("/diagnostics", DiagnosticArray)

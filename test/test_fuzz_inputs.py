@@ -23,6 +23,7 @@ from __future__ import annotations
 import pytest
 
 import fuzz_campaign as fc
+import fuzz_engine as fe  # noqa: E402
 import ros_harness
 import test_nodes_ik_inputs as iki
 
@@ -41,7 +42,7 @@ def scenario():
     return load_scenario(CONFIG)
 
 
-def check(result: fc.Result, tolerance: float = 0.0) -> None:
+def check(result: fe.Result, tolerance: float = 0.0) -> None:
     assert result.alive, f"{result.node} died"
     assert not result.violations, f"{result.node}: bad outputs {result.violations[:5]}"
     assert result.answered_ratio >= 0.99, (
@@ -127,7 +128,7 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
     arm = load_scenario(CONFIG).arm
     nseg = len(arm.segments)
     names = [seg.rigid_body for seg in arm.segments]
-    schedule = fc.draw(st.tuples(st.integers(0, nseg - 1), fc.pose_defects()), EXAMPLES, SEED)
+    schedule = fe.draw(st.tuples(st.integers(0, nseg - 1), fe.pose_defects()), EXAMPLES, SEED)
     monkeypatch.setattr(ik_node, "_import_message", lambda k: JointState)
     context = Context()
     rclpy.init(context=context, domain_id=ros_domain)
@@ -154,12 +155,12 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
         expected, sent, answered = {}, 0, 0
         q = np.array([0.05, -0.1, -0.2, 0.15])
         poses = arm.mocap_from_tip_frames(arm.forward_kinematics(q))
-        last = fc.T0_NS
+        last = fe.T0_NS
         callback(message(last, [entry(last, i, poses[i]) for i in range(nseg)]))
-        for bad in fc.rounds(schedule, FRAMES):
-            nxt = last + fc.PERIOD_NS
+        for bad in fe.rounds(schedule, FRAMES):
+            nxt = last + fe.PERIOD_NS
             for segment, defect in bad:
-                stamp = fc.stamp_for(defect, last, nxt)
+                stamp = fe.stamp_for(defect, last, nxt)
                 matrix, quaternion = poses[segment].copy(), None
                 if defect[0] in ("non_finite", "out_of_range"):
                     matrix[defect[1], 3] = defect[2]
@@ -167,14 +168,14 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
                     quaternion = [0.0] * 4 if defect[1] == "zero" else [0.0, 0.0, 0.0, 1.0]
                     if defect[1] != "zero":
                         quaternion[defect[2]] = math.nan if defect[1] == "nan" else math.inf
-                key = f"rejects.mocap.{fc.expected_reason(defect, 'ordered')}"
+                key = f"rejects.mocap.{fe.expected_reason(defect, 'ordered')}"
                 expected[key] = expected.get(key, 0) + 1
                 callback(message(stamp, [entry(stamp, segment, matrix, quaternion)]))
             before = len(capture.messages)
             callback(message(nxt, [entry(nxt, i, poses[i]) for i in reversed(range(nseg))]))
             sent += 1
             got = capture.messages[before:]
-            if got and fc.stamp_ns(got[-1]) == nxt and np.allclose(got[-1].position, q, atol=1e-6):
+            if got and fe.stamp_ns(got[-1]) == nxt and np.allclose(got[-1].position, q, atol=1e-6):
                 answered += 1
             last = nxt
         assert answered == sent == FRAMES
