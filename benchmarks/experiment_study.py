@@ -25,13 +25,14 @@ time for this arm). Groups:
 - the one-segment simulation (``paper_sim_1seg.yaml``) with the observer scaled.
 
 ``--gain-rule`` prints only the study of DOSMC's reaching-gain rule ``kappa1: "auto"``
-(``kappa1 = 2 wn``, ``core.control.dosmc.resolve_gain_rules``; the overlay
+(``kappa1_i = 2 wn_i``, ``core.control.dosmc.resolve_gain_rules``; the overlay
 ``config/overlays/paper_experiment_auto.yaml``): the experiment with the file's gains and
 with the rule (and the rule's constant halved and doubled), DOSMC with and without (16) and
 both baselines, per step in both bands, the saturation fraction within 1 s of the 8 s switch
 and max |zeta| there; the same on a mismatched true arm (mass x1.2, stiffness x0.8) and on
-the one-segment simulation, nominal and mismatched (a second arm: ``wn`` 8.2 rad/s at 500 Hz),
-and on ``circle_tracking.yaml``.
+the one- and two-segment simulations, nominal and mismatched (other arms: ``wn`` 8.2 and 17
+rad/s at 500 Hz, with the variant not taken, the largest ``wn`` on every coordinate), at 200
+and 1000 Hz, and on ``circle_tracking.yaml``.
 
 Figures (written by this script): ``experiment_study_paper_style.png`` (configuration and
 the four pressures per controller as in the paper's Figs. 7-10, DOSMC's observer output
@@ -57,7 +58,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from soft_dosmc_ros.core.control.dosmc import (KAPPA1_PER_WN, bending_frequency,  # noqa: E402
-                                               resolve_gain_rules)
+                                               coordinate_frequencies, resolve_gain_rules)
 from soft_dosmc_ros.core.simulation import closed_loop  # noqa: E402
 from soft_dosmc_ros.core.simulation.closed_loop import run_closed_loop  # noqa: E402
 from soft_dosmc_ros.core.simulation.metrics import metrics_of_run  # noqa: E402
@@ -66,6 +67,7 @@ from soft_dosmc_ros.core.simulation.scenario import load_scenario  # noqa: E402
 EXPERIMENT = ROOT / "config" / "paper_experiment.yaml"
 AUTO_OVERLAY = ROOT / "config" / "overlays" / "paper_experiment_auto.yaml"
 ONE_SEGMENT = ROOT / "config" / "paper_sim_1seg.yaml"
+TWO_SEGMENT = ROOT / "config" / "paper_sim_2seg.yaml"
 CIRCLE = ROOT / "config" / "circle_tracking.yaml"
 CAD_AREA_M2 = 210e-6
 PAPER_K1, PAPER_K2 = 9.4, 5.6
@@ -269,12 +271,18 @@ MISMATCH = {PLANT + "scale.mass": 1.2, PLANT + "scale.stiffness": 0.8}
 RULE = {"controller_node.dosmc.kappa1": "auto"}
 BOTH_DOSMC = ("dosmc", "dosmc_nosat")
 
-# (scenario file, run label, overrides, controllers, factor on the rule's kappa1 or None)
+# (scenario file, run label, overrides, controllers, factor on the rule's kappa1, None for the
+# file's gains, or LARGEST: 2 wn of the largest mode on every coordinate, the variant not taken)
+LARGEST = "largest"
 GAIN_RULE_STUDY = [
     (EXPERIMENT, "experiment, file gains (kappa1 5.1 / 4.7)", {}, ALL, None),
-    (EXPERIMENT, "experiment, rule kappa1 = 2 wn", RULE, BOTH_DOSMC, 1.0),
+    (EXPERIMENT, "experiment, rule kappa1_i = 2 wn_i", RULE, BOTH_DOSMC, 1.0),
     (EXPERIMENT, "experiment, kappa1 = 1 wn (rule / 2)", RULE, ("dosmc",), 0.5),
     (EXPERIMENT, "experiment, kappa1 = 4 wn (rule x 2)", RULE, ("dosmc",), 2.0),
+    (EXPERIMENT, "experiment at 200 Hz, file gains", rate(200.0), ("dosmc",), None),
+    (EXPERIMENT, "experiment at 200 Hz, rule", {**rate(200.0), **RULE}, ("dosmc",), 1.0),
+    (EXPERIMENT, "experiment at 1000 Hz, file gains", rate(1000.0), ("dosmc", "gc_pid"), None),
+    (EXPERIMENT, "experiment at 1000 Hz, rule", {**rate(1000.0), **RULE}, ("dosmc",), 1.0),
     (EXPERIMENT, "experiment, 2x CAD area (saturates), rule", {**area(2.0), **RULE},
      BOTH_DOSMC, 1.0),
     (EXPERIMENT, "experiment, 2x CAD area, rule, sigma 1", {**area(2.0), **RULE,
@@ -286,10 +294,19 @@ GAIN_RULE_STUDY = [
      None),
     (CIRCLE, "circle tracking, rule", RULE, ("dosmc",), 1.0),
     (ONE_SEGMENT, "1-segment sim, file gains (kappa1 5.4)", {}, ALL, None),
-    (ONE_SEGMENT, "1-segment sim, rule kappa1 = 2 wn", RULE, BOTH_DOSMC, 1.0),
+    (ONE_SEGMENT, "1-segment sim, rule kappa1_i = 2 wn_i", RULE, BOTH_DOSMC, 1.0),
+    (ONE_SEGMENT, "1-segment sim, largest 2 wn on every coordinate", RULE, ("dosmc",),
+     LARGEST),
     (ONE_SEGMENT, "1-segment sim, mismatched plant, file gains", MISMATCH,
      ("dosmc", "gc_pid"), None),
     (ONE_SEGMENT, "1-segment sim, mismatched plant, rule", {**MISMATCH, **RULE}, ("dosmc",), 1.0),
+    (TWO_SEGMENT, "2-segment sim, file gains (kappa1 5.4)", {}, ("dosmc", "gc_pid"), None),
+    (TWO_SEGMENT, "2-segment sim, rule kappa1_i = 2 wn_i", RULE, ("dosmc",), 1.0),
+    (TWO_SEGMENT, "2-segment sim, largest 2 wn on every coordinate", RULE, ("dosmc",),
+     LARGEST),
+    (TWO_SEGMENT, "2-segment sim, mismatched plant, file gains", MISMATCH, ("dosmc",), None),
+    (TWO_SEGMENT, "2-segment sim, mismatched plant, rule", {**MISMATCH, **RULE}, ("dosmc",),
+     1.0),
 ]
 
 
@@ -305,12 +322,16 @@ def merge(document: dict, overlay: dict) -> dict:
     return out
 
 
-def with_gain_rules(scenario, factor: float = 1.0):
+def with_gain_rules(scenario, factor=1.0):
     """The scenario with its DOSMC gain rules resolved (``resolve_gain_rules``: the offline
-    loop does not pass the model to ``make_gains`` yet), ``kappa1`` times ``factor``."""
+    loop does not pass the model to ``make_gains`` yet), ``kappa1`` times ``factor``;
+    ``factor=LARGEST``: ``KAPPA1_PER_WN`` times the largest modal ``wn`` on every coordinate."""
     gains = dict(scenario.gains)
     dosmc = resolve_gain_rules(gains.get("dosmc"), scenario.controlled, scenario.dt)
-    dosmc["kappa1"] = np.asarray(dosmc["kappa1"], dtype=float) * factor
+    if factor == LARGEST:
+        dosmc["kappa1"] = KAPPA1_PER_WN * bending_frequency(scenario.controlled)
+    else:
+        dosmc["kappa1"] = np.asarray(dosmc["kappa1"], dtype=float) * factor
     gains["dosmc"] = dosmc
     return dataclasses.replace(scenario, gains=gains)
 
@@ -351,6 +372,8 @@ def gain_rule_line(row) -> str:
     over = " / ".join(f"{o['overshoot_pct']:.1f}" for o in m["overshoot_pct"]) or "-"
     k1 = (" / ".join(f"{v:.4g}" for v in np.unique(row["kappa1"]))
           if row["controller"].startswith("dosmc") else "-")
+    if len(k1) > 40:
+        k1 = f"{np.min(row['kappa1']):.4g}-{np.max(row['kappa1']):.4g}"
     dwr = m["disturbance_window_rmse"]
     cells = [row["label"], row["controller"], k1, per("settling_time_5pct_s"),
              per("settling_time_s"), over, f"{m['rmse']:.4f}",
@@ -364,11 +387,11 @@ def gain_rule_figure(rows, folder: Path) -> Path:
     """``experiment_study_gain_rule.png``: the experiment with the rule (DOSMC with and
     without (16)) beside the baselines with the file's gains, in the paper's layout."""
     keep = {"experiment, file gains (kappa1 5.1 / 4.7)": ("gc_pid", "ismc"),
-            "experiment, rule kappa1 = 2 wn": BOTH_DOSMC}
+            "experiment, rule kappa1_i = 2 wn_i": BOTH_DOSMC}
     picked = [r for r in rows if r["controller"] in keep.get(r["label"], ())]
     path = folder / "experiment_study_gain_rule.png"
-    paper_style_figure(picked, path, title="experiment: DOSMC kappa1 = 2 wn, baselines as "
-                       "shipped")
+    paper_style_figure(picked, path, title="experiment: DOSMC kappa1_i = 2 wn_i, baselines "
+                       "as shipped")
     return path
 
 
@@ -377,10 +400,16 @@ def gain_rule_study() -> list:
     overlay = yaml.safe_load(AUTO_OVERLAY.read_text())
     check = load_scenario(merge(yaml.safe_load(EXPERIMENT.read_text()), overlay))
     wn = bending_frequency(check.controlled)
-    print(f"rule: kappa1 = {KAPPA1_PER_WN:g} wn, wn = sqrt(max eig(B(0)^-1 K)); experiment wn "
-          f"{wn:.1f} rad/s, wn h {wn * check.dt:.2f}, kappa1 "
-          f"{resolve_gain_rules(check.gains['dosmc'], check.controlled, check.dt)['kappa1']:.1f} "
-          f"(from {AUTO_OVERLAY.relative_to(ROOT)})")
+    kappa1 = resolve_gain_rules(check.gains["dosmc"], check.controlled, check.dt)["kappa1"]
+    print(f"rule: kappa1_i = {KAPPA1_PER_WN:g} wn_i, wn_i = sqrt((B(0)^-1 K)_ii); refused when "
+          f"wn h >= pi, wn = sqrt(max eig(B(0)^-1 K)); experiment ({AUTO_OVERLAY.relative_to(ROOT)}"
+          f"): wn {wn:.1f} rad/s, wn h {wn * check.dt:.2f}, kappa1 "
+          f"{' / '.join(f'{k:.1f}' for k in kappa1)}")
+    for path in (ONE_SEGMENT, TWO_SEGMENT):
+        sc = load_scenario(path)
+        print(f"{path.name}: wn {bending_frequency(sc.controlled):.2f} rad/s, wn_i "
+              f"{' / '.join(f'{w:.2f}' for w in coordinate_frequencies(sc.controlled))} rad/s, "
+              f"h {sc.dt:g} s")
     print()
     print(GAIN_RULE_HEADER)
     print("|" + "---|" * (GAIN_RULE_HEADER.count("|") - 1))

@@ -1,5 +1,6 @@
-"""DOSMC's reaching-gain rule ``kappa1: "auto"`` (issue 14): ``kappa1 = 2 wn`` with
-``wn = sqrt(max eig(B(0)^-1 K))`` of the law's nominal model (core.control.dosmc module doc).
+"""DOSMC's reaching-gain rule ``kappa1: "auto"`` (issue 14): ``kappa1_i = 2 wn_i`` with
+``wn_i = sqrt((B(0)^-1 K)_ii)`` of the law's nominal model, refused when the largest modal
+frequency ``wn = sqrt(max eig(B^-1 K))`` has ``wn h >= pi`` (core.control.dosmc module doc).
 That the rule computes what it says (a closed form on the 2-DoF toy arm, the finite-difference
 ``wn`` of the study on the experiment's model), that it is refused where it says, and that the
 experiment with it settles as README "Why the experiment settles in seconds" reports
@@ -16,7 +17,8 @@ import pytest
 import yaml
 
 from soft_dosmc_ros.core.control.dosmc import (KAPPA1_PER_WN, DosmcGains, PAPER_EXPERIMENT,
-                                               bending_frequency, resolve_gain_rules)
+                                               bending_frequency, coordinate_frequencies,
+                                               resolve_gain_rules)
 from soft_dosmc_ros.core.control.factory import make_gains
 from soft_dosmc_ros.core.errors import ConfigError
 from soft_dosmc_ros.core.simulation.closed_loop import run_closed_loop
@@ -50,6 +52,13 @@ def toy_wn_closed_form() -> float:
     return float(np.sqrt((-b + np.sqrt(b * b - 4 * a * c)) / (2 * a)))
 
 
+def toy_wn_i_closed_form() -> np.ndarray:
+    """sqrt(K_ii (B^-1)_ii) with the 2x2 inverse written out: (B^-1)_11 = b22 / det."""
+    (b11, b12), (_, b22) = B_TRUE
+    det = b11 * b22 - b12 ** 2
+    return np.sqrt(np.array([K_DIAG[0] * b22 / det, K_DIAG[1] * b11 / det]))
+
+
 # ----------------------------------------------------------------------------- the rule
 def test_bending_frequency_is_the_closed_form_on_the_toy_arm():
     wn = toy_wn_closed_form()
@@ -58,11 +67,19 @@ def test_bending_frequency_is_the_closed_form_on_the_toy_arm():
     assert abs(wn - np.sqrt(np.max(K_DIAG / np.diag(B_TRUE)))) > 0.05
 
 
-def test_auto_is_two_wn_on_every_coordinate():
+def test_coordinate_frequencies_are_the_closed_form_and_below_the_largest_mode():
+    wn_i = coordinate_frequencies(ToyModel())
+    np.testing.assert_allclose(wn_i, toy_wn_i_closed_form(), rtol=1e-12)
+    # (B^-1)_ii, not 1 / B_ii: the coupling b12 moves it (catches B in place of B^-1)
+    assert np.all(np.abs(wn_i - np.sqrt(K_DIAG / np.diag(B_TRUE))) > 0.04)
+    assert np.all(wn_i <= toy_wn_closed_form())
+
+
+def test_auto_is_two_wn_i_per_coordinate():
     gains = DosmcGains.from_mapping({**PAPER_EXPERIMENT, "kappa1": "auto"}, 2,
                                     model=ToyModel(), dt=0.01)
     assert KAPPA1_PER_WN == 2.0
-    np.testing.assert_allclose(gains.kappa1, [2.0 * toy_wn_closed_form()] * 2, rtol=1e-12)
+    np.testing.assert_allclose(gains.kappa1, 2.0 * toy_wn_i_closed_form(), rtol=1e-12)
     # the other gains are the mapping's
     np.testing.assert_array_equal(gains.alpha, PAPER_EXPERIMENT["alpha"])
     same = make_gains("dosmc_nosat", {**PAPER_EXPERIMENT, "kappa1": "auto"}, 2,
@@ -80,6 +97,7 @@ def test_numbers_pass_unchanged_and_the_mapping_is_not_modified():
 
 
 def test_wn_of_the_experiment_model_equals_the_studys_finite_difference():
+    """On the experiment's symmetric 2-DoF model both coordinates have the modal wn."""
     sc = load_scenario(CONFIG / "paper_experiment.yaml")
     model, zero = sc.controlled, np.zeros(sc.controlled.n)
     B = model.terms(zero, zero).B
@@ -87,6 +105,7 @@ def test_wn_of_the_experiment_model_equals_the_studys_finite_difference():
                          for i in range(model.n)])
     wn_fd = float(np.sqrt(np.linalg.eigvals(np.linalg.solve(B, K)).real.max()))
     assert bending_frequency(model) == pytest.approx(wn_fd, rel=1e-6)
+    np.testing.assert_allclose(coordinate_frequencies(model), [wn_fd, wn_fd], rtol=1e-6)
     assert 130.0 < wn_fd < 140.0                           # the study's wn h = 1.35 at 100 Hz
 
 
@@ -100,7 +119,9 @@ def test_wn_of_the_experiment_model_equals_the_studys_finite_difference():
     # wn = 2.19 rad/s: h = 1.5 s puts the mode past what the loop resolves (wn h >= pi)
     ({"kappa1": "auto"}, {"model": ToyModel(), "dt": 1.5}, r"dosmc\.kappa1: .*wn h = 3\.2"),
     ({"kappa1": "auto"}, {"model": ToyModel(K=[0.0, 0.0]), "dt": 0.01},
-     r"dosmc\.kappa1: \"auto\" needs a model with stiffness"),
+     r"dosmc\.kappa1: \"auto\" needs a model with stiffness, got K = \[0\.0, 0\.0\]"),
+    ({"kappa1": "auto"}, {"model": ToyModel(K=[1.0, 0.0]), "dt": 0.01},
+     r"dosmc\.kappa1: \"auto\" needs stiffness on every coordinate"),
     ({"kappa1": 5.0}, {"model": ToyModel(B=np.eye(3), K=[1.0, 1.0, 1.0]), "dt": 0.01},
      r"dosmc\.model: expected a model with n=2 coordinates, got n=3"),
 ])
@@ -149,7 +170,8 @@ def test_overlay_sets_only_the_rule():
     overlay = yaml.safe_load(OVERLAY.read_text())
     assert overlay == {"controller_node": {"ros__parameters": {"dosmc": {"kappa1": "auto"}}}}
     sc = scenario("paper_experiment", rule=True)
-    assert sc.gains["dosmc"]["kappa1"] == pytest.approx(2.0 * bending_frequency(sc.controlled))
+    np.testing.assert_allclose(sc.gains["dosmc"]["kappa1"],
+                               2.0 * coordinate_frequencies(sc.controlled))
 
 
 def test_experiment_with_the_rule_settles_within_1_s_of_each_step():
@@ -193,14 +215,36 @@ def test_rule_carries_over_to_a_mismatched_experiment_plant():
 
 
 def test_rule_carries_over_to_the_one_segment_simulation():
-    """A second arm (wn 8.2 rad/s, 500 Hz, the paper's d(t)): kappa1 = 16.3 instead of 5.4.
-    Measured: 0.70 / 0.62 / 0.55 s (5 %) against 0.84 / 4.59 / 0.60 s with the file's gains
-    and GC-PID's 1.35 / 1.07 / 1.33 s; disturbance-window RMSE 0.0025 against GC-PID's 0.0058
-    (the file's gains: 0.0088)."""
+    """A second arm (wn_i 8.16 / 8.16 / 3.16 rad/s, 500 Hz, the paper's d(t)): kappa1 16.3 /
+    16.3 / 6.3 instead of 5.4. Measured: 0.75 / 0.652 / 0.55 s (5 %) against 0.842 / 4.59 /
+    0.604 s with the file's gains and GC-PID's 1.35 / 1.07 / 1.33 s; disturbance-window RMSE
+    0.00445 against GC-PID's 0.00582 (the file's gains: 0.00883)."""
     _, m = run("paper_sim_1seg", "dosmc", rule=True)
     _, pid = run("paper_sim_1seg", "gc_pid")
     _, file_gains = run("paper_sim_1seg", "dosmc")
-    assert all(t is not None and t < 0.85 for t in settling(m)), settling(m)
-    assert max(settling(m)) < max(settling(pid))
-    assert m["disturbance_window_rmse"] < 0.6 * pid["disturbance_window_rmse"]
-    assert m["disturbance_window_rmse"] < 0.5 * file_gains["disturbance_window_rmse"]
+    assert all(t is not None and t < 0.9 for t in settling(m)), settling(m)
+    assert max(settling(m)) < 0.8 * max(settling(pid))
+    assert m["disturbance_window_rmse"] < 0.9 * pid["disturbance_window_rmse"]
+    assert m["disturbance_window_rmse"] < 0.6 * file_gains["disturbance_window_rmse"]
+
+
+def largest_mode_everywhere(name: str):
+    """The variant not taken: 2 wn of the largest mode on every coordinate."""
+    sc = scenario(name, rule=True)
+    gains = dict(sc.gains)
+    gains["dosmc"] = {**gains["dosmc"], "kappa1": KAPPA1_PER_WN * bending_frequency(sc.controlled)}
+    return dataclasses.replace(sc, gains=gains)
+
+
+def test_rule_per_coordinate_on_the_two_segment_simulation():
+    """A third arm with a slow and a fast segment (wn_i 2.4-16.9 rad/s): the rule lowers the
+    RMSE (measured 0.1749 against 0.2023) without overshoot (2.2 % at most); the largest wn on
+    every coordinate would ask the slow segment for torques beyond its limits (measured
+    overshoot 308 %, RMSE 0.4095), which is why the rule is per coordinate."""
+    _, m = run("paper_sim_2seg", "dosmc", rule=True)
+    _, file_gains = run("paper_sim_2seg", "dosmc")
+    assert m["rmse"] < 0.93 * file_gains["rmse"]
+    assert max(o["overshoot_pct"] for o in m["overshoot_pct"]) < 5.0
+    largest = metrics_of_run(run_closed_loop(largest_mode_everywhere("paper_sim_2seg"), "dosmc"))
+    assert largest["rmse"] > 1.5 * m["rmse"]
+    assert max(o["overshoot_pct"] for o in largest["overshoot_pct"]) > 50.0

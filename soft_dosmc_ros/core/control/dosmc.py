@@ -60,21 +60,29 @@ Stability conditions from the paper checked on parsing: ``0.5 < nu < 1``, ``0 < 
 
 The reaching-gain rule ``kappa1: "auto"`` (issue 14)
 ----------------------------------------------------
-``kappa1 = KAPPA1_PER_WN * wn = 2 wn`` on every coordinate, with ``wn`` the largest natural
-frequency of the controlled model's elastic part at ``q = 0``, ``sqrt(max eig(B(0)^-1 K))``
-(:func:`bending_frequency`). Why: law (15) cancels the drift ``F`` (the elastic force among
-it) at the sample and holds its command for the control period ``h``; with ``wn h`` of order
-one (1.35 on the experiment's model at 100 Hz) the elastic force changes within the hold by as
-much as the law's whole reaching demand, so part of the bending mode acts uncancelled. On the
-error, the linear reaching term ``kappa1 s = kappa1 ed + kappa1 alpha e`` is then the damping of
-that mode: ``e'' + (kappa1 + alpha) e' + (wn^2 + kappa1 alpha) e = ...`` when none of it is
-cancelled, which ``kappa1 = 2 wn`` makes critically damped (``alpha`` only adds damping). The
-paper's own simulation gains sit at this scale (5.4 against ``wn`` 8.2 and 17 rad/s of its
-one- and two-segment arms); its experiment reused them on an arm with ``wn`` 135 rad/s. The
-rule needs the loop to resolve the mode: it is refused when ``wn h >= pi`` (the mode aliases),
-and on a model without stiffness. The gains are resolved once, from the nominal model and the
-control period, by :func:`resolve_gain_rules` (``DosmcGains.from_mapping(..., model=, dt=)``);
-``"auto"`` without a model is refused, naming the parameter.
+``kappa1_i = KAPPA1_PER_WN * wn_i = 2 wn_i`` per coordinate, ``wn_i = sqrt((B(0)^-1 K)_ii)``
+the natural frequency of coordinate ``i``'s own elastic term in the controlled model at
+``q = 0`` (:func:`coordinate_frequencies`; every ``wn_i`` is at most the largest modal
+frequency ``wn = sqrt(max eig(B^-1 K))``, :func:`bending_frequency`, since ``(B^-1 K)_ii`` is a
+diagonal entry of the symmetric ``K^1/2 B^-1 K^1/2``). Why: law (15) cancels the drift ``F``
+(the elastic force among it) at the sample and holds its command for the control period
+``h``; within the hold the elastic acceleration ``B^-1 K (q - q_k)`` is not cancelled. With
+``wn h`` of order one (1.35 on the experiment's model at 100 Hz) it is as large as the law's
+whole reaching demand: on average it acts as an extra damping ``(h/2) B^-1 K`` against the
+motion, which the file's ``kappa1`` (5.1) is far below, so the arm crawls. On coordinate
+``i`` the linear reaching term ``kappa1 s = kappa1 ed + kappa1 alpha e`` is the damping of its
+elastic term; ``kappa1_i = 2 wn_i`` damps ``e'' + (kappa1 + alpha) e' + (wn_i^2 + kappa1 alpha) e``
+critically even when none of that term is cancelled (``alpha`` only adds damping), and is
+``4 / (wn_i h)`` times the hold's extra damping ``wn_i^2 h / 2``. Per coordinate, not the largest
+``wn`` on every coordinate: on an arm with slow and fast segments (the two-segment
+simulation, ``wn_i`` 2.4-17 rad/s) the fast segment's gain on the slow one asks for torques
+beyond its limits. The paper's own simulation gain sits at this scale (5.4 against
+``wn_i = 8.2`` rad/s of its one-segment arm's bending); its experiment reused it on an arm
+with ``wn_i = 135`` rad/s. The rule needs the loop to resolve the modes: it is refused when
+``wn h >= pi`` (a mode aliases), and on a model without stiffness. The gains are resolved
+once, from the nominal model and the control period, by :func:`resolve_gain_rules`
+(``DosmcGains.from_mapping(..., model=, dt=)``); ``"auto"`` without a model is refused,
+naming the parameter.
 """
 from __future__ import annotations
 
@@ -85,6 +93,7 @@ import numpy as np
 import scipy.linalg
 
 from ..errors import ConfigError
+from ..model.terms import solve_square
 from ..params import ParamSpec, parse_params
 from . import kernels as K
 from .kernels import (OUT_DELTA_U, OUT_E, OUT_ROWS, OUT_S, OUT_STATE, OUT_TAU, OUT_TAU_C, OUT_U,
@@ -108,8 +117,8 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("delta", "float", 0.01, "Half-width delta of the C1 blend of s_nu near e = 0, "
               "in units of q; paper 0.01", low=0.0, high=1e3, positive=True),
     ParamSpec("kappa1", "vector", 5.4, "Linear reaching gain kappa1 of (15), 1/s (per "
-              "coordinate); paper sim 5.4, exp diag(5.1, 4.7); offline also \"auto\": 2 wn, "
-              "wn = sqrt(max eig(B^-1 K)) of the model at q = 0", low=0.0, high=1e4,
+              "coordinate); paper sim 5.4, exp diag(5.1, 4.7); offline also \"auto\": 2 wn_i, "
+              "wn_i = sqrt((B^-1 K)_ii) of the model at q = 0", low=0.0, high=1e4,
               positive=True),
     ParamSpec("kappa2", "vector", 1.7, "Power reaching gain kappa2 of (15) (per coordinate); "
               "paper sim diag(1.7, 1.3, 1.1, 2.3, 2.5, 2.0), exp diag(2.3, 3.0)",
@@ -145,32 +154,43 @@ PAPER_EXPERIMENT = {
 #: Floor on |e| in ``|e|^(nu-1)`` (only reached on the s_bar = 0 branch, where ed ~ 0 too).
 _E_FLOOR = K.E_FLOOR
 
-#: ``kappa1: "auto"``: kappa1 = KAPPA1_PER_WN * wn (module doc: critical damping of the
-#: bending mode that the hold leaves uncancelled, ``kappa1 + alpha >= 2 wn``)
+#: ``kappa1: "auto"``: kappa1_i = KAPPA1_PER_WN * wn_i (module doc: critical damping of each
+#: coordinate's elastic term, which the hold leaves uncancelled)
 KAPPA1_AUTO = "auto"
 KAPPA1_PER_WN = 2.0
 
 
-def bending_frequency(model) -> float:
-    """``wn = sqrt(max eig(B(0)^-1 K))`` of ``model`` (an ``Arm``: ``mass_matrix(q)`` and the
-    stiffness diagonal ``K``) at ``q = 0``, in rad/s: the generalized symmetric eigenproblem
-    ``K v = lambda B v``, solved without inverting ``B``."""
+def _inertia_and_stiffness(model) -> tuple[np.ndarray, np.ndarray]:
     n = int(model.n)
     B = np.asarray(model.mass_matrix(np.zeros(n)), dtype=float)
-    stiffness = np.diag(np.asarray(model.K, dtype=float))
-    lam = scipy.linalg.eigh(stiffness, B, eigvals_only=True)
-    top = float(np.max(lam))
-    if not (np.isfinite(top) and top > 0.0):
-        raise ConfigError(f"{PREFIX}kappa1: \"auto\" needs a model with stiffness (largest "
-                          f"eig(B^-1 K) at q = 0 is {top!r})")
-    return float(np.sqrt(top))
+    stiffness = np.asarray(model.K, dtype=float)
+    if not (np.all(np.isfinite(stiffness)) and np.any(stiffness > 0.0)):
+        raise ConfigError(f"{PREFIX}kappa1: \"{KAPPA1_AUTO}\" needs a model with stiffness, got "
+                          f"K = {stiffness.tolist()}")
+    return B, stiffness
+
+
+def bending_frequency(model) -> float:
+    """``wn = sqrt(max eig(B(0)^-1 K))`` of ``model`` (an ``Arm``: ``mass_matrix(q)`` and the
+    stiffness diagonal ``K``) at ``q = 0``, in rad/s: the largest modal frequency, from the
+    generalized symmetric eigenproblem ``K v = lambda B v`` (no inverse of ``B``)."""
+    B, stiffness = _inertia_and_stiffness(model)
+    return float(np.sqrt(np.max(scipy.linalg.eigh(np.diag(stiffness), B, eigvals_only=True))))
+
+
+def coordinate_frequencies(model) -> np.ndarray:
+    """``wn_i = sqrt((B(0)^-1 K)_ii)`` per coordinate of ``model`` at ``q = 0`` (rad/s; ``B^-1 K``
+    by a linear solve); 0 for a coordinate without stiffness."""
+    B, stiffness = _inertia_and_stiffness(model)
+    return np.sqrt(np.maximum(np.diag(solve_square(B, np.diag(stiffness))), 0.0))
 
 
 def resolve_gain_rules(mapping: Mapping[str, Any] | None, model=None, dt: float | None = None,
                        *, prefix: str = PREFIX) -> dict:
     """A copy of the gains ``mapping`` with ``kappa1: "auto"`` replaced by its value
-    ``KAPPA1_PER_WN * bending_frequency(model)`` (module doc); numbers pass unchanged. ``dt``
-    is the control period: the rule is refused when ``wn dt >= pi``."""
+    ``KAPPA1_PER_WN * coordinate_frequencies(model)`` (module doc); numbers pass unchanged.
+    ``dt`` is the control period: the rule is refused when ``bending_frequency(model) dt >=
+    pi``."""
     out = dict(mapping or {})
     value = out.get("kappa1")
     if not isinstance(value, str):
@@ -188,9 +208,13 @@ def resolve_gain_rules(mapping: Mapping[str, Any] | None, model=None, dt: float 
     wn = bending_frequency(model)
     if wn * dt >= np.pi:
         raise ConfigError(f"{key}: \"{KAPPA1_AUTO}\" needs a loop that resolves the model's "
-                          f"bending mode (wn h < pi); got wn = {wn:.4g} rad/s, h = {dt:.4g} s, "
+                          f"bending modes (wn h < pi); got wn = {wn:.4g} rad/s, h = {dt:.4g} s, "
                           f"wn h = {wn * dt:.3g}")
-    out["kappa1"] = KAPPA1_PER_WN * wn
+    kappa1 = KAPPA1_PER_WN * coordinate_frequencies(model)
+    if not np.all(kappa1 > 0.0):
+        raise ConfigError(f"{key}: \"{KAPPA1_AUTO}\" needs stiffness on every coordinate; "
+                          f"got 2 wn_i = {kappa1.tolist()}")
+    out["kappa1"] = kappa1.tolist()
     return out
 
 
