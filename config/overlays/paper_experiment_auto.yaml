@@ -1,17 +1,19 @@
 # Overlay on config/paper_experiment.yaml (issue 14): DOSMC's linear reaching gain from the
-# rule kappa1 = 2 wn instead of the paper's diag(5.1, 4.7). Everything else as the base file.
+# rule kappa1_i = 2 wn_i instead of the paper's diag(5.1, 4.7). Everything else as the base file.
 #
-# The rule: wn = sqrt(max eig(B(0)^-1 K)) is the largest natural frequency of the controlled
-# model's elastic part at q = 0 (134.9 rad/s here: 108 g, 110 mm, K = 1.2544, d = 1), so
-# kappa1 = 269.8 on both coordinates. Why 2 wn: law (15) cancels the drift F (the elastic
-# force among it) at the sample and holds its command for h = 10 ms; with wn h = 1.35 the
-# elastic force changes within one hold by as much as the reaching demand, and that part of
-# the bending mode acts uncancelled. On the error the reaching term kappa1 s is that mode's
-# damping (e'' + (kappa1 + alpha) e' + (wn^2 + kappa1 alpha) e with nothing cancelled), and
-# kappa1 = 2 wn damps it critically. The paper's simulation gains sit at this scale (5.4 for
-# wn 8.2 and 17 rad/s); its experiment reused them on an arm with wn 135 rad/s, which is why
-# the shipped file settles in seconds (README, "Why the experiment settles in seconds").
-# The rule is refused when wn h >= pi (the loop cannot resolve the mode) or K = 0.
+# The rule: wn_i = sqrt((B(0)^-1 K)_ii) is the natural frequency of coordinate i's own elastic
+# term in the controlled model at q = 0 (134.9 rad/s on both coordinates here: 108 g, 110 mm,
+# K = 1.2544, d = 1, the same as the largest modal frequency), so kappa1 = [269.8, 269.8].
+# Why: law (15) cancels the drift F (the elastic force among it) at the sample and holds its
+# command for h = 10 ms; within the hold the elastic acceleration B^-1 K (q - q_k) is not
+# cancelled, and with wn h = 1.35 it is as large as the reaching demand (on average an extra
+# damping (h/2) B^-1 K against the motion, far above the file's kappa1: the arm crawls). On
+# coordinate i the reaching term kappa1 s is the damping of its elastic term, and
+# kappa1_i = 2 wn_i damps e'' + (kappa1 + alpha) e' + (wn_i^2 + kappa1 alpha) e critically even
+# with none of that term cancelled. The paper's simulation gain sits at this scale (5.4 for
+# wn_i 8.2 rad/s); its experiment reused it on an arm with wn_i 135 rad/s, which is why the base
+# file settles in seconds (README, "Why the experiment settles in seconds"). Refused when
+# wn h >= pi (wn = sqrt(max eig(B^-1 K)): the loop cannot resolve a mode) or without stiffness.
 #
 # Where it is resolved: core.control.dosmc.resolve_gain_rules(gains, model, dt), called by
 # DosmcGains.from_mapping / make_gains(..., model=, dt=). It lives in this subfolder because
