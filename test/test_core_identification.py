@@ -4,10 +4,16 @@ fit of :mod:`soft_dosmc_ros.core.identification` on what the mocap saw.
 
 What the experiment arm's data can identify (and what the tool refuses) is part of the
 contract: stiffness and chamber area only as their ratio (the segment's inertia is 3 % of its
-elastic torque in the visible band), damping not at all at 100 Hz (its time constant D/K is
-a fraction of a sample), the regulator lag to a fraction of a percent.
+elastic torque in the visible band, and the default mocap noise, through those collinear
+columns, biases both low by a third: an errors-in-variables bias, not a lack of excitation,
+since the true states separate them), damping not at all at 100 Hz (its time constant D/K is
+a fraction of a sample; the plant's force lead and the smoothing bias it by more than 3 %
+even from true states at a 0.1 ms plant step), the regulator lag to a fraction of a percent.
+The last two tests measure those biases with the refusal rules off (``RAW``).
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -185,3 +191,80 @@ def test_identified_overlay_tracks_better_than_the_nominal_file_on_the_mismatche
     for label, m in runs.items():
         print(f"{label:10s} rmse {m['rmse']} iae {m['iae']}")
     assert np.mean(runs["identified"]["rmse"]) < np.mean(runs["nominal"]["rmse"])
+
+
+# ------------------------------------------------------------------ why the refusals stand
+RAW = {"max_relative_se": math.inf, "max_vif": math.inf, "min_damping_time_constant_s": 0.0}
+"""identify() with every refusal rule off: the raw estimates whose bias the rules guard."""
+
+
+def _truth_recording(run, rec: Recording) -> Recording:
+    """``rec`` with the plant's own configuration in place of the mocap's (no noise)."""
+    return Recording(rec.time, run["q"], np.ones(rec.time.shape[0], dtype=bool), rec.t_cmd,
+                     rec.cmd, rec.p_meas, rec.p_valid, source="truth")
+
+
+def _plant_doc(rate_hz=1000.0, noise=1.0, **scale):
+    doc = _document(**scale)
+    plant = doc["sim_plant_node"]["ros__parameters"]["plant"]
+    plant["internal_rate_hz"] = float(rate_hz)
+    plant["mocap"]["position_noise_m"] *= noise
+    plant["mocap"]["rotation_noise_rad"] *= noise
+    return doc
+
+
+def test_damping_stays_low_by_more_than_3_percent_even_with_a_finer_plant_step():
+    """Damping from the plant's true states (no mocap noise), area known, on the shipped
+    excitation: the plant's force lead (each substep uses the pressure at its end) makes D
+    low by more than half at the default 1 ms step; a finer step shrinks the bias but at
+    0.1 ms it is still well beyond 3 % (the smoothing's derivatives over a 10 ms grid bias
+    it too), so the refusal of D/K below a sample stays."""
+    truth_d = 0.0043 * 0.75
+    bias = {}
+    for rate in (1000.0, 4000.0, 10000.0):
+        scenario, run, rec = _excitation(_plant_doc(rate, stiffness=1.3, damping=0.75),
+                                         duration=12.0)
+        for label, r in (("truth", _truth_recording(run, rec)), ("mocap", rec)):
+            result = identify(scenario.arm, r, ["seg2"], {"stiffness", "damping"},
+                              nominal_tau=0.03, **RAW)
+            ests = [_estimate(result, f"seg2.damping[{i}]") for i in (0, 1)]
+            errs = [e.value / truth_d - 1.0 for e in ests]
+            print(f"plant step {1e3 / rate:.2f} ms, {label}: damping "
+                  + ", ".join(f"{err:+.1%} (se {e.se / e.value:.1%})"
+                              for err, e in zip(errs, ests)))
+            if label == "truth":
+                bias[rate] = float(np.mean(errs))
+    assert bias[1000.0] < -0.4                                   # low, not high
+    assert bias[1000.0] < bias[4000.0] < bias[10000.0] < -0.03   # shrinks, stays beyond 3 %
+
+
+def test_area_against_stiffness_is_an_errors_in_variables_bias_of_the_mocap_noise():
+    """The shipped excitation does separate area and stiffness from the true states; what
+    defeats it is the mocap noise: with the collinear columns (variance inflation ~1e3) the
+    noise in the regressors biases both low together, by a share that grows with the noise
+    variance and that the standard error does not show. So the joint fit is refused at the
+    default noise, and only K/area is reported."""
+    errors = {}
+    for noise in (0.1, 1.0):
+        scenario, run, rec = _excitation(_plant_doc(noise=noise, **MISMATCH), duration=12.0)
+        for label, r in (("truth", _truth_recording(run, rec)), ("mocap", rec)):
+            if label == "truth" and noise != 1.0:
+                continue
+            result = identify(scenario.arm, r, ["seg2"], {"stiffness", "damping", "area"},
+                              nominal_tau=0.03, **RAW)
+            area = _estimate(result, "seg2.area_scale")
+            k = _estimate(result, "seg2.stiffness[0]")
+            errors[label, noise] = (area.value / MISMATCH["chamber_area"] - 1.0,
+                                    k.value / (1.2544 * MISMATCH["stiffness"]) - 1.0,
+                                    area.se / area.value)
+            print(f"mocap noise x{noise:g}, {label}: area {errors[label, noise][0]:+.2%} "
+                  f"(se {errors[label, noise][2]:.1%}), stiffness {errors[label, noise][1]:+.2%}")
+        if noise == 1.0:
+            default = identify(scenario.arm, rec, ["seg2"], ALL, nominal_tau=0.03)
+            assert "not separable" in _estimate(default, "seg2.area_scale").refused
+    assert abs(errors["truth", 1.0][0]) < 0.03 and abs(errors["truth", 1.0][1]) < 0.03
+    assert abs(errors["mocap", 0.1][0]) < 0.03 and abs(errors["mocap", 0.1][1]) < 0.03
+    area_err, k_err, se = errors["mocap", 1.0]
+    assert area_err < -0.2 and k_err < -0.2                 # both low, by the same share...
+    assert abs((1.0 + k_err) / (1.0 + area_err) - 1.0) < 0.03   # ...so K/area survives
+    assert se < 0.25 * abs(area_err)                        # and the error hides from the se

@@ -168,7 +168,8 @@ def _ls(X: np.ndarray, y: np.ndarray, groups: int, lag: int):
 # ----------------------------------------------------------------------------- dynamics
 def fit_segment(arm, seg_index: int, q, qd, qdd, u_nominal, usable, fit: set[str], *,
                 lag: int, dt: float, max_relative_se: float = MAX_RELATIVE_SE,
-                max_vif: float = MAX_VIF, terms=None) -> SegmentFit:
+                max_vif: float = MAX_VIF, terms=None,
+                min_damping_time_constant_s: float | None = None) -> SegmentFit:
     """Fit one segment of ``arm`` from smoothed ``q, qd, qdd (N, n)`` and the nominal
     generalized forces of the delivered pressures ``u_nominal (N, n)``; ``usable (N,)``
     rows enter the fit. ``fit`` names the free parameters (``stiffness``, ``damping``,
@@ -217,7 +218,10 @@ def fit_segment(arm, seg_index: int, q, qd, qdd, u_nominal, usable, fit: set[str
             y[r] = rhs
         return X, y
 
-    dt_sample = float(dt)
+    # the damping's refusal threshold on D/K: the sampling period unless given (0 turns the
+    # rule off, for studies of the raw estimate)
+    dt_sample = float(dt) if min_damping_time_constant_s is None \
+        else float(min_damping_time_constant_s)
     notes: dict[int, str] = {}
     theta = cov = e = None
     for _ in range(4):                     # refuse, then refit without the refused ones

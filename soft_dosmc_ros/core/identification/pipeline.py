@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .fit import (FIT_CHOICES, MAX_RELATIVE_SE, RegulatorFit, SegmentFit, command_switches,
+from .fit import (FIT_CHOICES, MAX_RELATIVE_SE, MAX_VIF, RegulatorFit, SegmentFit, command_switches,
                   fill_gaps, fit_regulator, fit_segment, lag_response, smooth)
 
 DEFAULT_WINDOW_S = 0.09
@@ -83,8 +83,15 @@ def delivered_inputs(rec: Recording, tau: float) -> np.ndarray:
 
 def identify(arm, rec: Recording, segments, fit: set[str], *, nominal_tau: float,
              window: int | None = None, order: int = DEFAULT_ORDER,
-             max_relative_se: float = MAX_RELATIVE_SE) -> Identification:
-    """Identify the chosen ``segments`` (names) of ``arm`` from ``rec``."""
+             max_relative_se: float = MAX_RELATIVE_SE, max_vif: float = MAX_VIF,
+             min_damping_time_constant_s: float | None = None) -> Identification:
+    """Identify the chosen ``segments`` (names) of ``arm`` from ``rec``.
+
+    The refusal rules' thresholds: ``max_relative_se`` (standard error and the smoothing
+    window's spread), ``max_vif`` (stiffness against area) and ``min_damping_time_constant_s``
+    (damping refused when D/K is below it; default the sample period). ``math.inf``, ``math.inf``
+    and ``0.0`` turn them off: the raw estimates, for studies of their bias (the command line
+    never does)."""
     dt = rec.dt
     if window is None:
         window = max(int(round(DEFAULT_WINDOW_S / dt)) | 1, order + 2 | 1)
@@ -132,7 +139,9 @@ def identify(arm, rec: Recording, segments, fit: set[str], *, nominal_tau: float
         terms = arm.dynamics_batch(qs, qd)
         return [fit_segment(arm, arm.segment_names.index(name), qs, qd, qdd, u, usable,
                             dyn_fit, lag=w, dt=dt, max_relative_se=max_relative_se,
-                            terms=terms) for name in segments]
+                            max_vif=max_vif, terms=terms,
+                            min_damping_time_constant_s=min_damping_time_constant_s)
+                for name in segments]
 
     fits = fit_all(window)
     others = [fit_all(w) for w in (window - WINDOW_SPREAD, window + WINDOW_SPREAD)
