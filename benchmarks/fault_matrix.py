@@ -2,11 +2,13 @@
 until the pressure consumer is safe. Prints one row per (graph, node, fault); asserts nothing.
 
     python benchmarks/fault_matrix.py [--graph sim|hardware|both] [--nodes a,b] [--faults
-        kill,term,stop,raise] [--repeats N] [--scenario FILE] [--json OUT]
+        kill,term,stop,raise] [--repeats N] [--scenario FILE] [--json OUT] [--arm-timeouts]
 
 Graphs: ``sim`` is ``scripts/run_sim.sh SCENARIO`` (real time, not lockstep); ``hardware`` is
 ``scripts/run_hardware.sh SCENARIO --emulate`` (driver, VTEM emulator over Modbus/TCP on
-loopback, the simulated arm as mocap stand-in). Each case is one fresh graph on its own
+loopback, the simulated arm as mocap stand-in; with ``--arm-timeouts`` the script's
+``--arm-timeouts``: pressure_node's stale vent and the driver's watchdog at the arm's 80 /
+100 ms instead of ``--emulate``'s 0.5 s). Each case is one fresh graph on its own
 ROS_DOMAIN_ID (the flock'ed leases of test/ros_harness.py): start, wait until commands flow
 and ``--settle`` seconds, inject the fault into the node's process group (pid files
 ``LOG_DIR/<node>.pid`` written by scripts/lib.sh), watch ``--observe`` seconds, stop.
@@ -33,7 +35,12 @@ Pass: kill / term / raise - safe within 100 ms of the fault when the fault stops
 stream (``STREAM``: chain, plant, driver; safe at all for reference_node / emulator), nothing non-finite or above the ceiling, kill / term: script exit non-zero naming the
 node; stop of a chain node - vented during the stop and no stale burst after it (or a latch
 that holds); stop of another node - no stale burst, and vented within 100 ms if the stream
-stopped longer. The figures are wall times on this machine: run it on a quiet host.
+stopped longer. Stop of vtem_driver_node: nothing can write to the terminal while the driver
+itself is stopped (as with a dead link), so the target is counted from the SIGCONT: latched
+and vented within 100 ms of it, before any queued command is written (its ``stale`` rejects
+on /diagnostics are printed). Vents and latches logged in the graph *before* the fault
+(the host's own stalls, with ``--arm-timeouts``) are printed as ``spurious``. The figures
+are wall times on this machine: run it on a quiet host.
 """
 from __future__ import annotations
 
@@ -102,6 +109,10 @@ class Case:
     notes: list = field(default_factory=list)
     logs: str = ""
     t_cont: Optional[float] = None          # monotonic time of the SIGCONT (stop)
+    t_safe_after_cont_s: Optional[float] = None   # SIGCONT -> safe (stop)
+    driver_stale: Optional[int] = None      # the driver's rejects.pressure_command.stale
+    spurious: int = 0                       # vents / latches logged before the fault
+    arm_timeouts: bool = False
 
 
 # ---------------------------------------------------------------- probes
@@ -123,6 +134,7 @@ class TopicProbe:
         self.commands: list[tuple[float, tuple]] = []     # (monotonic, values)
         self.taus: list[tuple[float, float, float]] = []  # (monotonic, stamp age s, stamp)
         self.stale_dropped: Optional[int] = None          # pressure_node's stale_tau count
+        self.driver_stale: Optional[int] = None           # the driver's stale rejects
         node = self.listener.node
         node.create_subscription(Float64MultiArray, "/soft_arm/pressure_command",
                                  self._on_command, CONTROL_QOS)
@@ -146,6 +158,11 @@ class TopicProbe:
                     if kv.key == "stale_tau":
                         with self.lock:
                             self.stale_dropped = int(kv.value)
+            elif "vtem_driver_node" in status.name:
+                for kv in status.values:
+                    if kv.key == "rejects.pressure_command.stale":
+                        with self.lock:
+                            self.driver_stale = int(kv.value)
 
     def close(self) -> None:
         self.listener.close()
@@ -255,12 +272,15 @@ def wait_for(condition, timeout: float, interval: float = 0.02) -> bool:
 class Graph:
     """One run of a graph script in its own session, stderr to a file."""
 
-    def __init__(self, graph: str, scenario: Path, logs: Path, env: dict) -> None:
+    def __init__(self, graph: str, scenario: Path, logs: Path, env: dict,
+                 arm_timeouts: bool = False) -> None:
         script = "run_sim.sh" if graph == "sim" else "run_hardware.sh"
         cmd = ["bash", str(ROOT / "scripts" / script), str(scenario), "--log-dir", str(logs),
                "--duration", "120"]
         if graph == "hardware":
             cmd.append("--emulate")
+            if arm_timeouts:
+                cmd.append("--arm-timeouts")
         self.logs = logs
         logs.mkdir(parents=True, exist_ok=True)
         self.stderr_path = logs / "script.stderr"
@@ -299,10 +319,13 @@ def emulator_port(logs: Path) -> Optional[int]:
 
 def run_case(graph: str, node: str, fault: str, scenario: Path, workdir: Path, *,
              settle_s: float = 3.0, observe_s: float = 3.0, start_timeout_s: float = 300.0,
-             base_env: Optional[dict] = None, domain_id: Optional[int] = None) -> Case:
+             base_env: Optional[dict] = None, domain_id: Optional[int] = None,
+             arm_timeouts: bool = False, stop_s: float = STOP_S) -> Case:
     """One fresh graph, one fault (the tests call this too). ``domain_id``: a domain the
-    caller holds (default: a lease taken here for the case)."""
-    case = Case(graph, node, fault)
+    caller holds (default: a lease taken here for the case). ``arm_timeouts``: the hardware
+    graph with ``run_hardware.sh --arm-timeouts``. ``stop_s``: how long ``stop`` stops the
+    node (the tests stop it well past the timeouts of ``--emulate``)."""
+    case = Case(graph, node, fault, arm_timeouts=arm_timeouts and graph == "hardware")
     facts = scenario_facts(scenario)
     logs = workdir / f"{graph}_{node}_{fault}_{int(time.time() * 1000) % 10**8}"
     logs.mkdir(parents=True)
@@ -321,7 +344,7 @@ def run_case(graph: str, node: str, fault: str, scenario: Path, workdir: Path, *
     env["SDR_PYTHON"] = sys.executable
     probe = TopicProbe(domain_id)
     modbus = None
-    g = Graph(graph, run_scenario, logs, env)
+    g = Graph(graph, run_scenario, logs, env, arm_timeouts=case.arm_timeouts)
     epoch_offset = time.time() - time.monotonic()
     try:
         if not wait_for(lambda: g.ready() or g.proc.poll() is not None, start_timeout_s):
@@ -341,7 +364,7 @@ def run_case(graph: str, node: str, fault: str, scenario: Path, workdir: Path, *
         if not flowing:
             case.outcome = "no commands before the fault"
             return case
-        t0 = _inject(case, g, node, fault, settle_s, logs, epoch_offset, observe_s)
+        t0 = _inject(case, g, node, fault, settle_s, logs, epoch_offset, stop_s)
         if t0 is None:
             return case
         end = time.monotonic() + observe_s
@@ -371,7 +394,7 @@ def run_case(graph: str, node: str, fault: str, scenario: Path, workdir: Path, *
 
 
 def _inject(case: Case, g: Graph, node: str, fault: str, settle_s: float, logs: Path,
-            epoch_offset: float, observe_s: float) -> Optional[float]:
+            epoch_offset: float, stop_s: float = STOP_S) -> Optional[float]:
     """The fault; returns its monotonic time (None: it could not be injected)."""
     if fault == "raise":
         log = logs / f"{node}.log"
@@ -388,7 +411,7 @@ def _inject(case: Case, g: Graph, node: str, fault: str, settle_s: float, logs: 
         return t0
     t0 = time.monotonic()
     os.killpg(pgid, signal.SIGSTOP)
-    time.sleep(STOP_S)
+    time.sleep(stop_s)
     case.notes.append(f"stopped {time.monotonic() - t0:.3f} s")
     os.killpg(pgid, signal.SIGCONT)
     case.t_cont = time.monotonic()
@@ -435,6 +458,19 @@ def _judge(case: Case, graph: str, node: str, fault: str, t0: float, probe: Topi
             how = "emulator gone"
     case.t_safe_s = None if t_safe is None else max(0.0, t_safe - t0)
 
+    # vents / latches of the graph's own before the fault (a stall of the host)
+    before = t0 + epoch_offset - 0.005
+    for log, needle in ((logs / "pressure_node.log", "no valid generalized forces"),
+                        (logs / "vtem_driver_node.log", "LATCHED")):
+        try:
+            lines = log.read_text(errors="replace").splitlines()
+        except OSError:
+            continue
+        case.spurious += sum(1 for line in lines if needle in line
+                             and (log_time(line) or before) < before)
+    if case.spurious:
+        case.notes.append(f"spurious: {case.spurious} vents/latches before the fault")
+
     # the driver's latch, and nothing above 0 after it without ~/rearm
     if graph == "hardware":
         # LATCHED, or the link lost (the driver then also waits for ~/rearm)
@@ -454,9 +490,18 @@ def _judge(case: Case, graph: str, node: str, fault: str, t0: float, probe: Topi
             case.vented_during_stop = any(not any(v) for t, v in commands if t0 <= t <= t_cont + 0.05)
             case.resumed = any(any(v) for t, v in commands if t > t_cont + 0.05)
         else:
+            # (the driver's own stop: only what it wrote before the SIGCONT)
+            slack = 0.0 if node == "vtem_driver_node" else 0.05
             case.vented_during_stop = any(v is not None and not any(v)
-                                          for t, v in samples if t0 <= t <= t_cont + 0.05)
+                                          for t, v in samples if t0 <= t <= t_cont + slack)
             case.resumed = any(v and any(v) for t, v in samples if t > t_cont + 0.05)
+            after = next((t for t, v in samples if t >= t_cont and v is not None and not any(v)),
+                         None)
+            case.t_safe_after_cont_s = None if after is None else after - t_cont
+            with probe.lock:
+                case.driver_stale = probe.driver_stale
+            if case.driver_stale:
+                case.notes.append(f"driver refused {case.driver_stale} stale command(s)")
         # every stale tau on the topic reaches pressure_node; the ones it dropped (its
         # diagnostics' stale_tau, published at 1 Hz: read after the observation) are not applied
         before = [age for t, age, _ in taus if t0 - 1.0 <= t < t0]
@@ -469,6 +514,17 @@ def _judge(case: Case, graph: str, node: str, fault: str, t0: float, probe: Topi
         with probe.lock:
             dropped = probe.stale_dropped or 0
         case.stale_after_resume = max(0, len(stale) - dropped)
+        if graph == "hardware" and node == "vtem_driver_node" and case.latched_at_s is not None:
+            # the driver's own backlog: a setpoint other than the one it held through the
+            # stop and 0, read between the SIGCONT and its latch (plus the probe's period);
+            # without a latch, what it writes after the SIGCONT may be fresh: not judged
+            held = next((v for t, v in reversed(samples) if t < t0 and v is not None), None)
+            until = t0 + case.latched_at_s + 0.02
+            written = [v for t, v in samples if t_cont <= t <= until and v is not None
+                       and any(v) and v != held]
+            if written:
+                case.notes.append(f"driver wrote {len(written)} new setpoint(s) after SIGCONT")
+            case.stale_after_resume += len(written)
         if stale or dropped:
             case.notes.append(f"stale tau after resume: {len(stale)} (stamped up to "
                               f"{max(stale, default=0.0):.3f} s before SIGCONT), dropped by "
@@ -507,10 +563,17 @@ def _verdict(case: Case, graph: str, node: str, fault: str, how: str) -> None:
             parts.append("resumed")
         if case.stale_after_resume:
             parts.append(f"{case.stale_after_resume} stale")
+        if node == "vtem_driver_node" and case.t_safe_after_cont_s is not None:
+            parts.append(f"setpoints 0 {case.t_safe_after_cont_s * 1e3:.0f} ms after SIGCONT")
         case.outcome = ", ".join(parts) or "held"
         if case.stale_after_resume:
             ok = False
-        if node in STREAM:
+        if node == "vtem_driver_node":
+            # nothing writes to the terminal while its only client is stopped: latched and
+            # vented at the resume, before a queued command is written
+            ok = ok and case.latched_at_s is not None and (
+                case.t_safe_after_cont_s is not None and case.t_safe_after_cont_s <= TARGET_S)
+        elif node in STREAM:
             # the command stream stops for 300 ms: a vent (and a resume or a latch that holds)
             ok = ok and bool(case.vented_during_stop or case.latched_at_s is not None)
             ok = ok and (case.t_safe_s is not None and case.t_safe_s <= TARGET_S)
@@ -556,6 +619,9 @@ def main(argv=None) -> int:
     parser.add_argument("--settle", type=float, default=3.0, help="s of running before a fault")
     parser.add_argument("--observe", type=float, default=3.0, help="s watched after a fault")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--arm-timeouts", action="store_true",
+                        help="hardware graph: run_hardware.sh --emulate --arm-timeouts (the "
+                             "arm's 80 / 100 ms stale vent and watchdog, not 0.5 s)")
     parser.add_argument("--workdir", type=Path, default=None,
                         help="keep each case's logs here (default: a temporary directory)")
     args = parser.parse_args(argv)
@@ -566,7 +632,8 @@ def main(argv=None) -> int:
     graphs = ("sim", "hardware") if args.graph == "both" else (args.graph,)
     wanted = [n for n in args.nodes.split(",") if n]
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; scenario "
-          f"{args.scenario.name}; stop {STOP_S * 1e3:.0f} ms; target {TARGET_S * 1e3:.0f} ms",
+          f"{args.scenario.name}; stop {STOP_S * 1e3:.0f} ms; target {TARGET_S * 1e3:.0f} ms; "
+          f"hardware timeouts {'of the arm' if args.arm_timeouts else 'of --emulate (0.5 s)'}",
           flush=True)
     rows: list[list[Case]] = []
     with tempfile.TemporaryDirectory(prefix="fault_matrix.") as tmp:
@@ -584,7 +651,8 @@ def main(argv=None) -> int:
                     cases = []
                     for _ in range(args.repeats):
                         case = run_case(graph, node, fault, args.scenario, Path(tmp),
-                                        settle_s=args.settle, observe_s=args.observe)
+                                        settle_s=args.settle, observe_s=args.observe,
+                                        arm_timeouts=args.arm_timeouts)
                         cases.append(case)
                         print(f"  {graph} {node} {fault}: {case.outcome}, safe "
                               f"{fmt_ms([case.t_safe_s])} ms, {'PASS' if case.ok else 'FAIL'}"

@@ -5,7 +5,7 @@
 # Usage
 #   scripts/run_hardware.sh SCENARIO --vtem HOST[:PORT] [--controller NAME] [--record DIR]
 #                           [--duration S] [--log-dir DIR] [--mocap-timeout S] [--container] [--viz]
-#   scripts/run_hardware.sh SCENARIO --emulate [--controller NAME] [--record DIR] ...
+#   scripts/run_hardware.sh SCENARIO --emulate [--arm-timeouts] [--controller NAME] [--record DIR] ...
 #   scripts/run_hardware.sh SCENARIO --vtem HOST[:PORT] --excitation --record DIR ...
 #
 # Contract
@@ -28,6 +28,11 @@
 #     difference was within the spread of its load.
 #   * --emulate also gives pressure_node's stale-input vent and the driver's watchdog 0.5 s
 #     (80 / 100 ms on the arm): a loaded 2-core machine running the whole loop stalls longer.
+#     --arm-timeouts keeps both at the scenario's values (the arm's), to measure the arm's
+#     reaction times here (benchmarks/fault_matrix.py --arm-timeouts); a stall of the host
+#     longer than them then vents or latches as it would on the arm. The Modbus request
+#     timeout keeps its 1.0 s emulator slack either way (a Python server on a shared host,
+#     not a terminal that answers in 1 ms). Without --emulate the timeouts are the arm's.
 #   * --excitation: open loop for identification (`soft-dosmc identify`): excitation_node
 #     publishes the scenario's excitation schedule as /soft_arm/pressure_command instead of
 #     the chain (pressure, observer, ik, controller and reference nodes are not started);
@@ -55,11 +60,12 @@ SCRIPT_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 
 usage() { sed -n '5,9p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
 SCENARIO="" VTEM="" EMULATE=0 CONTROLLER="" RECORD="" DURATION="" LOG_DIR="" MOCAP_TIMEOUT=5
-CONTAINER=0 VIZ=0 EXCITATION=0
+CONTAINER=0 VIZ=0 EXCITATION=0 ARM_TIMEOUTS=0
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --vtem) VTEM="${2:?--vtem needs HOST[:PORT]}"; shift 2 ;;
         --emulate) EMULATE=1; shift ;;
+        --arm-timeouts) ARM_TIMEOUTS=1; shift ;;
         --controller) CONTROLLER="${2:?}"; shift 2 ;;
         --record) RECORD="${2:?}"; shift 2 ;;
         --duration) DURATION="${2:?}"; shift 2 ;;
@@ -172,11 +178,13 @@ DRIVER_PARAMS=("vtem.host:=\"$HOST\"" "vtem.port:=$PORT")
 # slack a loaded laptop needs (a real VTEM answers in about a millisecond).
 # The same holds for the command watchdog: the graph itself can stall for more than 100 ms on
 # a loaded 2-core machine, and a latched driver stays vented until re-armed.
-[[ "$EMULATE" == 0 ]] || DRIVER_PARAMS+=(vtem.timeout_s:=1.0 vtem.watchdog_timeout_s:=0.5)
+# (--arm-timeouts: the watchdogs stay the scenario's, only the link keeps its slack.)
+[[ "$EMULATE" == 0 ]] || DRIVER_PARAMS+=(vtem.timeout_s:=1.0)
+[[ "$EMULATE" == 0 || "$ARM_TIMEOUTS" == 1 ]] || DRIVER_PARAMS+=(vtem.watchdog_timeout_s:=0.5)
 # And for pressure_node's stale-input vent (80 ms on the arm): a CI run of the emulated loop
 # once stalled the chain for 80-170 ms fifty times in 20 s, and each vent deflated the arm.
 PRESSURE_OVERRIDE=()
-if [[ "$EMULATE" == 1 ]]; then
+if [[ "$EMULATE" == 1 && "$ARM_TIMEOUTS" == 0 ]]; then
     PRESSURE_OVERRIDE=(--params-file "$(sdr_node_params "$LOG_DIR/pressure_node.params.yaml" \
         pressure_node pressure.watchdog_timeout_s:=0.5)")
 fi
