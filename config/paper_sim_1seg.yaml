@@ -40,6 +40,8 @@
 
 ik_node:
   ros__parameters:
+    mocap:
+      frame_id: "world"            # poses in another frame are dropped (wrong_frame)
     velocity:
       kind: "kalman"
       nominal_dt: 0.002

@@ -35,6 +35,7 @@ import numpy as np
 
 from fuzz_engine import (  # noqa: E402 - test/ is on sys.path, as for the tests
     ANSWER_TIMEOUT_S,
+    MOCAP_FRAME,
     QosPublisher,
     Result,
     check_finite,
@@ -272,7 +273,8 @@ def ik_campaign(listener, proc, scenario, examples: int, seed: int, frames: int,
                 kind: str = "pose") -> Result:
     """ik_node, ``mocap.input`` ``pose`` (PoseStamped per segment) or ``transform``
     (TransformStamped on ``/mocap/{rigid_body}/transform``), best effort (``SENSOR_QOS``, as
-    the node subscribes). Answered = joint_states with the frame's stamp and its q."""
+    the node subscribes), with ``mocap.frame_id`` :data:`MOCAP_FRAME` (the scenario's).
+    Answered = joint_states with the frame's stamp and its q."""
     from hypothesis import strategies as st
     from sensor_msgs.msg import JointState
     from soft_dosmc_ros.nodes.common import SENSOR_QOS
@@ -292,7 +294,8 @@ def ik_campaign(listener, proc, scenario, examples: int, seed: int, frames: int,
         def build(matrix, stamp, form=None, defect=None):
             return transform_message(pose_message(matrix, stamp, form, defect))
     schedule = draw(st.tuples(st.integers(0, nseg - 1), pose_defects()), examples, seed)
-    forms = draw(valid_forms(names_shuffle=False), frames + 1, seed + 1)
+    forms = draw(valid_forms(names_shuffle=False, frames=(MOCAP_FRAME, "/" + MOCAP_FRAME)),
+                 frames + 1, seed + 1)
     base_q = np.array([0.05, -0.1, -0.2, 0.15])
     qs = {k: base_q + 0.02 * np.sin(0.3 * k + np.arange(4)) for k in range(-1, frames)}
     poses = {k: arm.mocap_from_tip_frames(arm.forward_kinematics(q)) for k, q in qs.items()}

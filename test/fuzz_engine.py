@@ -83,8 +83,13 @@ def stamp_defects():
             st.tuples(st.just("stamp_future"), st.floats(min_value=2.0, max_value=3e8))]
 
 
+#: the frame of the mocap world the campaigns give ik_node (``mocap.frame_id``)
+MOCAP_FRAME = "world"
+
+
 def pose_defects():
-    """Strategy of one bad mocap pose: ``(kind, *params)``."""
+    """Strategy of one bad mocap pose: ``(kind, *params)``; ``wrong_frame`` names a frame
+    other than :data:`MOCAP_FRAME` (empty included)."""
     from hypothesis import strategies as st
 
     axis = st.integers(0, 2)
@@ -95,16 +100,20 @@ def pose_defects():
         st.tuples(st.just("out_of_range"), axis, huge),
         st.tuples(st.just("bad_quaternion"), st.sampled_from(("zero", "nan", "inf")),
                   st.integers(0, 3)),
+        st.tuples(st.just("wrong_frame"), st.sampled_from(("", "map", "/map", "odom",
+                                                           "world_", "bogus frame"))),
         *stamp_defects())
 
 
-def valid_forms(names_shuffle: bool = True):
+def valid_forms(names_shuffle: bool = True,
+                frames: Sequence[str] = ("", "world", "map", "bogus frame")):
     """Strategy of the form of one valid frame: (permutation seed, extra name, frame_id,
-    quaternion scale)."""
+    quaternion scale). ``frames``: the frame_ids the input accepts (joint states: any; mocap
+    poses: the mocap world's, with or without a leading ``/``)."""
     from hypothesis import strategies as st
 
     return st.tuples(st.integers(0, 2**16) if names_shuffle else st.just(0), st.booleans(),
-                     st.sampled_from(("", "world", "map", "bogus frame")),
+                     st.sampled_from(tuple(frames)),
                      st.floats(min_value=1e-3, max_value=1e3))
 
 
@@ -188,7 +197,7 @@ def pose_message(matrix: np.ndarray, stamp_ns: int, form=None, defect=None):
 
     msg = PoseStamped()
     msg.header.stamp = ns_to_stamp(stamp_ns)
-    msg.header.frame_id = "world"
+    msg.header.frame_id = MOCAP_FRAME
     matrix_to_pose(matrix, out=msg.pose)
     q, p = msg.pose.orientation, msg.pose.position
     if form is not None:
@@ -205,6 +214,8 @@ def pose_message(matrix: np.ndarray, stamp_ns: int, form=None, defect=None):
                 q.x = q.y = q.z = q.w = 0.0
             else:
                 setattr(q, "xyzw"[i], math.nan if how == "nan" else math.inf)
+        elif kind == "wrong_frame":
+            msg.header.frame_id = defect[1]
     return msg
 
 

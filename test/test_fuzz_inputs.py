@@ -5,7 +5,9 @@ seed and a fixed number of examples, a schedule of bad messages (``fuzz_campaign
 |x| up to 1e308, wrong lengths, unknown / missing / duplicated names, empty fields, zero and
 non-finite quaternions, stamps at 0, backward, repeated and far in the future); it is published
 interleaved with a valid stream whose frames take the tolerated forms (reordered and extra
-names, non-unit quaternions, any frame_id). Each test asserts: the node is alive and
+names, non-unit quaternions, any frame_id on joint states; mocap poses in the scenario's
+``mocap.frame_id``, with or without a leading ``/``, and in any other frame as a defect). Each
+test asserts: the node is alive and
 answering, no output is non-finite or out of range, >= 99 % of the valid frames are answered,
 ``/diagnostics`` counts every bad message under ``rejects.<input>.<reason>`` (on the
 best-effort mocap link a lost one may be missing, at most 1 %), and no callback raised.
@@ -141,16 +143,17 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
         extract = ik_node.tf_samples if kind == "tf" else ik_node.rigid_bodies_samples
         callback = node.guard(node._shared_topic_callback(extract, items))
 
-        def entry(stamp, i, matrix, quaternion=None):
+        def entry(stamp, i, matrix, quaternion=None, frame=fe.MOCAP_FRAME):
             if kind == "tf":
-                return iki.rb_transform(store, stamp, names[i], matrix, quaternion)
+                return iki.rb_transform(store, stamp, names[i], matrix, quaternion, frame=frame)
             return iki.rb_body(store, names[i], matrix, quaternion)
 
-        def message(stamp, entries):
+        def message(stamp, entries, frame=fe.MOCAP_FRAME):
             if kind == "tf":
                 return iki.rb_tf(store, entries + [iki.rb_transform(store, stamp, "odom",
                                                                     np.eye(4))])
-            return iki.rb_bodies(store, stamp, entries + [iki.rb_body(store, "wand", np.eye(4))])
+            return iki.rb_bodies(store, stamp, entries + [iki.rb_body(store, "wand", np.eye(4))],
+                                 frame=frame)
 
         expected, sent, answered = {}, 0, 0
         q = np.array([0.05, -0.1, -0.2, 0.15])
@@ -161,8 +164,10 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
             nxt = last + fe.PERIOD_NS
             for segment, defect in bad:
                 stamp = fe.stamp_for(defect, last, nxt)
-                matrix, quaternion = poses[segment].copy(), None
-                if defect[0] in ("non_finite", "out_of_range"):
+                matrix, quaternion, frame = poses[segment].copy(), None, fe.MOCAP_FRAME
+                if defect[0] == "wrong_frame":
+                    frame = defect[1]
+                elif defect[0] in ("non_finite", "out_of_range"):
                     matrix[defect[1], 3] = defect[2]
                 elif defect[0] == "bad_quaternion":
                     quaternion = [0.0] * 4 if defect[1] == "zero" else [0.0, 0.0, 0.0, 1.0]
@@ -170,7 +175,8 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
                         quaternion[defect[2]] = math.nan if defect[1] == "nan" else math.inf
                 key = f"rejects.mocap.{fe.expected_reason(defect, 'ordered')}"
                 expected[key] = expected.get(key, 0) + 1
-                callback(message(stamp, [entry(stamp, segment, matrix, quaternion)]))
+                callback(message(stamp, [entry(stamp, segment, matrix, quaternion, frame)],
+                                 frame))
             before = len(capture.messages)
             callback(message(nxt, [entry(nxt, i, poses[i]) for i in reversed(range(nseg))]))
             sent += 1

@@ -84,11 +84,11 @@ def _quaternion(store, matrix, quaternion=None):
     return store.types["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)
 
 
-def rb_transform(store, stamp: int, child: str, matrix, quaternion=None):
+def rb_transform(store, stamp: int, child: str, matrix, quaternion=None, frame: str = "world"):
     t = store.types
     p = matrix[:3, 3]
     return t["geometry_msgs/msg/TransformStamped"](
-        header=_header(store, stamp), child_frame_id=child,
+        header=_header(store, stamp, frame), child_frame_id=child,
         transform=t["geometry_msgs/msg/Transform"](
             translation=t["geometry_msgs/msg/Vector3"](x=p[0], y=p[1], z=p[2]),
             rotation=_quaternion(store, matrix, quaternion)))
@@ -109,9 +109,9 @@ def rb_body(store, name: str, matrix, quaternion=None):
                                          orientation=_quaternion(store, matrix, quaternion)))
 
 
-def rb_bodies(store, stamp: int, bodies, frame_number: int = 7):
+def rb_bodies(store, stamp: int, bodies, frame_number: int = 7, frame: str = "world"):
     return decoded(store, store.types["mocap4r2_msgs/msg/RigidBodies"](
-        header=_header(store, stamp), frame_number=frame_number, rigidbodies=bodies))
+        header=_header(store, stamp, frame), frame_number=frame_number, rigidbodies=bodies))
 
 
 # --------------------------------------------------------------------------------------------
@@ -137,7 +137,7 @@ def test_tf_samples_two_segments_foreign_frame_and_slash(store, poses):
                         rb_transform(store, t1, "/seg1_tip", poses[0])])      # leading '/'
     assert type(msg).__module__.startswith("rosbags")
     samples = tf_samples(msg, index)
-    assert [(i, s) for i, s, _ in samples] == [(1, t2), (0, t1)]    # each its own stamp
+    assert [(i, s, f) for i, s, _, f in samples] == [(1, t2, "world"), (0, t1, "world")]
     np.testing.assert_allclose(samples[0][2], poses[1], atol=1e-12)
     np.testing.assert_allclose(samples[1][2], poses[0], atol=1e-12)
     assert tf_samples(rb_tf(store, []), index) == []
@@ -148,7 +148,7 @@ def test_tf_samples_unusable_quaternion_is_none(store, poses):
     from soft_dosmc_ros.nodes.ik_node import segment_index, tf_samples
 
     msg = rb_tf(store, [rb_transform(store, NS, "seg1_tip", poses[0], (0.0, 0.0, 0.0, 0.0))])
-    assert tf_samples(msg, segment_index(["seg1_tip", "seg2_tip"])) == [(0, NS, None)]
+    assert tf_samples(msg, segment_index(["seg1_tip", "seg2_tip"])) == [(0, NS, None, "world")]
 
 
 def test_rigid_bodies_samples_extra_body_and_header_stamp(store, poses):
@@ -161,11 +161,11 @@ def test_rigid_bodies_samples_extra_body_and_header_stamp(store, poses):
                                    rb_body(store, "seg2_tip", poses[1])])
     assert type(msg).__module__.startswith("rosbags") and len(msg.rigidbodies) == 3
     samples = rigid_bodies_samples(msg, index)
-    assert [(i, s) for i, s, _ in samples] == [(0, stamp), (1, stamp)]
+    assert [(i, s, f) for i, s, _, f in samples] == [(0, stamp, "world"), (1, stamp, "world")]
     np.testing.assert_allclose(samples[0][2], poses[0], atol=1e-12)
     np.testing.assert_allclose(samples[1][2], poses[1], atol=1e-12)
     bad = rb_bodies(store, stamp, [rb_body(store, "seg2_tip", poses[1], (0.0, 0.0, 0.0, 0.0))])
-    assert rigid_bodies_samples(bad, index) == [(1, stamp, None)]
+    assert rigid_bodies_samples(bad, index) == [(1, stamp, None, "world")]
 
 
 def test_stamped_matrices_on_rosbags_and_rclpy_messages(store, poses):
@@ -256,6 +256,51 @@ def test_shared_topic_dispatch_joins_frames(ros_domain, monkeypatch, store, pose
         assert node.counts["frames"] == 2 and node.counts["dropped_incomplete"] == 1
         assert node.counts["ignored_bodies"] == 4
         assert [w.count for w in node.segment_watches] == [3, 2]
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.parametrize(("required", "frames", "answered", "wrong"), [
+    # the shipped scenario: world, a leading / ignored; anything else is dropped
+    ("world", ["world", "/world", "map", "", "world_"], [0, 1], 3),
+    # mocap.frame_id empty: not checked
+    ("", ["world", "map", "", "bogus frame", "/x"], [0, 1, 2, 3, 4], 0),
+])
+def test_poses_in_another_frame_are_dropped(ros_domain, store, poses, required, frames,
+                                            answered, wrong):
+    """A pose whose header names a frame other than mocap.frame_id is dropped as
+    wrong_frame and leaves its frame open (the other segment's pose does not complete it)."""
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.context import Context
+    from soft_dosmc_ros.nodes import ik_node
+    from soft_dosmc_ros.nodes.conversions import matrix_to_pose, ns_to_stamp
+
+    context = Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    node = None
+    try:
+        node = ik_node.IkNode(context=context, parameter_overrides=_overrides(**{
+            "mocap.frame_id": required}))
+        capture = node.pub = _Capture()
+        callbacks = [node._single_body_callback(i, ik_node.pose_stamped_matrix)
+                     for i in range(2)]
+        t0 = 30 * NS
+        for k, frame in enumerate(frames):
+            stamp = t0 + k * 10_000_000
+            for i in (1, 0):     # seg2 in the world frame, seg1 in the frame under test
+                msg = PoseStamped()
+                msg.header.stamp = ns_to_stamp(stamp)
+                msg.header.frame_id = "world" if i == 1 else frame
+                matrix_to_pose(poses[i], out=msg.pose)
+                callbacks[i](msg)
+        stamps = [stamp_ns(m) for m in capture.messages]
+        assert stamps == [t0 + k * 10_000_000 for k in answered]
+        rejects = node.rejects.values()
+        assert rejects.get("rejects.mocap.wrong_frame", 0) == wrong, rejects
+        assert sum(rejects.values()) == wrong
     finally:
         if node is not None:
             node.destroy_node()

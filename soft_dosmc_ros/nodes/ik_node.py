@@ -38,12 +38,16 @@ or non-finite quaternion completes its frame, which is then rejected (``bad_quat
 non-unit one is normalised and used); a pose with a non-finite or out-of-range position, or a
 stamp more than ``common.rejects.FUTURE_TOLERANCE_S`` ahead of the node clock, is dropped and
 leaves its frame open (``non_finite``, ``out_of_range``, ``stamp_future``: such a stamp would
-otherwise prune every later frame); late poses count as ``stamp_not_advancing``. The mocap
+otherwise prune every later frame; ``wrong_frame``: with ``mocap.frame_id`` set, a pose whose
+header ``frame_id`` names another frame, a leading ``/`` ignored); late poses count as
+``stamp_not_advancing``. The mocap
 clock must therefore agree with the host's within that tolerance.
 
 Parameters: ``/**`` ``scenario.rate_hz`` and ``arm.*``; own section ``velocity.*`` (the velocity
-estimator, validated by the core), ``ik.iterations`` (default 1) and ``mocap.input`` (pose |
-transform | tf | rigid_bodies, default pose); ``topics.mocap_pattern`` (pose, transform),
+estimator, validated by the core), ``ik.iterations`` (default 1), ``mocap.input`` (pose |
+transform | tf | rigid_bodies, default pose) and ``mocap.frame_id`` (the mocap world's frame,
+e.g. vrpn_mocap's ``frame_id``, default ``world``; empty in this node's defaults = not checked,
+the shipped scenarios set ``world``); ``topics.mocap_pattern`` (pose, transform),
 ``topics.mocap_tf`` (tf), ``topics.mocap_rigid_bodies`` (rigid_bodies), ``topics.joint_states``.
 Nothing is live-changeable (restart to change).
 
@@ -88,8 +92,9 @@ _SHARED_TOPIC_INPUTS = {
                      "ros-jazzy-mocap4r2-msgs", "mocap_rigid_bodies", _DEFAULT.rigid_bodies_topic),
 }
 
-#: one extracted pose: (segment index, header stamp in ns, (4, 4) matrix or None if unusable)
-Sample = tuple[int, int, Optional[np.ndarray]]
+#: one extracted pose: (segment index, header stamp in ns, (4, 4) matrix or None if unusable,
+#: the header's frame_id)
+Sample = tuple[int, int, Optional[np.ndarray], str]
 
 
 # --------------------------------------------------------------------------------------------
@@ -133,7 +138,8 @@ def transform_stamped_matrix(msg) -> Optional[np.ndarray]:
 
 def tf_samples(msg, index: Mapping[str, int]) -> list[Sample]:
     """``tf2_msgs/TFMessage`` -> one sample per transform whose ``child_frame_id`` (leading
-    ``/`` ignored) is in ``index``, each with its own header stamp; others are skipped."""
+    ``/`` ignored) is in ``index``, each with its own header stamp and frame; others are
+    skipped."""
     out = []
     for tf in msg.transforms:
         child = tf.child_frame_id
@@ -141,19 +147,21 @@ def tf_samples(msg, index: Mapping[str, int]) -> list[Sample]:
         if i is None and child.startswith("/"):
             i = index.get(child[1:])
         if i is not None:
-            out.append((i, stamp_to_ns(tf.header.stamp), _matrix(transform_to_matrix, tf.transform)))
+            out.append((i, stamp_to_ns(tf.header.stamp), _matrix(transform_to_matrix, tf.transform),
+                        tf.header.frame_id))
     return out
 
 
 def rigid_bodies_samples(msg, index: Mapping[str, int]) -> list[Sample]:
     """``mocap4r2_msgs/RigidBodies`` -> one sample per body whose ``rigid_body_name`` is in
-    ``index``, all with the message header's stamp; other bodies are skipped."""
+    ``index``, all with the message header's stamp and frame; other bodies are skipped."""
     stamp = stamp_to_ns(msg.header.stamp)
+    frame = msg.header.frame_id
     out = []
     for body in msg.rigidbodies:
         i = index.get(body.rigid_body_name)
         if i is not None:
-            out.append((i, stamp, _matrix(pose_to_matrix, body.pose)))
+            out.append((i, stamp, _matrix(pose_to_matrix, body.pose), frame))
     return out
 
 
@@ -195,7 +203,11 @@ class IkNode(SoftArmNode):
         self.mocap_input = self.declare_value(
             "mocap.input", _DEFAULT.kind, "mocap message shape: " + " | ".join(MOCAP_INPUTS))
         MocapInput(self.mocap_input)            # the core's checks, before any import
-        extra = sorted(k for k in self.get_parameters_by_prefix("mocap") if k != "input")
+        self.mocap_frame = _strip(self.declare_value(
+            "mocap.frame_id", "", "the frame every pose must be in (leading / ignored); "
+            "poses in another are dropped as wrong_frame; empty: any frame"))
+        extra = sorted(k for k in self.get_parameters_by_prefix("mocap")
+                       if k not in ("input", "frame_id"))
         if extra:
             raise ConfigError("unknown key(s): " + ", ".join(f"mocap.{k}" for k in extra))
         self.estimator = ConfigurationEstimator(self.arm, self.param_tree("velocity"), iterations)
@@ -252,7 +264,7 @@ class IkNode(SoftArmNode):
         on_pose = self._on_pose
 
         def callback(msg) -> None:
-            on_pose(index, stamp_to_ns(msg.header.stamp), to_matrix(msg))
+            on_pose(index, stamp_to_ns(msg.header.stamp), to_matrix(msg), msg.header.frame_id)
 
         return callback
 
@@ -265,20 +277,25 @@ class IkNode(SoftArmNode):
             ignored = len(getattr(msg, items)) - len(samples)
             if ignored:
                 counts["ignored_bodies"] += ignored
-            for i, stamp, matrix in samples:
+            for i, stamp, matrix, frame in samples:
                 watches[i].tick()
-                on_pose(i, stamp, matrix)
+                on_pose(i, stamp, matrix, frame)
 
         return callback
 
     # ------------------------------------------------------------------ frames
-    def _on_pose(self, index: int, stamp: int, matrix: Optional[np.ndarray]) -> None:
+    def _on_pose(self, index: int, stamp: int, matrix: Optional[np.ndarray],
+                 frame_id: str = "") -> None:
         """The one path of every input shape: ``matrix`` is the segment's (4, 4) pose in the
-        mocap world, None for an unusable one (the frame then completes and is rejected)."""
+        mocap world, None for an unusable one (the frame then completes and is rejected);
+        ``frame_id`` the frame the message says it is in."""
         self.fault.check()
         now = self.get_clock().now().nanoseconds
         ewma_latency(self.segment_watches[index], (now - stamp) * 1e-9)
         try:
+            if self.mocap_frame and _strip(frame_id) != self.mocap_frame:
+                raise InputRejected("wrong_frame", f"segment {index}: frame_id {frame_id!r}, "
+                                    f"expected {self.mocap_frame!r} (mocap.frame_id)")
             check_stamp(stamp, now)
             if matrix is not None:
                 check_values("position", matrix[:3, 3])

@@ -2,7 +2,8 @@
 
 The file has a shared ``/**`` section (``scenario``, ``arm``) and one section per node::
 
-    ik_node:          velocity (estimator), ik (iterations), mocap (input shape), topics
+    ik_node:          velocity (estimator), ik (iterations), mocap (input shape, frame_id),
+                      topics
     observer_node:    observer gains
     controller_node:  controller (which law), dosmc / gc_pid / ismc gains
     pressure_node:    pressure (base pressure)
@@ -112,6 +113,7 @@ def _mocap_input(section: Section) -> MocapInput:
     default = MocapInput()
     mocap = section.section("mocap", optional=True)
     kind = mocap.str("input", default.kind)
+    mocap.str("frame_id", "")    # the frame ik_node requires of live poses; offline: not used
     mocap.finish()
     topics = dict(section.raw("topics", {}) or {})
     return MocapInput(kind, str(topics.get("mocap_pattern", default.pattern)),
