@@ -1,23 +1,31 @@
-"""Open-loop excitation for identification: pseudo-random smoothed pressure steps per
-chamber pair.
+"""Open-loop excitation for identification: a sine sweep per chamber pair through the arm's
+slow mode.
 
 Every chambered segment's chambers are grouped into *opposing pairs* (azimuths pi apart,
 e.g. p1/p2 and p3/p4 of the four-chamber layout); a chamber without an opposite is excited
-alone. Each pair holds a level ``x`` in [-1, 1] for a random time, then moves to a new one
-along a raised-cosine ramp of :data:`RAMP_S`: the pair's chambers get ``(1 + x) / 2`` and
-``(1 - x) / 2`` of their range (so ``x`` is the differential, linear and without kinks); a
-single chamber gets ``(1 + x) / 2``, a direct input ``x`` times its limit. Levels and hold
-times come from one ``numpy.random.default_rng([seed, SEED_TAG])``, so a schedule is a
-function of the scenario seed alone (and never draws from the generator of the mocap and
-regulator noise).
+alone. Each pair follows a differential level ``x(t) = e(t) sin(phi(t))`` in [-1, 1]: the
+pair's chambers get ``(1 + x) / 2`` and ``(1 - x) / 2`` of their range, a single chamber
+``(1 + x) / 2``, a direct input ``x`` times its limit. The instantaneous frequency sweeps
+linearly from :data:`BAND_HZ` [0] to [1] in :data:`SWEEP_S` and back (a triangle), each group
+shifted by an equal share of the triangle's period (two pairs: one sweeps up while the other
+sweeps down, so they stay uncorrelated); ``e(t)`` fades in and out over :data:`FADE_S`. The
+start phase of every group comes from ``numpy.random.default_rng([seed, SEED_TAG])``, so a
+schedule is a function of the scenario seed alone (and never draws from the generator of
+the mocap and regulator noise).
 
-Why smoothed steps: the holds fix stiffness against chamber area, the transitions excite
-the slow modes (the arm swinging on its passive segment, about 6 Hz on the experiment's
-arm), whose known inertia fixes the absolute scale and shows the damping. Sharp steps would
-also ring the fast mode of the actuated segment against the passive one (about 50 Hz),
-which a 100 Hz motion capture cannot resolve: its products in the inertia and Coriolis terms
-then leave a slow residual that biases the damping by tens of percent (measured on a
-simulated arm). The 0.1 s ramps keep the command's content below about 15 Hz.
+Why this band (issue 16, measured on the simulated experiment arm, 30 % mismatched, default
+mocap noise; ``pytest -s test/test_core_identification.py``): stiffness and chamber area are
+told apart only by the inertia torque, which the static part of any excitation lacks.
+Smoothed pseudo-random steps (the schedule before this one) left the inertia at 3 % of the
+elastic torque, and through those nearly collinear columns the mocap noise biased stiffness
+and area low together by about a third (an errors-in-variables bias that the standard error
+does not show; the true states gave both to 0.02 %). Sweeping through the slow mode (the
+arm swinging on its passive segment, 5.0 Hz; its coupling inertia enters the actuated
+segment's equation) raises the inertia to about a fifth of the elastic torque. The upper
+end stays where the 9-sample Savitzky-Golay derivatives of 100 Hz data are accurate: their
+second derivative is 0.3 % low at 5 Hz, 2 % at 8 Hz and 4 % at 10 Hz, and an inertia a few
+percent low biases stiffness and area by as much (a sweep to 10 Hz gave both 4-5 % low). The
+fast mode (seg2 against seg1, 44 Hz) stays unexcited, as with the smoothed steps.
 
 Offline code (not per tick): numpy only.
 """
@@ -29,10 +37,13 @@ import numpy as np
 
 SEED_TAG = 16
 """Second word of the schedule's seed (issue 16): keeps it apart from the noise stream."""
-HOLD_S = (0.2, 0.8)
-"""Range of the hold time of one level (ramp included), s (uniform)."""
-RAMP_S = 0.1
-"""Duration of the raised-cosine transition between two levels, s."""
+BAND_HZ = (0.5, 6.5)
+"""Start and end of every sweep, Hz: from quasi-static through the experiment arm's 5.0 Hz
+slow mode, below where the 100 Hz derivatives lose 1 %."""
+SWEEP_S = 10.0
+"""Duration of one sweep from ``BAND_HZ[0]`` to ``BAND_HZ[1]`` (and of the way back), s."""
+FADE_S = 0.5
+"""Raised-cosine fade of the sweep's amplitude at the start and the end, s."""
 
 
 def _opposing_pairs(azimuths: np.ndarray) -> list[tuple[int, ...]]:
@@ -56,19 +67,25 @@ def _opposing_pairs(azimuths: np.ndarray) -> list[tuple[int, ...]]:
 
 
 class ExcitationSchedule:
-    """A pseudo-random step schedule for the actuator inputs of an arm's actuation map.
+    """A sine sweep per group of the actuator inputs of an arm's actuation map.
 
     ``lower``/``upper`` are the inputs' limits (Pa for chambers, N m / N for direct inputs),
-    ``groups`` the input index groups (pairs or singles) stepped together, ``duration_s``
+    ``groups`` the input index groups (pairs or singles) swept together, ``duration_s``
     the length and ``seed`` the scenario seed. :meth:`command_at` gives the command at ``t``
     (rest before 0 and from ``duration_s`` on: every input at its lower limit clipped to 0).
     """
 
     def __init__(self, lower, upper, groups, duration_s: float, seed: int,
-                 hold_s: tuple[float, float] = HOLD_S, ramp_s: float = RAMP_S) -> None:
+                 band_hz: tuple[float, float] = BAND_HZ, sweep_s: float = SWEEP_S,
+                 fade_s: float = FADE_S) -> None:
         if not (math.isfinite(duration_s) and duration_s > 0.0):
             raise ValueError(f"excitation duration_s: expected a positive float, got "
                              f"{duration_s!r}")
+        f0, f1 = (float(f) for f in band_hz)
+        if not (0.0 < f0 < f1 and math.isfinite(f1)):
+            raise ValueError(f"excitation band_hz: expected 0 < f0 < f1, got {band_hz!r}")
+        if not (math.isfinite(sweep_s) and sweep_s > 0.0):
+            raise ValueError(f"excitation sweep_s: expected a positive float, got {sweep_s!r}")
         self.lower = np.asarray(lower, dtype=float)
         self.upper = np.asarray(upper, dtype=float)
         if not np.isfinite(self.upper).all():
@@ -77,17 +94,15 @@ class ExcitationSchedule:
         self.rest = np.clip(0.0, self.lower, self.upper)
         self.groups = [tuple(int(i) for i in g) for g in groups]
         self.duration_s = float(duration_s)
-        self.ramp_s = float(ramp_s)
+        self.band_hz = (f0, f1)
+        self.sweep_s = float(sweep_s)
+        self.fade_s = min(float(fade_s), 0.5 * self.duration_s)
         rng = np.random.default_rng([int(seed), SEED_TAG])
-        self.switch_times: list[np.ndarray] = []
-        self.levels: list[np.ndarray] = []
-        for _ in self.groups:
-            times, t = [0.0], 0.0
-            while t < self.duration_s:
-                t += float(rng.uniform(*hold_s))
-                times.append(t)
-            self.switch_times.append(np.array(times[:-1]))
-            self.levels.append(rng.uniform(-1.0, 1.0, size=len(times) - 1))
+        period = 2.0 * self.sweep_s
+        count = max(len(self.groups), 1)
+        #: each group's time shift along the frequency triangle and its start phase
+        self.offsets = np.array([g * period / count for g in range(len(self.groups))])
+        self.phases = rng.uniform(0.0, 2.0 * math.pi, size=len(self.groups))
 
     @classmethod
     def for_actuation(cls, actuation, duration_s: float, seed: int) -> "ExcitationSchedule":
@@ -104,13 +119,34 @@ class ExcitationSchedule:
                 groups.extend((a,) for a in acts)
         return cls(actuation.input_lower, actuation.input_upper, groups, duration_s, seed)
 
+    def _cycles(self, s: float) -> float:
+        """Cycles of the frequency triangle from triangle time 0 to ``s`` (>= 0)."""
+        f0, f1 = self.band_hz
+        S = self.sweep_s
+        periods, u = divmod(s, 2.0 * S)
+        total = periods * (f0 + f1) * S
+        if u <= S:
+            return total + f0 * u + 0.5 * (f1 - f0) * u * u / S
+        v = u - S
+        return total + 0.5 * (f0 + f1) * S + f1 * v - 0.5 * (f1 - f0) * v * v / S
+
+    def frequency(self, group: int, t: float) -> float:
+        """The instantaneous frequency (Hz) of group ``group``'s sweep at ``t``."""
+        f0, f1 = self.band_hz
+        u = (t + float(self.offsets[group])) % (2.0 * self.sweep_s)
+        share = u / self.sweep_s if u <= self.sweep_s else 2.0 - u / self.sweep_s
+        return f0 + (f1 - f0) * share
+
     def level(self, group: int, t: float) -> float:
-        """The level ``x`` of input group ``group`` at ``t`` (0 before the first ramp ends)."""
-        times, levels = self.switch_times[group], self.levels[group]
-        j = int(np.searchsorted(times, t, side="right")) - 1
-        start = float(levels[j - 1]) if j > 0 else 0.0
-        phase = min(1.0, (t - float(times[j])) / self.ramp_s) if self.ramp_s > 0.0 else 1.0
-        return start + (float(levels[j]) - start) * 0.5 * (1.0 - math.cos(math.pi * phase))
+        """The level ``x`` of input group ``group`` at ``t`` in ``[0, duration_s)``."""
+        offset = float(self.offsets[group])
+        cycles = self._cycles(t + offset) - self._cycles(offset)
+        fade = 1.0
+        if self.fade_s > 0.0:
+            edge = min(t, self.duration_s - t) / self.fade_s
+            if edge < 1.0:
+                fade = 0.5 * (1.0 - math.cos(math.pi * max(edge, 0.0)))
+        return fade * math.sin(2.0 * math.pi * cycles + float(self.phases[group]))
 
     def command_at(self, t: float) -> np.ndarray:
         """The actuator command at ``t`` (rest outside ``[0, duration_s)``)."""

@@ -54,7 +54,7 @@ AREA_PRIOR = 0.3
 """When the area is refused, the stiffness is fitted at the nominal area, and the inertia
 and gravity terms, which the true area would divide, are off by the unknown area ratio: the
 interval of such a stiffness is widened by the shift a ratio within +-30 % would cause."""
-MAX_VIF = 50.0
+MAX_VIF = 200.0
 """Stiffness and chamber area are fitted separately only when neither column's variance
 inflation factor exceeds this: beyond it the two columns are so nearly collinear (static
 data) that the small dynamic part which separates them is at the mercy of the smoothing's
@@ -188,6 +188,11 @@ def fit_segment(arm, seg_index: int, q, qd, qdd, u_nominal, usable, fit: set[str
     nominal = np.concatenate([seg.stiffness, seg.damping, [1.0]])
     kinds = ["stiffness"] * k + ["damping"] * k + ["area"]
     refused: dict[int, str] = {}
+    # a damping refused for its time constant stays a free column (not reported): it absorbs
+    # a timing offset delta between pressure and configuration (D qd ~ D - K delta), which
+    # the stiffness and area would take up otherwise (with D held at a wrong nominal value a
+    # sweep through the slow mode gave both 14 % high)
+    nuisance: set[int] = set()
     if not has_area:
         refused[2 * k] = f"segment {seg.name} has no chambers (actuation {seg.actuation!r})"
     for j, kind in enumerate(kinds):
@@ -225,7 +230,7 @@ def fit_segment(arm, seg_index: int, q, qd, qdd, u_nominal, usable, fit: set[str
     notes: dict[int, str] = {}
     theta = cov = e = None
     for _ in range(4):                     # refuse, then refit without the refused ones
-        free = [j for j in range(2 * k + 1) if j not in refused]
+        free = [j for j in range(2 * k + 1) if j not in refused or j in nuisance]
         X, y = columns(free)
         if not free:
             e = y
@@ -246,6 +251,8 @@ def fit_segment(arm, seg_index: int, q, qd, qdd, u_nominal, usable, fit: set[str
                     notes[j] = ("at the nominal chamber area: only K/area is identified "
                                 "(the area is refused)")
         for a, j in enumerate(free):
+            if j in nuisance:
+                continue
             if j in newly or (j in notes and 2 * k in newly):
                 continue        # refused, or a stiffness to refit once the area is fixed
             rel = se[a] / abs(theta[a]) if theta[a] != 0.0 else math.inf
@@ -257,7 +264,9 @@ def fit_segment(arm, seg_index: int, q, qd, qdd, u_nominal, usable, fit: set[str
                                 f"below the sampling period {dt_sample * 1e3:.3g} ms: a timing "
                                 "error of a fraction of a sample between pressure and "
                                 "configuration (latency, sensor, integration) shifts D by "
-                                "its whole value")
+                                "its whole value (it stays in the fit, unreported, to absorb "
+                                "that offset)")
+                    nuisance.add(j)
                     continue
             if not theta[a] > 0.0:
                 newly[j] = f"estimate {theta[a]:.4g} is not positive: the data do not fix it"
