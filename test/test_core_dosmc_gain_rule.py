@@ -148,12 +148,7 @@ def scenario(name: str, overrides=(), rule: bool = False):
         for part in rest[:-1]:
             section = section[part]
         section[rest[-1]] = value
-    sc = load_scenario(doc)
-    if rule:       # the offline loop does not pass the model to make_gains yet (report)
-        gains = dict(sc.gains)
-        gains["dosmc"] = resolve_gain_rules(gains["dosmc"], sc.controlled, sc.dt)
-        sc = dataclasses.replace(sc, gains=gains)
-    return sc
+    return load_scenario(doc)     # the offline loop resolves "auto" (ControlStack)
 
 
 @lru_cache(maxsize=None)
@@ -170,8 +165,8 @@ def test_overlay_sets_only_the_rule():
     overlay = yaml.safe_load(OVERLAY.read_text())
     assert overlay == {"controller_node": {"ros__parameters": {"dosmc": {"kappa1": "auto"}}}}
     sc = scenario("paper_experiment", rule=True)
-    np.testing.assert_allclose(sc.gains["dosmc"]["kappa1"],
-                               2.0 * coordinate_frequencies(sc.controlled))
+    resolved = resolve_gain_rules(sc.gains["dosmc"], sc.controlled, sc.dt)
+    np.testing.assert_allclose(resolved["kappa1"], 2.0 * coordinate_frequencies(sc.controlled))
 
 
 def test_experiment_with_the_rule_settles_within_1_s_of_each_step():
@@ -248,3 +243,14 @@ def test_rule_per_coordinate_on_the_two_segment_simulation():
     largest = metrics_of_run(run_closed_loop(largest_mode_everywhere("paper_sim_2seg"), "dosmc"))
     assert largest["rmse"] > 1.5 * m["rmse"]
     assert max(o["overshoot_pct"] for o in largest["overshoot_pct"]) > 50.0
+
+
+def test_the_offline_loop_resolves_the_rule():
+    from soft_dosmc_ros.core.simulation.closed_loop import ControlStack
+
+    sc = scenario("paper_experiment", rule=True)
+    assert sc.gains["dosmc"]["kappa1"] == "auto"          # the file's value, unresolved
+    stack = ControlStack(sc, "dosmc")
+    expected = resolve_gain_rules({"kappa1": "auto"}, sc.controlled, sc.dt)["kappa1"]
+    np.testing.assert_allclose(stack.law.gains.kappa1, expected, rtol=1e-12)
+    np.testing.assert_allclose(expected, 2.0 * 134.9, rtol=2e-3)

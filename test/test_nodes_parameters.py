@@ -96,3 +96,4 @@ def test_live_gains_out_of_range_wrong_type_and_invalid_sets(graph, listener):
     assert listener.get_parameters(obs, ["observer.k1"]) == [k1]
     for node in (ctl, obs):
         assert graph[node].alive(), graph[node].tail()
+

@@ -16,11 +16,13 @@
 # wn h >= pi (wn = sqrt(max eig(B^-1 K)): the loop cannot resolve a mode) or without stiffness.
 #
 # Where it is resolved: core.control.dosmc.resolve_gain_rules(gains, model, dt), called by
-# DosmcGains.from_mapping / make_gains(..., model=, dt=). It lives in this subfolder because
-# the offline loop (core/simulation/closed_loop.py ControlStack) and controller_node do not
-# yet pass the model and the period to make_gains, and every file in config/*.yaml is run by
-# warm-up and the kernel test: run it through benchmarks/experiment_study.py --gain-rule or
-# test/test_core_dosmc_gain_rule.py, which merge it over the base file and resolve the rule.
+# make_gains(..., model=, dt=): once at start-up by controller_node (which then shows, and
+# changes live from, the resolved numbers; it logs "dosmc.kappa1: 'auto' resolved to [...]")
+# and by the offline loop (ControlStack). Use it after the base file:
+#   controller_node --ros-args --params-file config/paper_experiment.yaml \
+#       --params-file config/overlays/paper_experiment_auto.yaml
+# It is a subfolder because it is an overlay, not a scenario: warm-up and the kernel test run
+# every config/*.yaml as a whole scenario.
 controller_node:
   ros__parameters:
     dosmc:

@@ -56,6 +56,7 @@ from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
 
 from ..core.control.common import Reference
+from ..core.control.dosmc import resolve_gain_rules
 from ..core.control.factory import GAIN_SECTIONS, LAWS, make_gains, make_law
 from ..core.errors import ConfigError
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
@@ -87,8 +88,11 @@ class ControllerNode(SoftArmNode):
         self.controller = self.declare_value("controller", "dosmc", "control law (start-up only)")
         if self.controller not in LAWS:
             raise ConfigError(f"controller: expected one of {list(LAWS)}, got {self.controller!r}")
-        for section in SECTIONS:
-            self.declare_specs(section, GAIN_SECTIONS[section][1], size=n)
+        dt = 1.0 / self.rate_hz
+        for section in SECTIONS:        # dosmc.kappa1: "auto" is resolved here, once
+            rules = ((lambda values: resolve_gain_rules(values, controlled, dt, prefix="dosmc."))
+                     if section == "dosmc" else None)
+            self.declare_specs(section, GAIN_SECTIONS[section][1], size=n, rules=rules)
         for section, law in SECTIONS.items():     # the laws' own cross-checks (e.g. 0.5 < nu < 1)
             make_gains(law, self.params(section), n)
         self.section = GAIN_SECTIONS[self.controller][0]

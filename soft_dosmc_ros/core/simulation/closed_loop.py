@@ -65,7 +65,8 @@ class ControlStack:
         self.use_observer = bool(use_observer)
         n = self.model.n
         self.observer = SlidingModeObserver(ObserverGains.from_mapping(scenario.observer, n))
-        gains = make_gains(controller, scenario.gains_for(controller), n)
+        gains = make_gains(controller, scenario.gains_for(controller), n, model=self.model,
+                           dt=scenario.dt)
         self.law = make_law(controller, gains, self.model.actuation.saturate)
         self.mapper = PressureMapper(scenario.arm, scenario.controlled_index,
                                      scenario.base_pressure_pa)

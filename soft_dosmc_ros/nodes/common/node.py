@@ -89,7 +89,8 @@ class SoftArmNode(Node):
         return value
 
     def declare_specs(self, prefix: str, specs: Sequence[ParamSpec], size: Optional[int] = None,
-                      *, strict: bool = True) -> dict:
+                      *, strict: bool = True,
+                      rules: Optional[Callable[[dict], dict]] = None) -> dict:
         """Declare ``<prefix>.<spec.name>`` for every spec, validate, enable live updates.
 
         Returns the validated dict (vectors as float arrays of length ``size``). Raises
@@ -100,6 +101,11 @@ class SoftArmNode(Node):
         (broadcast to ``size``) or as a list; the strict rclpy typing is re-applied by our
         validator (an integer where a float is expected is rejected, with a hint), which also
         lets every rejection reason name the parameter.
+
+        ``rules`` resolves start-up rules among the file's values (e.g. ``dosmc.kappa1:
+        "auto"``): it gets ``{name: file value}`` of the group and returns it with resolved
+        values in place; a parameter whose value it replaced is declared with the resolved
+        value (what ``ros2 param get`` then shows and a live change starts from).
         """
         if prefix in self._groups:
             raise ConfigError(f"{prefix}: parameter group declared twice")
@@ -109,9 +115,24 @@ class SoftArmNode(Node):
             extra = sorted(k for k in self.get_parameters_by_prefix(prefix) if k not in known)
             if extra and prefix:
                 raise ConfigError("unknown key(s): " + ", ".join(group.full_name(k) for k in extra))
+        resolved = {}
+        if rules is not None:
+            given = {spec.name: self.get_parameter(group.full_name(spec.name)).value
+                     for spec in specs if self.has_parameter(group.full_name(spec.name))}
+            resolved = {k: v for k, v in rules(dict(given)).items() if v is not given.get(k)}
         raw = {}
         for spec in specs:
             name = group.full_name(spec.name)
+            if spec.name in resolved:
+                value = group.parse(spec.name, resolved[spec.name])
+                if self.has_parameter(name):
+                    self.undeclare_parameter(name)
+                value = value.tolist() if hasattr(value, "tolist") else value
+                raw[spec.name] = _plain(self.declare_parameter(
+                    name, value, _descriptor(spec), ignore_override=True).value)
+                self.get_logger().info(f"{name}: {given.get(spec.name)!r} resolved to "
+                                       f"{raw[spec.name]}")
+                continue
             if self.has_parameter(name):  # validate the file value before rclpy sees a range
                 group.parse(spec.name, self.get_parameter(name).value)
             raw[spec.name] = _plain(self._redeclare(name, _ros_default(spec, size), _descriptor(spec)))
