@@ -157,11 +157,9 @@ def test_with_the_area_known_the_stiffness_itself_is_within_3_percent():
         truth = 1.2544 * 0.7
         print(f"{est.name}: {est.value:.5f} [{est.ci[0]:.5f}, {est.ci[1]:.5f}], truth {truth}")
         assert est.refused is None and est.note is None
-        # within 3 %, but not inside its interval: the sweep's dynamics leave a bias of
-        # +0.55 % and +1.1 % (seg2_dx: +0.4 % from true states at a 0.1 ms plant step, the
-        # same at windows 7 to 13) that the +-0.2 % interval does not cover; not explained
-        # yet (issue 16)
-        assert abs(est.value / truth - 1.0) < 0.03
+        # without the sampling-bias correction +0.55 % and +1.1 %, outside a +-0.2 % interval
+        assert abs(est.value / truth - 1.0) < 0.03 and est.ci[0] <= truth <= est.ci[1]
+        assert est.correction != 0.0
     assert _estimate(result, "seg2.area_scale").refused == "not requested (--fit)"
 
 
@@ -264,8 +262,8 @@ def test_area_against_stiffness_is_an_errors_in_variables_bias_of_the_mocap_nois
     mocap noise; what limits it is the noise: through the nearly collinear columns (variance
     inflation ~80 here, ~1700 for the smoothed steps this sweep replaced) the noise in the
     regressors biases both low together, by a share that grows with the noise variance and
-    that the standard error does not show. At 3x the default noise the joint fit is 8 % low
-    and the tool cannot tell (measured limit: 2x gives 3.6 %). K/area survives throughout."""
+    that the standard error does not show. At 3x the default noise the joint fit is 6-7 %
+    low and the tool cannot tell. K/area survives throughout."""
     errors = {}
     for noise in (1.0, 3.0):
         scenario, run, rec = _excitation(_plant_doc(noise=noise, **MISMATCH))

@@ -74,6 +74,7 @@ class Estimate:
     refused: str | None = None
     note: str | None = None
     systematic: float = 0.0
+    correction: float = 0.0
 
     def as_dict(self) -> dict:
         return {"name": self.name, "nominal": self.nominal, "note": self.note,
@@ -81,6 +82,7 @@ class Estimate:
                 "standard_error": None if self.refused else self.se,
                 "ci95": None if self.refused else list(self.ci),
                 "systematic": None if self.refused else self.systematic,
+                "sampling_correction": None if self.refused else self.correction,
                 "relative_change": None if self.refused else self.value / self.nominal - 1.0,
                 "refused": self.refused}
 
