@@ -19,7 +19,8 @@ SCENARIO = str(ROOT / "config" / "paper_experiment.yaml")
 
 @pytest.fixture(scope="module")
 def mismatched_bag(tmp_path_factory):
-    """A 12 s excitation of a plant with 20 % more stiffness and 10 % less area."""
+    """A 12 s excitation (the shipped sweep) of a plant with 20 % more stiffness and 10 %
+    less area."""
     tmp = tmp_path_factory.mktemp("mismatch")
     doc = read_yaml(SCENARIO)
     doc["sim_plant_node"]["ros__parameters"]["plant"]["scale"].update(
@@ -42,22 +43,27 @@ def test_identify_writes_an_overlay_a_report_and_a_figure(mismatched_bag, tmp_pa
     assert report["configuration_source"] == "mocap"
     assert report["pressure_source"] == "measured"
     values = {v["name"]: v for v in report["values"]}
-    truth = 1.2544 * 1.2 / 0.9                       # K at the nominal area: K/area
-    for i in (0, 1):
-        k = values[f"seg2.stiffness[{i}]"]
-        assert abs(k["value"] / truth - 1.0) < 0.03
-        assert k["ci95"][0] <= truth <= k["ci95"][1]
+    truth = {"seg2.stiffness[0]": 1.2544 * 1.2, "seg2.stiffness[1]": 1.2544 * 1.2,
+             "seg2.area_scale": 0.9}           # the sweep separates stiffness and area
+    for name, value in truth.items():
+        est = values[name]
+        assert est["refused"] is None and est["note"] is None
+        assert abs(est["value"] / value - 1.0) < 0.03
+        assert est["ci95"][0] <= value <= est["ci95"][1]
     assert values["regulator.time_constant_s"]["value"] == pytest.approx(0.03, rel=0.03)
     refused = {r["name"] for r in report["refused"]}
-    assert refused == {"seg2.area_scale", "seg2.damping[0]", "seg2.damping[1]"}
+    assert refused == {"seg2.damping[0]", "seg2.damping[1]"}
     # the overlay is a ROS parameter file that the scenario takes after itself
     overlay = yaml.safe_load((out / "identified.yaml").read_text())
     assert set(overlay) == {"/**", "sim_plant_node"}
     seg2 = overlay["/**"]["ros__parameters"]["arm"]["seg2"]
     assert seg2["stiffness"] == [values["seg2.stiffness[0]"]["value"],
                                  values["seg2.stiffness[1]"]["value"]]
+    assert seg2["chambers"]["area_m2"] == pytest.approx(
+        0.00084 * values["seg2.area_scale"]["value"])
     arm = load_scenario(apply_overlay(read_yaml(SCENARIO), overlay)).arm
     assert arm.K[2] == pytest.approx(values["seg2.stiffness[0]"]["value"])
+    assert arm.A[3, 0] == pytest.approx(-1.134e-05 * values["seg2.area_scale"]["value"])
     assert arm.D[2] == pytest.approx(0.0043)                  # refused: the scenario's value
     # the identified model predicts the mismatched arm better than the nominal one
     pred = report["prediction_rms_rad"]
@@ -116,17 +122,22 @@ def test_a_bag_without_pressures_is_refused(tmp_path, capsys):
 def test_a_passive_segment_rests_on_its_dynamics_and_what_moves_with_the_smoothing_is_refused(
         tmp_path):
     """seg1 is passive: its stiffness comes from its own swinging alone (inertia and gravity
-    against K q), which the 100 Hz samples resolve poorly; a value that moves with the
-    smoothing window is refused, an accepted one has the truth in its interval."""
+    against K q). The shipped sweep swings it through its mode, so both coordinates are
+    identified (the smoothed steps before it left one refused for moving 2.6 % with the
+    smoothing window); a value the window moves is refused, an accepted one has the truth in
+    its interval."""
     out = tmp_path / "id"
     assert main(["identify", str(ROOT / "bags" / "excitation"), "--scenario", SCENARIO,
                  "--out", str(out), "--segments", "seg1,seg2", "--fit", "stiffness"]) == 0
     values = {v["name"]: v for v in json.loads((out / "report.json").read_text())["values"]}
     seg1 = [values[f"seg1.stiffness[{i}]"] for i in (0, 1)]
-    assert any(v["refused"] and "smoothing window" in v["refused"] for v in seg1)
+    assert any(v["refused"] is None for v in seg1)
     for v in seg1:
         if v["refused"] is None:
+            assert abs(v["value"] / 1.4496 - 1.0) < 0.03
             assert v["ci95"][0] <= 1.4496 <= v["ci95"][1] and v["systematic"] > 0.0
+        else:
+            assert "smoothing window" in v["refused"]
     assert values["seg1.area_scale"]["refused"].startswith("segment seg1 has no chambers") or \
         values["seg1.area_scale"]["refused"] == "not requested (--fit)"
 

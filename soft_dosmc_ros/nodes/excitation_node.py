@@ -5,7 +5,7 @@ Output: ``topics.pressure_command`` (``/soft_arm/pressure_command``,
 ``std_msgs/Float64MultiArray``, Pa, one value per actuator of the full arm, as
 ``pressure_node`` publishes it) at ``scenario.rate_hz``. The schedule is
 :class:`~soft_dosmc_ros.core.identification.ExcitationSchedule` of the arm's actuation map
-(smoothed pseudo-random steps per opposing chamber pair, within every chamber's
+(a 0.5-6.5 Hz sine sweep per opposing chamber pair, through the slow mode, within every chamber's
 ``p_max_bar``), seeded by ``scenario.seed`` - the same commands as the simulated excitation
 of the same scenario and duration. Before ``excitation.start_delay_s`` and after
 ``excitation.duration_s`` it publishes the rest command (every chamber at 0 Pa, i.e.
