@@ -58,7 +58,11 @@ MAX_VIF = 200.0
 """Stiffness and chamber area are fitted separately only when neither column's variance
 inflation factor exceeds this: beyond it the two columns are so nearly collinear (static
 data) that the small dynamic part which separates them is at the mercy of the smoothing's
-noise and bias, whatever the standard error says."""
+noise and bias, whatever the standard error says. Measured on the experiment arm: the sine
+sweep through the slow mode about 80 (separates them to 1.3 % at the default mocap noise),
+the smoothed pseudo-random steps it replaced about 1700 (36 % off), the quasi-static
+``bags/pressure_sweep`` 8089. Below the limit the mocap noise still biases both together,
+with the square of its level (3x the default noise: 6-7 % low), which this rule cannot see."""
 
 
 @dataclass
