@@ -34,8 +34,9 @@ message is received :data:`TRANSPORT_NS` (50 us) after it was published (MCAP
 
 :func:`sweep_bag` drives the plant open loop through a quasi-static pressure sweep (each
 actuator input 0 -> max -> 0 in turn) and records mocap, commands, measurements and ground
-truth. :func:`excitation_bag` records the same topics under pseudo-random, smoothed pressure
-steps per opposing chamber pair, the recording ``soft-dosmc identify`` is designed for.
+truth. :func:`excitation_bag` records the same topics under a sine sweep per opposing chamber
+pair (0.5 to 6.5 Hz and back, through the arm's slow mode), the recording ``soft-dosmc
+identify`` is designed for.
 """
 
 from __future__ import annotations
@@ -292,8 +293,8 @@ def sweep_bag(scenario: Scenario, path: str | PathLike[str], *, duration_s: floa
 
 def excitation_bag(scenario: Scenario, path: str | PathLike[str], *, duration_s: float = 60.0,
                    overwrite: bool = False) -> dict[str, int]:
-    """Record an open-loop identification excitation of the scenario's plant: pseudo-random
-    pressure steps with raised-cosine ramps per opposing chamber pair, within the limits
+    """Record an open-loop identification excitation of the scenario's plant: a sine sweep
+    per opposing chamber pair (one pair up while the other goes down), within the limits
     (:class:`~soft_dosmc_ros.core.identification.ExcitationSchedule`, deterministic from
     ``scenario.seed``), otherwise exactly as :func:`sweep_bag` (same topics, timing, noise)."""
     from ..core.identification.excitation import ExcitationSchedule
