@@ -517,13 +517,19 @@ def _judge(case: Case, graph: str, node: str, fault: str, t0: float, probe: Topi
         if graph == "hardware" and node == "vtem_driver_node" and case.latched_at_s is not None:
             # the driver's own backlog: a setpoint other than the one it held through the
             # stop and 0, read between the SIGCONT and its latch (plus the probe's period);
-            # without a latch, what it writes after the SIGCONT may be fresh: not judged
-            held = next((v for t, v in reversed(samples) if t < t0 and v is not None), None)
+            # without a latch, what it writes after the SIGCONT may be fresh: not judged.
+            # Held: the last value read before the SIGCONT (a write in flight at the SIGSTOP
+            # lands during the stop, after the last sample before it)
+            held = next((v for t, v in reversed(samples) if t < t_cont and v is not None), None)
             until = t0 + case.latched_at_s + 0.02
+            # per valve (the driver writes one slot, two valves, per request: a probe read
+            # between the vent's requests sees some valves at 0 and the others still held)
             written = [v for t, v in samples if t_cont <= t <= until and v is not None
-                       and any(v) and v != held]
+                       and held is not None
+                       and any(x != 0 and x != h for x, h in zip(v, held))]
             if written:
-                case.notes.append(f"driver wrote {len(written)} new setpoint(s) after SIGCONT")
+                case.notes.append(f"driver wrote {len(written)} new setpoint(s) after SIGCONT "
+                                  f"(mbar {list(written[0])}, held {held and list(held)})")
             case.stale_after_resume += len(written)
         if stale or dropped:
             case.notes.append(f"stale tau after resume: {len(stale)} (stamped up to "

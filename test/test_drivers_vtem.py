@@ -377,6 +377,35 @@ def test_backlog_after_a_silence_without_poll_is_never_written(emu):
     drv.shutdown()
 
 
+def test_a_command_stalled_between_its_slot_writes_is_vented_not_finished(emu):
+    """A command takes one Modbus request per slot. A driver stopped between two of them for
+    longer than the watchdog (a SIGSTOP landing mid-write) must not finish the command after
+    the resume: the rest is not written, all setpoints go to 0 and the guard latches. Before,
+    the second slot got the old command on SIGCONT (seen in the fault matrix)."""
+    now = [100.0]
+    drv = make_driver(emu, watchdog_timeout_s=0.1, clock=lambda: now[0])
+    drv.start()
+    drv.command(None, [10000.0] * 4)
+    assert [emu.model.setpoint_raw(v) for v in VALVES] == [100] * 4
+    real = drv.client.write_registers
+
+    def stalled_after_each_request(address, values):
+        real(address, values)
+        now[0] += 0.3                              # the process stopped after this request
+
+    drv.client.write_registers = stalled_after_each_request
+    try:
+        emu.model.clear_log()
+        drv.command(None, [20000.0] * 4)
+    finally:
+        drv.client.write_registers = real
+    second_slot = R.setpoint_address(VALVES[2], emu.convention)
+    assert [emu.model.setpoint_raw(v) for v in VALVES] == [0] * 4
+    assert not [w for w in emu.model.writes() if w.address == second_slot and any(w.values)]
+    assert drv.guard.latched and "inside a setpoint write" in drv.guard.reason
+    drv.shutdown()
+
+
 def test_enable_regulation_timeout_names_slot_and_status(emu):
     emu.model.inject_error(2)
     with VtemClient(LOOPBACK, emu.port) as c:

@@ -8,7 +8,7 @@ reconnects from scratch. Pressures here are integer mbar, as on the wire.
 from __future__ import annotations
 
 import time
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Optional, Sequence
 
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusException
@@ -146,11 +146,14 @@ class VtemClient:
                     f"{status[s]}; expected app {R.APP_PROPORTIONAL_PRESSURE} state {R.STATE_RUNNING})")
             self._sleep(poll_s)
 
-    def write_setpoints_mbar(self, setpoints: Mapping[int, int]) -> None:
+    def write_setpoints_mbar(self, setpoints: Mapping[int, int],
+                             proceed: Optional[Callable[[], bool]] = None) -> bool:
         """Write ``{valve: mbar}``; consecutive registers go in one FC16 write each.
 
         The two valves of one slot are adjacent; slots are separated by their control word,
-        which is never rewritten here, so a full 16-valve update is 8 writes.
+        which is never rewritten here, so a full 16-valve update is 8 writes. ``proceed``
+        (optional) is asked before every write after the first: False stops there (the rest
+        is not written) and this returns False; True otherwise.
         """
         items = []
         for valve, mbar in setpoints.items():
@@ -158,8 +161,11 @@ class VtemClient:
             if not 0 <= mbar <= R.REGISTER_MAX:
                 raise ValueError(f"setpoint of valve {valve}: expected 0..65535 mbar, got {mbar}")
             items.append((R.setpoint_address(valve, self.convention), mbar))
-        for address, values in R.contiguous_runs(items):
+        for k, (address, values) in enumerate(R.contiguous_runs(items)):
+            if k and proceed is not None and not proceed():
+                return False
             self.write_registers(address, values)
+        return True
 
     def _read_input_span(self, offsets: Sequence[int]) -> dict[int, int]:
         lo, hi = min(offsets), max(offsets)

@@ -216,15 +216,32 @@ class VtemDriver:
         if only_if_changed and not force and self._last_written_mbar is not None and np.array_equal(mbar, self._last_written_mbar):
             return
         setpoints = {v: int(m) for v, m in zip(self.channel_map.valves, mbar)}
+        # A command takes one request per slot. Stopped between two of them for longer than
+        # the watchdog (the process SIGSTOPped or starved), the rest of the command would land
+        # stale after the resume: stop there and vent instead.
+        proceed = None if force or not np.any(mbar) else self._in_time
         try:
-            self.client.write_setpoints_mbar(setpoints)
+            done = self.client.write_setpoints_mbar(setpoints, proceed=proceed)
         except VtemError as err:
             if force:
                 raise
             self._lost(now, err)
             return
+        if done is False:
+            self._vent_stalled_write(now)
+            return
         self._last_written_mbar = np.array(mbar, dtype=int)
         self._last_write = {"t": now, "mbar": setpoints}
+
+    def _in_time(self) -> bool:
+        """Within the watchdog timeout of the start of the current call (steady clock)."""
+        return self._clock() - self._call_start[1] <= self.guard.watchdog_timeout_s
+
+    def _vent_stalled_write(self, now: float) -> None:
+        stalled = self._clock() - self._call_start[1]
+        self.guard.latch(now, f"watchdog: stalled {stalled:.3f} s inside a setpoint write "
+                              f"(> {self.guard.watchdog_timeout_s:.3f} s): rest not written")
+        self._write_mbar(np.zeros(self.channel_map.n, dtype=int), now, only_if_changed=False)
 
     def _lost(self, now: float, err: Exception) -> None:
         self._failures += 1
