@@ -14,7 +14,15 @@ while it injects one fault. Rows tested here:
 * SIGKILL of vtem_driver_node: the script writes the vent itself (every setpoint 0 within 5 s:
   it notices the death, then starts ``python -m soft_dosmc_ros.drivers.vtem.vent``);
 * the test-only fault hook raising in ik_node's callback: the command stream stops and the
-  setpoints reach 0 within 1.5 s (``--emulate`` gives pressure_node's stale vent 0.5 s).
+  setpoints reach 0 within 1.5 s (``--emulate`` gives pressure_node's stale vent 0.5 s);
+* SIGSTOP of controller_node, 1.5 s (three times ``--emulate``'s 0.5 s timeouts, so a loaded
+  host cannot blur the row; the benchmark measures the 300 ms stop with the arm's timeouts):
+  the setpoints reach 0 during the stop, and after the SIGCONT no generalized force stamped
+  before it is applied (pressure_node drops the queue, ``stale_tau``); pressure resumes;
+* SIGSTOP of vtem_driver_node, 1.5 s: nothing can write to the terminal while its only client
+  is stopped; at the SIGCONT the driver latches its watchdog and writes zeros (within 1 s),
+  writes no other setpoint than the one it held and 0 (not its queue of commands), and
+  nothing above 0 after the latch (nobody calls ``~/rearm`` here).
 """
 from __future__ import annotations
 
@@ -32,9 +40,13 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 import fault_matrix  # noqa: E402
 
 
-def _case(node, fault, ros_domain, ros_env, tmp_path):
+#: the tests' SIGSTOP: 3x the --emulate timeouts (0.5 s)
+STOP_S = 1.5
+
+
+def _case(node, fault, ros_domain, ros_env, tmp_path, **kwargs):
     case = fault_matrix.run_case("hardware", node, fault, SCENARIO, tmp_path, base_env=ros_env,
-                                 domain_id=ros_domain)
+                                 domain_id=ros_domain, **kwargs)
     print(case)
     return case
 
@@ -66,3 +78,24 @@ def test_exception_in_the_ik_callback_zeroes_the_setpoints(ros_domain, ros_env, 
     case = _case("ik_node", "raise", ros_domain, ros_env, tmp_path)
     assert case.t_safe_s is not None and case.t_safe_s < 1.5, case
     assert case.bad_values == 0 and not case.resumed_after_latch, case
+
+
+def test_stopped_controller_vents_and_resumes_without_stale_commands(ros_domain, ros_env,
+                                                                     tmp_path):
+    case = _case("controller_node", "stop", ros_domain, ros_env, tmp_path, stop_s=STOP_S)
+    assert case.commands > 50 and case.bad_values == 0, case
+    assert case.vented_during_stop, case
+    assert case.t_safe_s is not None and case.t_safe_s < STOP_S, case
+    assert case.stale_after_resume == 0, case
+    assert case.resumed or case.latched_at_s is not None, case
+    assert not case.resumed_after_latch, case
+
+
+def test_stopped_driver_latches_at_the_resume_and_writes_no_queued_command(ros_domain, ros_env,
+                                                                           tmp_path):
+    case = _case("vtem_driver_node", "stop", ros_domain, ros_env, tmp_path, stop_s=STOP_S)
+    assert case.commands > 50 and case.bad_values == 0, case
+    assert case.latched_at_s is not None and case.latched_at_s >= STOP_S - 0.1, case
+    assert case.t_safe_after_cont_s is not None and case.t_safe_after_cont_s < 1.0, case
+    assert case.stale_after_resume == 0, case
+    assert not case.resumed_after_latch, case

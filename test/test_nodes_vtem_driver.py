@@ -8,7 +8,8 @@ silence (vent + latch, diagnostics ERROR, commands not written until ~/rearm suc
 NaN / inf / wrong length / too-fast jumps; SIGINT and SIGTERM (zero setpoints, exhaust wait,
 regulation off, exit 0); unreachable or non-running terminal at start (exit 3, one line
 naming host:port); configuration errors (exit 2); link loss and restart (disconnected,
-reconnect, vented until rearm); ``use_sim_time`` without /clock does not stop the node.
+reconnect, vented until rearm); ``use_sim_time`` without /clock does not stop the node; a
+SIGSTOPped driver never writes the commands queued while it was stopped.
 
 Every wait is on a condition with a timeout. The only periodic sleep is the 100 Hz command
 stream of :class:`CommandStream` (a publisher, not a wait).
@@ -98,6 +99,7 @@ class CommandStream:
         self.value = list(value)
         self._run = threading.Event()
         self._stop = threading.Event()
+        self.sent = 0                  # messages published so far
         self._thread = threading.Thread(target=self._loop, daemon=True, name="command-stream")
         self._thread.start()
 
@@ -105,6 +107,7 @@ class CommandStream:
         while not self._stop.is_set():
             if self._run.is_set():
                 self._listener.publish(COMMAND, float_msg(self.value))
+                self.sent += 1
             time.sleep(0.01)
 
     def resume(self, value=None):
@@ -410,6 +413,41 @@ def test_link_loss_reconnects_and_stays_vented_until_rearm(start_node, listener,
     assert node.stop(signal.SIGINT, timeout=10) == 0, node.tail()
     cmd.pause()
     assert_switch_off_sequence(emu, t_signal)
+
+
+def test_stopped_driver_never_writes_the_commands_queued_during_the_stop(start_node, listener,
+                                                                        emu, stream):
+    """SIGSTOP of the driver while the stream runs, the stream changes to a new value during
+    the stop (so anything written from the queue is recognisable), SIGCONT: the driver vents
+    and latches the watchdog (the silence it could not see), and the new value reaches the
+    valves only after ~/rearm. Before, a resumed driver could apply its queue as fresh
+    commands when they ran before the poll timer."""
+    node = start_node(NODE, name=NODE, params=params(emu.port))
+    connect(listener)
+    cmd = stream([10000.0] * 4)
+    cmd.resume()
+    wait_setpoints(emu, [100] * 4)
+    since = diag_count(listener)
+    t_stop = time.monotonic()
+    node.signal(signal.SIGSTOP)
+    try:
+        cmd.value = [20000.0] * 4           # 200 mbar: queued during the stop and after it
+        sent = cmd.sent
+        # >= 1 s of stop at most 100 messages a second: twice the 0.5 s watchdog
+        wait_until(lambda: cmd.sent >= sent + 100 and time.monotonic() - t_stop >= 2 * WATCHDOG_S,
+                   30.0, message="100 commands published while the driver is stopped")
+        assert setpoints(emu) == [100] * 4  # nothing wrote during the stop
+    finally:
+        node.signal(signal.SIGCONT)
+    t_cont = time.monotonic()
+    wait_setpoints(emu, [0] * 4)
+    _, values = wait_diag(listener, lambda s, v: v.get("state") == "latched", since)
+    assert values["latched_reason"].startswith("watchdog"), values
+    assert_latched_writes_are_zero(emu, t_cont, count=20)
+    assert not [w for w in setpoint_writes(emu, t_stop) if any(v == 200 for v in w.values)]
+    answer = rearm(listener)
+    assert answer.success, answer.message
+    wait_setpoints(emu, [200] * 4)
 
 
 def test_shutdown_with_link_down_exits_3(start_node, listener, emu):
