@@ -16,7 +16,8 @@ this node only wires it to ROS:
   The message has no header stamp, and the DDS source timestamp is not delivered by the
   EventsExecutor the nodes use (a subscription callback taking message info makes its
   ``spin_once`` raise ``SystemError``), so the driver's receipts are the clock. Counted as
-  ``rejects.pressure_command.stale``;
+  ``rejects.pressure_command.stale`` (once per silence: the rest of the queue finds the
+  driver latched; a silence the poll timer caught is a plain watchdog latch, not counted);
 * a steady-clock timer at ``vtem.poll_rate_hz`` calls ``driver.poll(t)`` (watchdog on command
   silence > ``vtem.watchdog_timeout_s``, reconnect with backoff, read-back of the actual
   pressures and slot states) and publishes ``topics.pressure_measured`` (Pa, reliable);
