@@ -233,6 +233,10 @@ def lockstep_run(start_node, listener, document, command, duration_s, tag):
     n = int(round(duration_s * 100.0))
     ros_harness.wait_until(lambda: listener.count(TRUTH) >= truth0 + n, 5.0,
                            message=f"{n} ground-truth samples")
+    # and the final /clock tick (t_n, sent just before the plant's exit): the listener's
+    # executor may still be delivering it (a CI run compared the list one tick short)
+    ros_harness.wait_until(lambda: listener.count("/clock") >= clock0 + n + 1, 5.0,
+                           message=f"{n + 1} clock ticks")
     truth = listener.messages(TRUTH)[truth0:]
     clocks = listener.messages("/clock")[clock0:]
     return proc, chain, truth, clocks, wall
