@@ -333,8 +333,11 @@ def run_case(graph: str, node: str, fault: str, scenario: Path, workdir: Path, *
     run_scenario = scenario
     if fault == "raise":
         # run_hardware.sh starts ik_node seconds before the controller and the reference (each
-        # waits READY) while the mocap stand-in already streams 2 poses a tick: count longer
-        after = RAISE_AFTER * (4 if graph == "hardware" and node == "ik_node" else 1)
+        # waits READY) while the mocap stand-in already streams 2 poses a tick: count longer;
+        # the same for observer_node, which ik_node feeds from then on (under load its 500
+        # calls once ran out before the first pressure reached the chambers)
+        early = ("ik_node", "observer_node")
+        after = RAISE_AFTER * (4 if graph == "hardware" and node in early else 1)
         run_scenario = faulted_scenario(scenario, node, logs / "scenario_fault.yaml", after)
     lease = None
     if domain_id is None:
