@@ -17,7 +17,12 @@ shows ``rejects.<input>.<reason>`` (a count, the key present once the first one 
 * ``stamp_future`` - a stamp more than :data:`FUTURE_TOLERANCE_S` ahead of the node's clock
   (checked only once that clock runs: under ``use_sim_time`` before the first ``/clock`` it
   reads 0). Accepted, such a stamp would make every later, correct one look old;
-* ``bad_quaternion`` - a zero or non-finite orientation (a non-unit one is normalised).
+* ``bad_quaternion`` - a zero or non-finite orientation (a non-unit one is normalised);
+* ``wrong_frame`` - a mocap pose whose header names a frame other than ik_node's
+  ``mocap.frame_id``;
+* ``stale`` - a pressure command that reached the VTEM driver after a silence longer than its
+  watchdog, which the poll timer had not acted on (queued while the driver could not run):
+  the driver latches instead of writing it, counted once per silence.
 
 Nodes keep their older counters (``bad_state``, ``late``, ...) beside these.
 """
