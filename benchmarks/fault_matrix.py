@@ -83,6 +83,11 @@ TARGET_S = 0.1
 #: a generalized force reaching pressure_node after a SIGCONT is stale when its stamp is older
 #: than this plus the median age before the fault (the chain's own latency, 10-100 ms here)
 STALE_S = 0.1
+#: ... except under plain --emulate, whose pressure_node keeps tau up to its widened 0.5 s
+#: stale timeout (scripts/run_hardware.sh): a resumed controller's first tau answers the
+#: oldest state of its KEEP_LAST 10 queue, ~100 ms old, which that pressure_node applies by
+#: design (a CI run counted one at 104 ms as stale against the 0.1 s above)
+EMULATE_STALE_S = 0.5
 #: main-callback calls before the hook raises (100 Hz: a few seconds after the loop starts)
 RAISE_AFTER = 500
 LOG_LINE = re.compile(r"^\[(\w+)\] \[(\d+\.\d+)\] \[([^\]]+)\]: (.*)$")
@@ -512,8 +517,9 @@ def _judge(case: Case, graph: str, node: str, fault: str, t0: float, probe: Topi
         # by stamp, not by the age at this probe's receipt (this process lags under load):
         # a state from more than STALE_S before the SIGCONT, reaching pressure_node after it
         cont_epoch = t_cont + epoch_offset
+        stale_s = EMULATE_STALE_S if graph == "hardware" and not case.arm_timeouts else STALE_S
         stale = [cont_epoch - stamp for t, _, stamp in taus
-                 if t >= t_cont and stamp < cont_epoch - case.tau_age_s - STALE_S]
+                 if t >= t_cont and stamp < cont_epoch - case.tau_age_s - stale_s]
         with probe.lock:
             dropped = probe.stale_dropped or 0
         case.stale_after_resume = max(0, len(stale) - dropped)

@@ -17,8 +17,10 @@ while it injects one fault. Rows tested here:
   setpoints reach 0 within 1.5 s (``--emulate`` gives pressure_node's stale vent 0.5 s);
 * SIGSTOP of controller_node, 1.5 s (three times ``--emulate``'s 0.5 s timeouts, so a loaded
   host cannot blur the row; the benchmark measures the 300 ms stop with the arm's timeouts):
-  the setpoints reach 0 during the stop, and after the SIGCONT no generalized force stamped
-  before it is applied (pressure_node drops the queue, ``stale_tau``); pressure resumes;
+  the setpoints reach 0 during the stop, and after the SIGCONT no generalized force older
+  than pressure_node's stale timeout is applied (it drops them, ``stale_tau``; under
+  ``--emulate`` that timeout is 0.5 s, so the resumed controller's first answers, to states
+  up to ~100 ms old from its KEEP_LAST 10 queue, are applied by design); pressure resumes;
 * SIGSTOP of vtem_driver_node, 1.5 s: nothing can write to the terminal while its only client
   is stopped; at the SIGCONT the driver latches its watchdog and writes zeros (within 1 s),
   writes no other setpoint than the one it held and 0 (not its queue of commands), and
