@@ -120,9 +120,7 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
     import math
 
     import numpy as np
-    import rclpy
     from hypothesis import strategies as st
-    from rclpy.context import Context
     from sensor_msgs.msg import JointState
     from soft_dosmc_ros.core.simulation.scenario import load_scenario
     from soft_dosmc_ros.nodes import ik_node
@@ -132,13 +130,7 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
     names = [seg.rigid_body for seg in arm.segments]
     schedule = fe.draw(st.tuples(st.integers(0, nseg - 1), fe.pose_defects()), EXAMPLES, SEED)
     monkeypatch.setattr(ik_node, "_import_message", lambda k: JointState)
-    context = Context()
-    rclpy.init(context=context, domain_id=ros_domain)
-    node = None
-    try:
-        node = ik_node.IkNode(context=context, parameter_overrides=iki._overrides(**{
-            "mocap.input": kind}))
-        capture = node.pub = iki._Capture()
+    with iki.in_process_ik_node(ros_domain, **{"mocap.input": kind}) as (node, capture):
         items = "transforms" if kind == "tf" else "rigidbodies"
         extract = ik_node.tf_samples if kind == "tf" else ik_node.rigid_bodies_samples
         callback = node.guard(node._shared_topic_callback(extract, items))
@@ -189,10 +181,7 @@ def test_ik_node_shared_topic_forms_in_process(ros_domain, monkeypatch, store, k
         assert node.callback_stats.exceptions == 0, node.callback_stats.last_error
         for msg in capture.messages:
             assert np.isfinite(list(msg.position) + list(msg.velocity)).all()
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
+
 
 
 def test_shape_viz_survives_fuzzed_inputs(start_node, listener, scenario):

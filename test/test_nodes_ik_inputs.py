@@ -12,6 +12,8 @@
 """
 from __future__ import annotations
 
+import contextlib
+
 import importlib.util
 import re
 
@@ -214,23 +216,37 @@ class _Capture:
         return 0
 
 
-@pytest.mark.parametrize("kind", ["tf", "rigid_bodies"])
-def test_shared_topic_dispatch_joins_frames(ros_domain, monkeypatch, store, poses, kind):
+@contextlib.contextmanager
+def in_process_ik_node(ros_domain: int, **overrides):
+    """An ``IkNode`` of the scenario in this process (its own context on ``ros_domain``),
+    ``overrides`` on top of the file's ik_node section; yields ``(node, capture)`` with the
+    joint-state publisher replaced by a :class:`_Capture`."""
     import rclpy
     from rclpy.context import Context
+    from soft_dosmc_ros.nodes import ik_node
+
+    context = Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    node = None
+    try:
+        node = ik_node.IkNode(context=context, parameter_overrides=_overrides(**overrides))
+        capture = node.pub = _Capture()
+        yield node, capture
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.parametrize("kind", ["tf", "rigid_bodies"])
+def test_shared_topic_dispatch_joins_frames(ros_domain, monkeypatch, store, poses, kind):
     from sensor_msgs.msg import JointState
     from soft_dosmc_ros.nodes import ik_node
 
     # the real message package is not needed to test the dispatch: any subscribable type
     monkeypatch.setattr(ik_node, "_import_message", lambda k: JointState)
-    context = Context()
-    rclpy.init(context=context, domain_id=ros_domain)
-    node = None
-    try:
-        node = ik_node.IkNode(context=context, parameter_overrides=_overrides(**{
-            "mocap.input": kind}))
+    with in_process_ik_node(ros_domain, **{"mocap.input": kind}) as (node, capture):
         assert node.pose_topics == ["/tf" if kind == "tf" else "/rigid_bodies"]
-        capture = node.pub = _Capture()
         if kind == "tf":
             callback = node._shared_topic_callback(ik_node.tf_samples, "transforms")
 
@@ -256,10 +272,7 @@ def test_shared_topic_dispatch_joins_frames(ros_domain, monkeypatch, store, pose
         assert node.counts["frames"] == 2 and node.counts["dropped_incomplete"] == 1
         assert node.counts["ignored_bodies"] == 4
         assert [w.count for w in node.segment_watches] == [3, 2]
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
+
 
 
 @pytest.mark.parametrize(("required", "frames", "answered", "wrong"), [
@@ -272,19 +285,11 @@ def test_poses_in_another_frame_are_dropped(ros_domain, store, poses, required, 
                                             answered, wrong):
     """A pose whose header names a frame other than mocap.frame_id is dropped as
     wrong_frame and leaves its frame open (the other segment's pose does not complete it)."""
-    import rclpy
     from geometry_msgs.msg import PoseStamped
-    from rclpy.context import Context
     from soft_dosmc_ros.nodes import ik_node
     from soft_dosmc_ros.nodes.conversions import matrix_to_pose, ns_to_stamp
 
-    context = Context()
-    rclpy.init(context=context, domain_id=ros_domain)
-    node = None
-    try:
-        node = ik_node.IkNode(context=context, parameter_overrides=_overrides(**{
-            "mocap.frame_id": required}))
-        capture = node.pub = _Capture()
+    with in_process_ik_node(ros_domain, **{"mocap.frame_id": required}) as (node, capture):
         callbacks = [node._single_body_callback(i, ik_node.pose_stamped_matrix)
                      for i in range(2)]
         t0 = 30 * NS
@@ -301,10 +306,7 @@ def test_poses_in_another_frame_are_dropped(ros_domain, store, poses, required, 
         rejects = node.rejects.values()
         assert rejects.get("rejects.mocap.wrong_frame", 0) == wrong, rejects
         assert sum(rejects.values()) == wrong
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
+
 
 
 # --------------------------------------------------------------------------------------------

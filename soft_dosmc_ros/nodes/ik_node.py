@@ -206,6 +206,9 @@ class IkNode(SoftArmNode):
         self.mocap_frame = _strip(self.declare_value(
             "mocap.frame_id", "", "the frame every pose must be in (leading / ignored); "
             "poses in another are dropped as wrong_frame; empty: any frame"))
+        # the names a pose may carry, for one set look-up per pose on the 100 Hz path
+        self.mocap_frames = (frozenset((self.mocap_frame, "/" + self.mocap_frame))
+                             if self.mocap_frame else None)
         extra = sorted(k for k in self.get_parameters_by_prefix("mocap")
                        if k not in ("input", "frame_id"))
         if extra:
@@ -293,7 +296,7 @@ class IkNode(SoftArmNode):
         now = self.get_clock().now().nanoseconds
         ewma_latency(self.segment_watches[index], (now - stamp) * 1e-9)
         try:
-            if self.mocap_frame and _strip(frame_id) != self.mocap_frame:
+            if self.mocap_frames is not None and frame_id not in self.mocap_frames:
                 raise InputRejected("wrong_frame", f"segment {index}: frame_id {frame_id!r}, "
                                     f"expected {self.mocap_frame!r} (mocap.frame_id)")
             check_stamp(stamp, now)
