@@ -20,6 +20,7 @@ Schedule time (``time_origin``, default ``auto``): ``absolute`` evaluates the sc
 clock time itself (a simulation starting at t = 0), ``first_tick`` at the time since the first
 publication (wall clock); ``auto`` = ``absolute`` with ``use_sim_time``, else ``first_tick``.
 If the clock jumps back (a restarted simulation or bag), publication restarts from there.
+A ``/clock`` before the epoch (``sec < 0``) is dropped (``rejects.clock.negative_time``).
 
 Parameters: ``/**`` ``scenario.rate_hz``, ``scenario.controlled_segments``, ``arm.*``; own
 ``reference.*`` (kinds steps / ramps / circle, validated by the core), ``publish_mode``,
@@ -39,6 +40,7 @@ from ..core.config import Section
 from ..core.errors import ConfigError
 from ..core.simulation.reference import load_reference
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
+from .common import InputRejected
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "reference_node"
@@ -110,6 +112,10 @@ class ReferenceNode(SoftArmNode):
         self._publish_at(self.get_clock().now().nanoseconds)
 
     def _on_clock(self, msg: Clock) -> None:
+        if msg.clock.sec < 0:       # not a time: dropped (under use_sim_time the node's time
+            if not self.get_clock().ros_time_is_active:     # source counts it, common.node)
+                self.reject("clock", InputRejected("negative_time", f"/clock at {msg.clock.sec} s"))
+            return
         now_ns = stamp_to_ns(msg.clock)
         if self.last_ns is not None and now_ns == self.last_ns:
             return                             # not advancing: already published

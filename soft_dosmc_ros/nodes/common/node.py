@@ -47,6 +47,7 @@ class SoftArmNode(Node):
         self._shutdown_requested = threading.Event()
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._store_parameters)
+        self._guard_time_source()
 
     # ----------------------------------------------------------------- parameters
 
@@ -223,6 +224,32 @@ class SoftArmNode(Node):
         return nest_dotted(flat)
 
     # ----------------------------------------------------------------- callbacks
+
+    def _guard_time_source(self) -> None:
+        """Keep a bad ``/clock`` message from ending the node. Under ``use_sim_time`` rclpy's
+        time source turns every ``/clock`` message into an rclpy ``Time``, which refuses a
+        negative ``sec`` (``builtin_interfaces/Time.sec`` is an int32) with a ``ValueError``
+        raised into the executor: one such message from any publisher stopped every
+        sim-time node with status 1 (test/test_fuzz_clock_chain.py). It is dropped here and
+        counted (``rejects.clock.negative_time``); any other failure of the time source is
+        caught and counted like a callback's. Every other clock is applied as rclpy applies
+        it, jumps back included (a replay restarting, a second clock publisher): the nodes
+        order their inputs by the stamps they carry, not by the clock."""
+        source = self._time_source
+        apply = source.clock_callback
+
+        def clock_callback(msg) -> None:
+            if msg.clock.sec < 0:
+                self.reject("clock", InputRejected(
+                    "negative_time", f"/clock at {msg.clock.sec} s {msg.clock.nanosec} ns"))
+                return
+            apply(msg)
+
+        guarded_callback = self.guard(clock_callback, name="time source /clock")
+        source.clock_callback = guarded_callback    # a subscription made later (use_sim_time set)
+        if source._clock_sub is not None:            # noqa: SLF001 - made in Node.__init__
+            source._clock_sub.callback = guarded_callback
+
 
     #: exception types that end the node (:meth:`fail`, exit status 1) instead of being
     #: logged and counted by the guard: conditions that every later callback would hit again

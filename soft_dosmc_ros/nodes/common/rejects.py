@@ -18,6 +18,9 @@ shows ``rejects.<input>.<reason>`` (a count, the key present once the first one 
   (checked only once that clock runs: under ``use_sim_time`` before the first ``/clock`` it
   reads 0). Accepted, such a stamp would make every later, correct one look old;
 * ``bad_quaternion`` - a zero or non-finite orientation (a non-unit one is normalised);
+* ``negative_time`` - a ``/clock`` message before the epoch (``sec < 0``), which rclpy's time
+  source cannot hold (:meth:`SoftArmNode._guard_time_source`; any other clock, jumps back
+  included, is applied);
 * ``wrong_frame`` - a mocap pose whose header names a frame other than ik_node's
   ``mocap.frame_id``;
 * ``stale`` - a pressure command that reached the VTEM driver after a silence longer than its
