@@ -187,6 +187,42 @@ def test_guard_command_after_an_unticked_silence_latches_and_is_not_output():
     assert d.latched and not d.stale and np.all(d.output_pa == 0)
 
 
+def test_guard_silence_stage_vents_without_latching_and_resumes_with_the_next_command():
+    """Two stages: a silence past ``silence_vent_s`` outputs zeros but does not latch, so the
+    next command (still within the watchdog of the last one) is output again without a rearm;
+    a silence past ``watchdog_timeout_s`` latches as before."""
+    g = make_guard(silence_vent_s=0.05, max_rate_pa_per_s=math.inf)
+    g.accept(0.0, [1000.0] * 4)
+    d = g.tick(0.05)                               # exactly the silence stage: still output
+    assert not d.latched and not g.silenced
+    np.testing.assert_array_equal(d.output_pa, 1000.0)
+    d = g.tick(0.0501)
+    assert not d.latched and d.reason is None and g.silenced
+    np.testing.assert_array_equal(d.output_pa, 0)
+    assert g.tick(0.06).output_pa.sum() == 0 and g.status()["silence_vents"] == 1
+    d = g.accept(0.08, [1200.0] * 4)               # the source is back within the watchdog
+    assert d.accepted and not d.latched and not d.stale and not g.silenced
+    np.testing.assert_array_equal(d.output_pa, 1200.0)
+    # a second silence is counted again; past the watchdog it latches
+    g.tick(0.14)
+    assert g.silenced and not g.latched and g.status()["silence_vents"] == 2
+    d = g.tick(0.1801)
+    assert d.latched and "watchdog" in d.reason and not g.silenced
+    np.testing.assert_array_equal(d.output_pa, 0)
+    assert g.accept(0.19, [1200.0] * 4).output_pa.sum() == 0    # latched: needs a rearm
+
+
+def test_guard_silence_stage_defaults_to_the_watchdog_and_is_checked():
+    g = make_guard()
+    assert g.silence_vent_s == g.watchdog_timeout_s
+    g.accept(0.0, [1000.0] * 4)
+    assert not g.tick(0.1).latched and not g.silenced
+    np.testing.assert_array_equal(g.tick(0.1).output_pa, 1000.0)
+    for bad in (0.0, -0.01, 0.1001, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match=r"silence_vent_s: .*<= watchdog_timeout_s \(0.1\)"):
+            make_guard(silence_vent_s=bad)
+
+
 def test_guard_no_watchdog_before_first_command():
     g = make_guard()
     assert not g.tick(100.0).latched
@@ -354,6 +390,29 @@ def test_watchdog_silence_vents_over_the_wire(emu):
     d = drv.command(t0 + 0.24, [10000.0, float("nan"), 0.0, 0.0])
     assert d.latched and [emu.model.setpoint_raw(v) for v in VALVES] == [0, 0, 0, 0]
     drv.shutdown()
+
+
+def test_silence_stage_vents_over_the_wire_and_the_next_command_is_written(emu):
+    client = VtemClient(LOOPBACK, emu.port, timeout=0.5)
+    guard = CommandGuard(len(VALVES), 30000.0, watchdog_timeout_s=0.5, silence_vent_s=0.08)
+    drv = VtemDriver(client, ChannelMap(VALVES), guard, exhaust_s=0.2)
+    drv.start()
+    t0 = time.monotonic()
+    drv.command(t0, [10000.0] * 4)
+    assert setpoints_of(emu) == [100] * 4
+    res = drv.poll(t0 + 0.05)
+    assert not res.decision.latched and setpoints_of(emu) == [100] * 4
+    res = drv.poll(t0 + 0.1)                       # silence 0.1 s > 0.08 s: vented
+    assert not res.decision.latched and setpoints_of(emu) == [0] * 4
+    assert drv.diagnostics()["guard"]["silenced"]
+    d = drv.command(t0 + 0.2, [15000.0] * 4)       # within the 0.5 s watchdog: written again
+    assert d.accepted and not d.latched and setpoints_of(emu) == [150] * 4
+    assert drv.diagnostics()["state"] == "armed" and not drv.diagnostics()["guard"]["silenced"]
+    drv.shutdown()
+
+
+def setpoints_of(emu):
+    return [emu.model.setpoint_raw(v) for v in VALVES]
 
 
 def test_backlog_after_a_silence_without_poll_is_never_written(emu):

@@ -55,6 +55,9 @@ def emu():
 def params(port, **vtem):
     section = {"host": LOOPBACK, "port": port, "valves": VALVES, "timeout_s": 0.5,
                "watchdog_timeout_s": WATCHDOG_S, "exhaust_s": EXHAUST_S,
+               # one stage (vent and latch together), as before the silence stage: these
+               # tests time the latch; test_silence_vent_... times the silence stage
+               "silence_vent_s": WATCHDOG_S,
                "reconnect_backoff_initial_s": 0.05, "reconnect_backoff_max_s": 0.2}
     section.update(vtem)
     return {NODE: {"ros__parameters": {"vtem": section}}}
@@ -323,6 +326,42 @@ def test_startup_command_clamp_watchdog_rearm_and_sigint(start_node, listener, e
     assert "Traceback" not in log
 
 
+def test_silence_vent_zeroes_without_latching_and_the_next_command_is_written(
+        start_node, listener, emu, stream):
+    """The first stage of the watchdog: a command source gone quiet for longer than
+    ``vtem.silence_vent_s`` (pressure_node killed or stopped) gets every chamber vented
+    within the silence and one poll period, without the latch; the next command is written
+    again, no rearm needed. (Widened to 0.15 s / 2 s for a loaded test machine.)"""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    node = start_node(NODE, name=NODE, params=params(emu.port, silence_vent_s=0.15,
+                                                     watchdog_timeout_s=2.0))
+    connect(listener)
+    cmd = stream([10000.0] * 4)
+    cmd.resume()
+    wait_setpoints(emu, [100] * 4)
+    since = diag_count(listener)
+    cmd.pause()
+    wait_setpoints(emu, [0] * 4, timeout=5.0)
+    t_vented = time.monotonic()
+    writes = setpoint_writes(emu)
+    last_cmd = max(w.t for w in writes if any(w.values))
+    vent = min(w.t for w in writes if w.t > last_cmd)
+    assert 0.15 - 0.05 <= vent - last_cmd < 2.0, vent - last_cmd
+    status, values = wait_diag(listener, lambda s, v: v.get("silence_vented") == "true", since)
+    assert status.level == DiagnosticStatus.WARN and values["state"] == "running", values
+    assert "vented: no pressure command for more than 0.15 s" in status.message
+    assert values["latched_reason"] == "" and int(values["silence_vents"]) >= 1
+    cmd.resume([12000.0] * 4)
+    assert time.monotonic() - t_vented < 1.5, "resumed too late to test the silence stage"
+    wait_setpoints(emu, [120] * 4)             # written again without a rearm
+    since = diag_count(listener)
+    _, values = wait_diag(listener, lambda s, v: v.get("silence_vented") == "false", since)
+    assert values["state"] == "running" and values["latched_reason"] == ""
+    assert node.stop(signal.SIGTERM, timeout=10) == 0, node.tail()
+    assert "LATCHED" not in node.log() and "Traceback" not in node.log()
+
+
 @pytest.mark.parametrize("bad, reason", [
     ([10000.0, math.nan, 10000.0, 10000.0], "non-finite value in channel(s) [1]"),
     ([math.inf, 10000.0, 10000.0, 10000.0], "non-finite value in channel(s) [0]"),
@@ -498,6 +537,8 @@ def test_slots_not_running_exits_3_and_switches_off(start_node):
     ({"max_pressure_mbar": [300.0, 300.0]}, r"vtem\.max_pressure_mbar: expected 4 values, got 2"),
     ({"watchdog_timeout_s": 1}, r"vtem\.watchdog_timeout_s: .*integer 1.*1\.0"),
     ({"address_convention": "weird"}, r"vtem\.address_convention: expected one of"),
+    ({"silence_vent_s": 0.6}, r"vtem\.silence_vent_s: expected <= vtem\.watchdog_timeout_s "
+                              r"\(0\.5\), got 0\.6"),
     ({"pressure_max": 1.0}, r"unknown key\(s\): vtem\.pressure_max"),
 ])
 def test_configuration_errors_exit_2(start_node, vtem, expected):

@@ -19,8 +19,15 @@ this node only wires it to ROS:
   ``rejects.pressure_command.stale`` (once per silence: the rest of the queue finds the
   driver latched; a silence the poll timer caught is a plain watchdog latch, not counted);
 * a steady-clock timer at ``vtem.poll_rate_hz`` calls ``driver.poll(t)`` (watchdog on command
-  silence > ``vtem.watchdog_timeout_s``, reconnect with backoff, read-back of the actual
-  pressures and slot states) and publishes ``topics.pressure_measured`` (Pa, reliable);
+  silence, reconnect with backoff, read-back of the actual pressures and slot states) and
+  publishes ``topics.pressure_measured`` (Pa, reliable). The watchdog has two stages: a
+  silence longer than ``vtem.silence_vent_s`` (0.08 s, pressure_node's stale-input timeout)
+  vents every chamber without latching, and the next command is written again (WARN on
+  ``/diagnostics``, ``silence_vents`` counted); longer than ``vtem.watchdog_timeout_s``
+  (0.1 s) latches. While pressure_node runs it keeps the stream going (its own safe command
+  when its input is stale), so the first stage acts only when the command source itself is
+  dead or stopped: it then vents within the silence plus one poll period instead of the
+  latching timeout;
 * ``~/rearm`` (``std_srvs/Trigger``) clears a latched fault when it is safe (link up, every
   used slot running, command stream fresh); pressure then resumes with the next command,
   never by itself - also after a reconnect or a slot recovery;
@@ -104,6 +111,10 @@ SPECS = (
     ParamSpec("watchdog_timeout_s", "float", 0.1,
               "command silence (steady clock) after which all chambers are vented and the "
               "driver latches", positive=True, high=10.0),
+    ParamSpec("silence_vent_s", "float", 0.08,
+              "command silence (steady clock) after which all chambers are vented without "
+              "latching: the next command is written again; <= vtem.watchdog_timeout_s (equal: "
+              "no separate stage)", positive=True, high=10.0),
     ParamSpec("max_rate_bar_per_s", "float", 0.0,
               "largest allowed change of a chamber command between two messages, bar/s; a "
               "faster jump vents and latches; 0 disables the check", low=0.0, high=1e6),
@@ -155,6 +166,9 @@ class VtemDriverNode(SoftArmNode):
             raise ConfigError("vtem.reconnect_backoff_initial_s: expected <= "
                               f"vtem.reconnect_backoff_max_s ({cfg['reconnect_backoff_max_s']!r}), "
                               f"got {cfg['reconnect_backoff_initial_s']!r}")
+        if cfg["silence_vent_s"] > cfg["watchdog_timeout_s"]:
+            raise ConfigError("vtem.silence_vent_s: expected <= vtem.watchdog_timeout_s "
+                              f"({cfg['watchdog_timeout_s']!r}), got {cfg['silence_vent_s']!r}")
         self.endpoint = f"{cfg['host']}:{cfg['port']}"
         # whole mbar: the driver rounds Pa to mbar, so a fractional limit could round up past it
         self.max_pressure_pa = np.floor(cfg["max_pressure_mbar"]) * MBAR_TO_PA
@@ -191,7 +205,8 @@ class VtemDriverNode(SoftArmNode):
         self.get_logger().info(
             f"VTEM at {self.endpoint} running: chambers -> valves {self.valves} (slots "
             f"{list(self.driver.channel_map.slots)}), max {self.max_pressure_pa.tolist()} Pa, "
-            f"watchdog {cfg['watchdog_timeout_s']} s; {command_topic} -> {measured_topic}")
+            f"silence vent {cfg['silence_vent_s']} s, watchdog {cfg['watchdog_timeout_s']} s; "
+            f"{command_topic} -> {measured_topic}")
 
     # ----------------------------------------------------------------- configuration
 
@@ -238,6 +253,7 @@ class VtemDriverNode(SoftArmNode):
                             convention=R.CONVENTIONS[cfg["address_convention"]])
         guard = CommandGuard(len(self.valves), self.max_pressure_pa,
                              watchdog_timeout_s=cfg["watchdog_timeout_s"],
+                             silence_vent_s=cfg["silence_vent_s"],
                              max_rate_pa_per_s=self.max_rate_pa_per_s)
         return VtemDriver(client, ChannelMap(tuple(self.valves)), guard,
                           enable_timeout_s=cfg["enable_timeout_s"], exhaust_s=cfg["exhaust_s"],
@@ -395,6 +411,8 @@ class VtemDriverNode(SoftArmNode):
             "commands": self.commands,
             "polls": self.polls,
             "faults": info["guard"]["faults"],
+            "silence_vented": str(info["guard"]["silenced"]).lower(),
+            "silence_vents": info["guard"]["silence_vents"],
             "actual_pa": "" if info["last_actual_pa"] is None else
             "[" + ", ".join(f"{p:.0f}" for p in info["last_actual_pa"]) + "]",
             "valves": str(self.valves),
@@ -407,6 +425,9 @@ class VtemDriverNode(SoftArmNode):
             return Diagnostics.ERROR, f"latched: {info['latched_reason']}", values
         if state == "stopped":
             return Diagnostics.WARN, "stopped", values
+        if info["guard"]["silenced"]:
+            return (Diagnostics.WARN, f"vented: no pressure command for more than "
+                                      f"{self.cfg['silence_vent_s']} s", values)
         return Diagnostics.OK, "", values
 
     # ----------------------------------------------------------------- shutdown

@@ -9,8 +9,12 @@ Rules
 * A command that is not finite, has the wrong length, comes with a time earlier than the
   previous one, or changes faster than ``max_rate_pa_per_s`` from the previous command
   latches a fault.
-* ``tick(t)``: more than ``watchdog_timeout_s`` since the last command latches a fault. The
-  watchdog runs from the first command (before any command the output is zero anyway).
+* ``tick(t)``: more than ``silence_vent_s`` since the last command vents without latching
+  (output zero; the next valid command within ``watchdog_timeout_s`` of the last one is output
+  again), more than ``watchdog_timeout_s`` latches a fault. Both run from the first command
+  (before any command the output is zero anyway). The two stages keep the valves' exposure to
+  a dead command source short (the silence vent) while a latch, which needs an operator's
+  ``rearm``, stays reserved for a silence well past what a stall of the graph causes.
 * ``accept(t, p)`` runs the same watchdog check first: a command that arrives after a silence
   longer than the timeout finds the guard latched and is not output (``stale`` in its
   decision when this call, not an earlier ``tick``, latched). Such a command was queued
@@ -71,13 +75,17 @@ class CommandGuard:
     """Watchdog, validity, rate and range guard for ``n_channels`` pressure channels.
 
     ``max_pressure_pa``: scalar or ``(n_channels,)``, > 0.
-    ``watchdog_timeout_s``: allowed silence between commands (default 0.1 s).
+    ``watchdog_timeout_s``: allowed silence between commands before the guard latches
+    (default 0.1 s).
+    ``silence_vent_s``: silence after which the output is zero until the next command, without
+    latching; ``0 < silence_vent_s <= watchdog_timeout_s``; None (default) = the watchdog's,
+    i.e. no separate stage.
     ``max_rate_pa_per_s``: allowed ``|p_k - p_{k-1}| / (t_k - t_{k-1})`` per channel (after
     clamping); ``math.inf`` disables the check.
     """
 
     def __init__(self, n_channels: int, max_pressure_pa, *, watchdog_timeout_s: float = 0.1,
-                 max_rate_pa_per_s: float = math.inf):
+                 max_rate_pa_per_s: float = math.inf, silence_vent_s: float | None = None):
         if isinstance(n_channels, bool) or not isinstance(n_channels, int) or n_channels < 1:
             raise ConfigError(f"n_channels: expected a positive int, got {n_channels!r}")
         pmax = np.array(max_pressure_pa, dtype=float)
@@ -90,11 +98,17 @@ class CommandGuard:
             raise ConfigError(f"max_pressure_pa: expected positive finite values, got {pmax.tolist()}")
         if not (math.isfinite(watchdog_timeout_s) and watchdog_timeout_s > 0):
             raise ConfigError(f"watchdog_timeout_s: expected a positive float, got {watchdog_timeout_s}")
+        if silence_vent_s is None:
+            silence_vent_s = watchdog_timeout_s
+        if not (math.isfinite(silence_vent_s) and 0 < silence_vent_s <= watchdog_timeout_s):
+            raise ConfigError(f"silence_vent_s: expected 0 < silence_vent_s <= watchdog_timeout_s "
+                              f"({watchdog_timeout_s}), got {silence_vent_s}")
         if not max_rate_pa_per_s > 0:
             raise ConfigError(f"max_rate_pa_per_s: expected a positive float, got {max_rate_pa_per_s}")
         self.n = n_channels
         self.max_pressure_pa = pmax
         self.watchdog_timeout_s = float(watchdog_timeout_s)
+        self.silence_vent_s = float(silence_vent_s)
         self.max_rate_pa_per_s = float(max_rate_pa_per_s)
         self._zero = np.zeros(n_channels)
         self.reset()
@@ -108,6 +122,8 @@ class CommandGuard:
         self._last_cmd: np.ndarray | None = None  # its clamped value
         self._output = self._zero.copy()
         self._faults = 0
+        self._silenced = False     # vented by the silence stage, not latched
+        self._silence_vents = 0
 
     # --- state -------------------------------------------------------------------------
 
@@ -118,6 +134,11 @@ class CommandGuard:
     @property
     def reason(self) -> str | None:
         return self._latched_reason
+
+    @property
+    def silenced(self) -> bool:
+        """Vented by the silence stage (not latched): the next fresh command is output."""
+        return self._silenced
 
     @property
     def connected(self) -> bool:
@@ -135,6 +156,8 @@ class CommandGuard:
             "connected": self._connected,
             "last_command_t": self._last_cmd_t,
             "faults": self._faults,
+            "silenced": self._silenced,
+            "silence_vents": self._silence_vents,
         }
 
     def _decision(self, accepted: bool, clamped: bool = False, stale: bool = False) -> GuardDecision:
@@ -144,6 +167,7 @@ class CommandGuard:
 
     def latch(self, t: float, reason: str) -> GuardDecision:
         """Latch a fault (keeps the first reason if already latched); output zeros."""
+        self._silenced = False
         if self._latched_reason is None:
             self._latched_reason = reason
             self._latched_at = float(t)
@@ -188,6 +212,7 @@ class CommandGuard:
         self._last_cmd_t, self._last_cmd = float(t), clamped_p
         if self.latched:
             return self._decision(True, clamped, stale)
+        self._silenced = False
         self._output = clamped_p.copy()
         return self._decision(True, clamped)
 
@@ -199,6 +224,11 @@ class CommandGuard:
         if not self.latched and self._expired(t):
             return self.latch(t, f"watchdog: no command for {t - self._last_cmd_t:.3f} s "
                                  f"(> {self.watchdog_timeout_s:.3f} s)")
+        if (not self.latched and not self._silenced and self._last_cmd_t is not None
+                and t - self._last_cmd_t > self.silence_vent_s):
+            self._silenced = True
+            self._silence_vents += 1
+            self._output = self._zero.copy()
         return self._decision(False)
 
     def connection_lost(self, t: float, detail: str = "") -> GuardDecision:
