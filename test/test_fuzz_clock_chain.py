@@ -8,7 +8,10 @@ int32 limit, ``nanosec`` >= 1e9 and a negative ``sec``.
 What a bad clock does, by design: rclpy applies it (jumps back included) until the next valid
 tick; the nodes order their inputs by the stamps those carry, and the clock enters only the
 ``stamp_future`` check (a stamp more than 1 s ahead of the clock is refused, statelessly: the
-next valid tick lets the same stream through) and the latency figures of ``/diagnostics``. A
+next valid tick lets the same stream through) and the latency figures of ``/diagnostics``;
+and a stamp at or before the last one while the clock is back before it too is time started
+again (``SoftArmNode.time_restarted``: the node starts over; it used to refuse every later
+frame as ``stamp_not_advancing``, for good in a looping replay). A
 negative ``sec``, which rclpy's time source cannot hold, used to raise inside the executor and
 stop the node (exit 1): it is dropped and counted now (``SoftArmNode._guard_time_source``).
 """
@@ -100,4 +103,21 @@ def test_chain_survives_a_fuzzed_clock(start_node, listener, scenario, tmp_path)
             break
     else:
         raise AssertionError(f"no answer after the clock came back\n{proc.tail()}")
+
+    # Time restarted (a looping replay, a restarted simulation): the clock and the stamps
+    # jump back together. Each node starts over (time_restarts) instead of refusing every
+    # later frame as stamp_not_advancing until the new time passes the old one.
+    restart = fe.T0_NS
+    for attempt in range(10):
+        answered = chain.publish_frame(3000 + attempt, restart + attempt * fe.PERIOD_NS)
+        if fe.wait_for(answered, fe.ANSWER_TIMEOUT_S):
+            break
+    else:
+        raise AssertionError(f"no answer after the time restarted\n{proc.tail()}")
+    for k in range(1, 6):
+        answered = chain.publish_frame(3100 + k, restart + (attempt + k) * fe.PERIOD_NS)
+        assert fe.wait_for(answered, fe.ANSWER_TIMEOUT_S), f"frame {k} after the restart"
+    for node in ("ik_node", "observer_node", "controller_node"):
+        values = fe.node_status(listener, node, lambda v: int(v.get("time_restarts", 0)) >= 1)
+        assert int(values.get("time_restarts", 0)) >= 1, (node, values)
     assert proc.stop(timeout=15.0) == 0, proc.tail()

@@ -24,7 +24,9 @@ Reference rule (``sync_reference``, default = ``use_sim_time``):
 
 Before the first reference nothing is published (diagnostics say so; the tick is dropped and
 the law state does not advance). Non-finite, out-of-range or malformed inputs, and stamps
-that lead the clock or do not advance: the input is dropped (a measurement with its tick),
+that lead the clock or do not advance: the input is dropped (a measurement with its tick;
+but with the sim clock back before the last tick too, a looping replay or a restarted
+simulation, ``SoftArmNode.time_restarted``, the law starts over from its initial state),
 nothing published, counted by reason (``rejects.<input>.<reason>``, ``common.rejects``); a
 non-finite law output likewise (the state is not advanced).
 
@@ -183,6 +185,10 @@ class ControllerNode(SoftArmNode):
 
     # ------------------------------------------------------------------ inputs
     def _entry(self, stamp: int, input_name: str):
+        if self.time_restarted(stamp, self.last_ns):     # the first tick again
+            self.law_state = self.law.initial_state(self.n)
+            self.last_ns = None
+            self.ticks.clear()
         if self.last_ns is not None and stamp <= self.last_ns:
             self.counts["late"] += 1
             self.reject(input_name, InputRejected(

@@ -40,7 +40,9 @@ stamp more than ``common.rejects.FUTURE_TOLERANCE_S`` ahead of the node clock, i
 leaves its frame open (``non_finite``, ``out_of_range``, ``stamp_future``: such a stamp would
 otherwise prune every later frame; ``wrong_frame``: with ``mocap.frame_id`` set, a pose whose
 header ``frame_id`` names another frame, a leading ``/`` ignored); late poses count as
-``stamp_not_advancing``. The mocap
+``stamp_not_advancing`` (unless the sim clock is back before the last frame too: a looping
+replay or a restarted simulation, ``SoftArmNode.time_restarted``; the node then starts over:
+no frame, a fresh estimator). The mocap
 clock must therefore agree with the host's within that tolerance.
 
 Parameters: ``/**`` ``scenario.rate_hz`` and ``arm.*``; own section ``velocity.*`` (the velocity
@@ -305,7 +307,9 @@ class IkNode(SoftArmNode):
         except InputRejected as error:
             self.reject("mocap", error)     # the pose is not used: its frame stays open
             return
-        if self.last_ns is not None and stamp <= self.last_ns:
+        if self.time_restarted(stamp, self.last_ns):
+            self._restart()
+        elif self.last_ns is not None and stamp <= self.last_ns:
             self.counts["late"] += 1
             self.reject("mocap", InputRejected(
                 "stamp_not_advancing", f"stamp {stamp} ns, last frame {self.last_ns} ns"))
@@ -325,6 +329,12 @@ class IkNode(SoftArmNode):
         if frame.have.all():
             self._complete(stamp, frame)
         self._prune()
+
+    def _restart(self) -> None:
+        """Time started again (``SoftArmNode.time_restarted``): no frame, no estimate."""
+        self.frames.clear()
+        self.newest_ns = self.last_ns = self.origin_ns = None
+        self.est_state = self.estimator.initial_state()
 
     def _prune(self) -> None:
         horizon = self.newest_ns - self.period_ns

@@ -34,7 +34,10 @@ step's stamp are counted (``u_not_previous``).
 
 Non-finite, out-of-range or malformed measurements and inputs, stamps that do not advance or
 lead the clock, are dropped and counted by reason (``rejects.<input>.<reason>``,
-``common.rejects``; the observer state is unchanged); a step whose output is not finite is
+``common.rejects``; the observer state is unchanged; but a measurement stamped at or before
+the last step while the sim clock is back before it too, a looping replay or a restarted
+simulation, ``SoftArmNode.time_restarted``, starts the observer over: initial state, no held
+tick, ``u`` zero); a step whose output is not finite is
 not published and does not advance the state (``bad_output``). Gains: ``observer.*``
 (``core.observer.PARAMS``, vectors of
 the controlled size), live-changeable; a change is applied at the next step with
@@ -157,6 +160,8 @@ class ObserverNode(SoftArmNode):
             self.counts["bad_measurement"] += 1
             return
         q, qd = arrays.position, arrays.velocity
+        if self.time_restarted(stamp, self.last_ns):
+            self._restart()
         if (self.last_ns is not None and stamp <= self.last_ns) or stamp in self.pending:
             self.counts["stamp_not_advancing"] += 1
             self.reject("joint_states", InputRejected(
@@ -169,6 +174,15 @@ class ObserverNode(SoftArmNode):
             return
         self.pending[stamp] = (msg.header.stamp, q, qd, time.monotonic_ns())
         self._flush()
+
+    def _restart(self) -> None:
+        """Time started again (``SoftArmNode.time_restarted``): the first step again."""
+        self.state = self.observer.initial_state(self.model.n)
+        self.last_ns = self.u_stamp = None
+        self.u = np.zeros(self.model.n)
+        self.inputs.clear()
+        self.pending.clear()
+        self.pending_held = False
 
     # ------------------------------------------------------------------ ticks
     def _flush(self) -> None:

@@ -55,6 +55,7 @@ class Diagnostics:
                 messages.append(f"{watch.name} stale")
         stats = self._node.callback_stats
         values["callback_exceptions"] = str(stats.exceptions)
+        values["time_restarts"] = str(self._node.time_restarts)
         values.update({k: str(v) for k, v in self._node.rejects.values().items()})
         values.update(matched_counts(self._node))
         if stats.exceptions:

@@ -300,6 +300,30 @@ class SoftArmNode(Node):
             return None
         return arrays
 
+    #: times the node started over because its time did (:meth:`time_restarted`)
+    time_restarts = 0
+
+    def time_restarted(self, stamp_ns: int, last_ns: Optional[int]) -> bool:
+        """Whether a stamp at or before ``last_ns`` (the last one the node used) belongs to a
+        time that started again: under ``use_sim_time`` the clock too is back before
+        ``last_ns`` (a looping bag replay, a restarted simulation: ``/clock`` and the stamps
+        jump back together). The caller then starts over (its stamp order and its state)
+        instead of refusing every later input as ``stamp_not_advancing`` until the new time
+        passes the old one, which a loop never does. On the wall clock, or with the clock
+        still at or past ``last_ns`` (a duplicate, a reordered or a bad stamp, a clock jump
+        back that the next valid tick undid), False: the stamp is refused as before. Counted
+        (``time_restarts`` on ``/diagnostics``) and logged."""
+        if last_ns is None or stamp_ns > last_ns:
+            return False
+        clock = self.get_clock()
+        if not clock.ros_time_is_active or clock.now().nanoseconds >= last_ns:
+            return False
+        self.time_restarts += 1
+        self.get_logger().info(f"time restarted (stamp {stamp_ns * 1e-9:.3f} s, clock "
+                               f"{clock.now().nanoseconds * 1e-9:.3f} s, last "
+                               f"{last_ns * 1e-9:.3f} s): starting over")
+        return True
+
     def watch(self, name: str, timeout_s: Optional[float] = None) -> InputWatch:
         """Get or create the :class:`InputWatch` called ``name``."""
         if name not in self._watches:
