@@ -8,8 +8,14 @@ node counted on ``/diagnostics`` by reason (against the expected count), the val
 answered (%), output violations (non-finite or out of range), callback exceptions and
 crashes (the node not alive at the end). Exit status 1 when any node misses a target.
 
+``clock_chain`` fuzzes ``/clock`` on the lockstep chain instead (``test/fuzz_clock.py``:
+bad clocks by class, each node's counts, ticks answered), ``recorder`` / ``recorder_sim`` the
+recorder (``test/fuzz_recorder.py``: per topic what was published, what a raw reader got, what
+the recorder counted and what the bag holds).
+
 Run: ``python benchmarks/fuzz_inputs.py --examples 2000 --frames 400 --seed 1``
-(``--nodes ik_pose,observer`` for a subset).
+(``--nodes ik_pose,observer`` for a subset; ``--nodes clock_chain,recorder,recorder_sim`` for
+the clock and the recorder).
 """
 from __future__ import annotations
 
@@ -40,6 +46,11 @@ CAMPAIGNS = {
     "sim_plant": ("sim_plant_node", [], fc.plant_campaign, 0.0),
     "shape_viz": ("shape_viz_node", [], fc.shape_viz_campaign, 1.0),   # depth 1: may miss
     "vtem": ("vtem_driver_node", None, None, 0.0),       # needs the emulator: run_vtem
+    # /clock on the lockstep chain (ik, observer, controller, pressure in one process)
+    "clock_chain": ("chain_container", None, None, 0.0),
+    # recorder_node: wall clock, and use_sim_time with bad clocks between the ticks
+    "recorder": ("recorder_node", None, None, 0.0),
+    "recorder_sim": ("recorder_node", None, None, 0.0),
 }
 VTEM_VALVES, VTEM_CEILING_MBAR = [0, 1, 4, 5], 300.0
 
@@ -67,6 +78,29 @@ def run_one(name: str, examples: int, seed: int, frames: int, scenario, workdir:
         def campaign(listener, proc, _scenario, examples, seed, frames):
             return fc.vtem_campaign(listener, proc, emulator, VTEM_VALVES, VTEM_CEILING_MBAR,
                                     examples, seed, frames)
+    elif name == "clock_chain":
+        import fuzz_clock
+
+        overlay = ros_harness.write_params(workdir / "lockstep.yaml", fuzz_clock.LOCKSTEP_PARAMS)
+        cmd = ros_harness.node_command(executable, CONFIG, ["--params-file", str(overlay)],
+                                       env=env)
+        executable = "ik_node"                  # the container's last READY line
+
+        def campaign(listener, proc, scenario, examples, seed, frames):
+            return fuzz_clock.chain_campaign(listener, proc.alive, scenario, examples, seed,
+                                             frames)
+    elif name in ("recorder", "recorder_sim"):
+        import fuzz_recorder
+
+        sim_time = name == "recorder_sim"
+        output = workdir / f"{name}_bag"
+        params = ros_harness.write_params(workdir / f"{name}.yaml",
+                                          fuzz_recorder.recorder_params(output, sim_time))
+        cmd = ros_harness.node_command(executable, params, env=env)
+
+        def campaign(listener, proc, _scenario, examples, seed, frames):
+            return fuzz_recorder.recorder_campaign(listener, proc, output, examples, seed,
+                                                   frames, sim_time)
     else:
         cmd = ros_harness.node_command(executable, CONFIG, ros_args, env=env)
     proc = ros_harness.NodeProcess(cmd, workdir / f"{name}.log", env, name=executable)
@@ -78,7 +112,10 @@ def run_one(name: str, examples: int, seed: int, frames: int, scenario, workdir:
         result = campaign(listener, proc, scenario, examples, seed, frames)
         result.elapsed_s = time.monotonic() - start
         result.tolerance = tolerance
-        result.exit_code = proc.stop(timeout=15.0)
+        if proc.alive():                        # the recorder campaign stops its node itself
+            result.exit_code = proc.stop(timeout=15.0)
+        elif getattr(result, "exit_code", None) is None:
+            result.exit_code = proc.proc.poll()
         return result
     finally:
         if listener is not None:
@@ -89,12 +126,17 @@ def run_one(name: str, examples: int, seed: int, frames: int, scenario, workdir:
         lease.release()
 
 
-def report(name: str, result) -> bool:
-    print(f"\n== {name} ({result.node}): {sum(result.sent.values())} bad messages, "
-          f"{result.frames} valid frames, {result.elapsed_s:.1f} s")
-    print("  sent by input:class")
+def _head(title: str, result, bad: str, valid: str, by: str, width: int = 40) -> None:
+    """The heading of a campaign's report and its table of what was sent by class."""
+    print(f"\n== {title}: {sum(result.sent.values())} {bad}, {result.frames} {valid}, "
+          f"{result.elapsed_s:.1f} s")
+    print(f"  sent by {by}")
     for key, n in sorted(result.sent.items()):
-        print(f"    {key:<40} {n:6d}")
+        print(f"    {key:<{width}} {n:6d}")
+
+
+def report(name: str, result) -> bool:
+    _head(f"{name} ({result.node})", result, "bad messages", "valid frames", "input:class")
     print("  rejects counted on /diagnostics (expected)")
     keys = sorted(set(result.expected) | set(result.counted))
     for key in keys:
@@ -117,6 +159,42 @@ def report(name: str, result) -> bool:
             and exceptions == "0" and not crashed)
 
 
+def report_clock(name: str, result) -> bool:
+    _head(f"{name} (ik, observer, controller, pressure in one process, use_sim_time)", result,
+          "bad clocks", "valid ticks", "class")
+    print("  per node: negative clocks counted (rejects.clock.negative_time), other rejects, "
+          "callback exceptions, time restarts")
+    for node, values in result.diagnostics.items():
+        other = {k: v for k, v in values.items()
+                 if k.startswith("rejects.") and k != "rejects.clock.negative_time"}
+        print(f"    {node:<16} {values.get('rejects.clock.negative_time', '0'):>6} "
+              f"{other or 'none'!s:>8} {values.get('callback_exceptions', '?'):>4} "
+              f"{values.get('time_restarts', '?'):>4}")
+    print(f"  valid ticks answered: {result.answered}/{result.frames} "
+          f"({100.0 * result.answered_ratio:.2f} %)")
+    print(f"  output violations: {len(result.violations)}"
+          + (f" e.g. {result.violations[0]}" if result.violations else ""))
+    crashed = 0 if result.alive and result.exit_code == 0 else 1
+    print(f"  crashes: {crashed} (exit {result.exit_code})")
+    problems = result.problems()
+    print(f"  problems: {problems or 'none'}")
+    return not problems and not crashed
+
+
+def report_recorder(name: str, result) -> bool:
+    _head(f"{name} (recorder_node)", result, "bad messages", "valid rounds", "topic:class", 46)
+    print("  per topic: published, received by the test's raw reader, counted by the recorder, "
+          "in the bag (bag-info)")
+    for topic, sent in sorted(result.published.items()):
+        print(f"    {topic:<30} {len(sent):6d} {len(result.wire.get(topic, [])):6d} "
+              f"{result.counted.get(topic, -1):6d} {result.bag_counts.get(topic, -1):6d}")
+    print(f"  valid joint states in the bag: {result.answered}/{result.frames}; bag files: "
+          f"{result.files}; recorder exit {result.exit_code}")
+    same = "none (bytes equal to the wire's, floats to the published bits)"
+    print(f"  problems: {result.problems or same}")
+    return not result.problems and result.answered == result.frames
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--examples", type=int, default=1000, help="bad messages per node")
@@ -137,7 +215,12 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="fuzz_inputs_") as tmp:
         for name in names:
             result = run_one(name, args.examples, args.seed, args.frames, scenario, Path(tmp))
-            ok = report(name, result) and ok
+            if name == "clock_chain":
+                ok = report_clock(name, result) and ok
+            elif name in ("recorder", "recorder_sim"):
+                ok = report_recorder(name, result) and ok
+            else:
+                ok = report(name, result) and ok
     print("\nall targets met" if ok else "\nTARGET MISSED")
     return 0 if ok else 1
 

@@ -179,8 +179,6 @@ def recorder_campaign(listener, proc, output, examples: int, seed: int, frames: 
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from hypothesis import strategies as st
-
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4 * BURST_MAX,
                      reliability=ReliabilityPolicy.RELIABLE)
     result = RecorderResult()
@@ -204,11 +202,11 @@ def recorder_campaign(listener, proc, output, examples: int, seed: int, frames: 
         listener.publish(topic, msg, qos=qos)
         result.published[topic].append(msg)
 
-    strategy = recorder_defects()
-    if sim_time:
-        strategy = st.one_of(strategy, st.tuples(st.just("clock"), st.just("clock"),
-                                                 fcl.clock_defects()))
-    schedule = fe.draw(strategy, examples, seed)
+    schedule = fe.draw(recorder_defects(), examples, seed)
+    if sim_time:            # as many bad clocks again, spread over the same rounds
+        clocks = fe.draw(fcl.clock_defects(), examples, seed + 2)
+        schedule = [item for pair in zip(schedule, clocks) for item in
+                    (pair[0], ("clock", "clock", pair[1]))]
     start = time.monotonic()
     valid_js, last_tick = [], fe.T0_NS
     for k, bad in enumerate(fe.rounds(schedule, frames)):
