@@ -189,7 +189,8 @@ def report_recorder(name: str, result) -> bool:
         print(f"    {topic:<30} {len(sent):6d} {len(result.wire.get(topic, [])):6d} "
               f"{result.counted.get(topic, -1):6d} {result.bag_counts.get(topic, -1):6d}")
     print(f"  valid joint states in the bag: {result.answered}/{result.frames}; bag files: "
-          f"{result.files}; recorder exit {result.exit_code}")
+          f"{result.files}; waits for the recorder's queue: {result.paced}; recorder exit "
+          f"{result.exit_code}")
     same = "none (bytes equal to the wire's, floats to the published bits)"
     print(f"  problems: {result.problems or same}")
     return not result.problems and result.answered == result.frames

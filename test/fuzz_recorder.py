@@ -39,6 +39,9 @@ TOPICS = (JS, CMD, POSE)
 #: NaN bit patterns: quiet, negative quiet, signalling, a payload
 NANS = (0x7FF8000000000000, 0xFFF8000000000000, 0x7FF0000000000001, 0x7FF80000DEADBEEF)
 BURST_MAX = 200
+WRITER_DEPTH = 5000
+#: messages the recorder may be behind on a topic before the campaign waits for it
+BACKLOG_MAX = 500
 
 
 def _bits(x: int) -> float:
@@ -152,6 +155,7 @@ class RecorderResult:
     bag_counts: dict = field(default_factory=dict)          # bag-info's per topic
     problems: list = field(default_factory=list)
     files: int = 0
+    paced: int = 0                                          # waits for the recorder
     exit_code: int | None = None
     elapsed_s: float = 0.0
 
@@ -179,7 +183,11 @@ def recorder_campaign(listener, proc, output, examples: int, seed: int, frames: 
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4 * BURST_MAX,
+    # Deep histories: a sample dropped from the writer's before every reader acknowledged it
+    # would be lost to the recorder too (reliable volatile writers keep only unacknowledged
+    # samples, so the depth costs nothing once they are); and each round waits for the test's
+    # own reader below, so at most a round's messages are ever outstanding.
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=WRITER_DEPTH,
                      reliability=ReliabilityPolicy.RELIABLE)
     result = RecorderResult()
     types = {JS: JointState, CMD: Float64MultiArray, POSE: PoseStamped, "/clock": Clock}
@@ -227,7 +235,9 @@ def recorder_campaign(listener, proc, output, examples: int, seed: int, frames: 
             if topic == JS:
                 valid_js.append(float_bits(msg))
         result.frames += 1
-        time.sleep(0.002)
+        fe.wait_for(lambda: all(len(result.wire[t]) >= len(result.published[t])
+                                for t in recorded), 10.0)
+        keep_within_queue(listener, result, recorded)
 
     def all_recorded(values):
         result.counted = {t: int(values.get(f"{t}.messages", -1)) for t in recorded}
@@ -249,6 +259,33 @@ def recorder_campaign(listener, proc, output, examples: int, seed: int, frames: 
         result.problems.append(f"recorder_node exit {result.exit_code}")
     compare_bag(result, output, recorded, ordered=not sim_time, valid_js=valid_js)
     return result
+
+
+def keep_within_queue(listener, result: RecorderResult, recorded) -> None:
+    """Pace the campaign to the recorder: once it may be more than ``BACKLOG_MAX`` messages
+    behind on a topic (by its last ``/diagnostics`` count), wait (up to 60 s) until it is
+    within ``BURST_MAX``. Its subscriptions are KEEP_LAST ``recorder.queue_depth`` (1000):
+    a recorder further behind than that loses the oldest by design, which no pacing-free
+    burst of a test may provoke if the count is to be exact."""
+    def behind(values) -> dict:
+        return {t: len(result.published[t]) - int(values.get(f"{t}.messages", 0))
+                for t in recorded}
+
+    last = latest_status(listener, result.node)
+    if max(behind(last).values()) <= BACKLOG_MAX:
+        return
+    result.paced += 1
+    fe.node_status(listener, result.node, lambda v: max(behind(v).values()) <= BURST_MAX,
+                   timeout=60.0)
+
+
+def latest_status(listener, node: str) -> dict:
+    """The values of the newest ``/diagnostics`` status of ``node`` received so far."""
+    for msg in reversed(listener.messages("/diagnostics")):
+        for status in msg.status:
+            if status.name.endswith(node):
+                return {kv.key: kv.value for kv in status.values}
+    return {}
 
 
 def wire_reader(listener, result: RecorderResult, topic: str, msg_type, qos) -> None:
