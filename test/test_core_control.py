@@ -304,6 +304,65 @@ def test_dosmc_outputs_are_finite_at_the_origin_and_inputs_are_checked():
 
 
 
+def _bits(*objs) -> dict:
+    """Every array of outputs and states (extras included), for a bit-exact comparison."""
+    out = {}
+    for i, obj in enumerate(objs):
+        fields = {k: v for k, v in vars(obj).items() if k != "_packed"}
+        fields.update({f"extras.{k}": v for k, v in fields.pop("extras", {}).items()})
+        out.update({f"{i}.{k}": v for k, v in fields.items()})
+    return out
+
+
+def assert_same_bits(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key, value in a.items():
+        assert np.array_equal(b[key], value), key
+
+
+def test_dosmc_and_observer_steps_take_other_input_types_unchanged():
+    """The steps pass float64 vectors and a float ``dt`` through without a check call each;
+    any other form (lists, int arrays, ``numpy.float64`` or int ``dt``) takes the converting
+    checks and must give the same bits, and a wrong length or ``dt`` still raises naming
+    the input (the reference's entries and the terms included)."""
+    law = dosmc(limit=0.5)                      # saturates: the solve and zeta update run
+    obs = paper_observer()
+    q, qd, u = np.array([1.0, -2.0]), np.array([0.5, 0.25]), np.array([0.25, -0.5])
+    terms = make_terms(q, qd)
+    ref = Reference(Q_D, np.array([0.125, 0.0]), np.array([0.0, 0.375]))
+    _, s_obs = obs.step(obs.initial_state(2), dt=DT, qd=qd, F=terms.F, u=u)
+    o_obs, s2_obs = obs.step(s_obs, dt=DT, qd=qd, F=terms.F, u=u)
+    o_law, s_law = law.step(law.initial_state(2), dt=1.0, q=q, qd=qd, reference=ref,
+                            terms=terms, d_hat=o_obs.d_hat)
+    assert o_law.saturated.any() and s_law.zeta.any()
+    o2, s2 = obs.step(s_obs, dt=np.float64(DT), qd=qd.tolist(), F=terms.F.tolist(),
+                      u=u.tolist())
+    assert_same_bits(_bits(o_obs, s2_obs), _bits(o2, s2))
+    listed = Reference(ref.q_d.tolist(), ref.qd_d.tolist(), ref.qdd_d.tolist())
+    for dt, q_other in ((1, np.array([1, -2])), (np.float64(1.0), q.tolist())):
+        o3, s3 = law.step(law.initial_state(2), dt=dt, q=q_other, qd=qd.tolist(),
+                          reference=listed, terms=terms, d_hat=o_obs.d_hat.tolist())
+        assert_same_bits(_bits(o_law, s_law), _bits(o3, s3))
+    three = np.zeros(3)
+    args = dict(dt=DT, q=q, qd=qd, reference=ref, terms=terms, d_hat=o_obs.d_hat)
+    for name, kwargs in [("reference.q_d", {"reference": Reference(three)}),
+                         ("reference.qd_d", {"reference": Reference(Q_D, three)}),
+                         ("reference.qdd_d", {"reference": Reference(Q_D, None, three)}),
+                         ("terms.F", {"terms": replace(terms, F=three)}),
+                         ("terms.B", {"terms": replace(terms, B=np.eye(3))}),
+                         ("d_hat", {"d_hat": three}), ("qd", {"qd": [[0.0, 0.0]]})]:
+        with pytest.raises(DimensionError, match=name.replace(".", r"\.")):
+            law.step(law.initial_state(2), **{**args, **kwargs})
+    for name, kwargs in [("F", {"F": three}), ("u", {"u": [0.0]})]:
+        with pytest.raises(DimensionError, match=name):
+            obs.step(s_obs, **{**dict(dt=DT, qd=qd, F=terms.F, u=u), **kwargs})
+    for bad in (float("inf"), -DT, "0.01x"):
+        with pytest.raises(ValueError, match="dt"):
+            law.step(law.initial_state(2), **{**args, "dt": bad})
+        with pytest.raises(ValueError, match="dt"):
+            obs.step(s_obs, dt=bad, qd=qd, F=terms.F, u=u)
+
+
 @pytest.mark.parametrize("make_law", ["dosmc", "ismc", "gc_pid"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_every_law_names_the_non_finite_input_and_never_returns_one(make_law, bad):

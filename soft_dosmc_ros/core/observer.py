@@ -341,6 +341,7 @@ class SlidingModeObserver:
         self._gains = frozen(np.array([gains.k1, gains.k2, gains.mu], dtype=float))
         self._phi = float(gains.phi)
         self._substeps = int(gains.substeps)
+        self._shape = (4, self.n)                       # of the kernel's state array
 
     def with_gains(self, gains: ObserverGains) -> "SlidingModeObserver":
         """A new observer with other gains; existing states stay valid (same n)."""
@@ -373,14 +374,20 @@ class SlidingModeObserver:
              ) -> tuple[ObserverOutput, ObserverState]:
         """Advance over the sample interval that just ended (see module docstring)."""
         n = self.n
-        dt = check_dt(dt)
-        qd = as_vector("qd", qd, n)       # finiteness: checked on the result (kernel)
-        F = as_vector("F", F, n)
-        u = as_vector("u", u, n)
+        # the common case inline (a positive finite float, float64 vectors of length n);
+        # anything else goes through the checks that convert it or raise naming it
+        if type(dt) is not float or not 0.0 < dt < _INF:
+            dt = check_dt(dt)
+        if type(qd) is not _ndarray or qd.dtype is not _F64 or qd.ndim != 1 or len(qd) != n:
+            qd = as_vector("qd", qd, n)       # finiteness: checked on the result (kernel)
+        if type(F) is not _ndarray or F.dtype is not _F64 or F.ndim != 1 or len(F) != n:
+            F = as_vector("F", F, n)
+        if type(u) is not _ndarray or u.dtype is not _F64 or u.ndim != 1 or len(u) != n:
+            u = as_vector("u", u, n)
         prev = state.__dict__.get("_packed")
         if prev is None:
             prev = self._pack(state)
-        out = np.empty((4, n))
+        out = np.empty(self._shape)
         status = observer_step(self._gains, self._phi, self._substeps, dt, qd, F, u, prev,
                                state.F_prev is None, out)
         if status:
@@ -407,6 +414,9 @@ class SlidingModeObserver:
 
 
 _new_object = object.__new__
+_ndarray = np.ndarray
+_F64 = np.dtype(np.float64)
+_INF = math.inf
 
 
 def _state(packed: np.ndarray, *, first: bool) -> ObserverState:

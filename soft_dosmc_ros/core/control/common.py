@@ -160,6 +160,16 @@ def record(cls, **fields):
 
 
 # --------------------------------------------------------------------------- reference
+def _derivative(name: str, value, n: int, zeros: np.ndarray) -> np.ndarray:
+    """A reference derivative for :meth:`Reference.vectors`: ``zeros`` for ``None``, a float64
+    vector of length ``n`` as it is, anything else through :func:`as_vector`."""
+    if value is None:
+        return zeros
+    if type(value) is _ndarray and value.dtype is _F64 and value.ndim == 1 and len(value) == n:
+        return value
+    return as_vector(name, value, n)
+
+
 @dataclass(frozen=True)
 class Reference:
     """Desired configuration ``q_d`` and optionally its first two derivatives (None = zeros)."""
@@ -173,6 +183,8 @@ class Reference:
         """``(q_d, qd_d, qdd_d)`` arrays of shape (n,), zeros for missing entries (the array
         ``zeros`` when given, shared: a law passes a read-only one); checked finite unless
         ``finite=False`` (a law that guards its command instead, see :func:`as_vector`)."""
+        if not finite and zeros is not None:
+            return self.vectors(n, zeros)
         conv = check_vector if finite else as_vector
         q_d = conv("reference.q_d", self.q_d, n)
         qd_d = self.qd_d
@@ -186,6 +198,16 @@ class Reference:
         else:
             qdd_d = conv("reference.qdd_d", qdd_d, n)
         return q_d, qd_d, qdd_d
+
+    def vectors(self, n: int, zeros: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``resolve(n, finite=False, zeros=zeros)``, the laws' per-tick form: float64 vectors
+        of length ``n`` pass without a call each; anything else goes through
+        :func:`as_vector` (converted, or a DimensionError naming the entry)."""
+        q_d = self.q_d
+        if type(q_d) is not _ndarray or q_d.dtype is not _F64 or q_d.ndim != 1 or len(q_d) != n:
+            q_d = as_vector("reference.q_d", q_d, n)
+        return (q_d, _derivative("reference.qd_d", self.qd_d, n, zeros),
+                _derivative("reference.qdd_d", self.qdd_d, n, zeros))
 
     @staticmethod
     def named(q_d, qd_d, qdd_d) -> tuple:

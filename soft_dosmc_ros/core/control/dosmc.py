@@ -86,6 +86,7 @@ naming the parameter.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -101,7 +102,7 @@ from .kernels import (OUT_DELTA_U, OUT_E, OUT_ROWS, OUT_S, OUT_STATE, OUT_TAU, O
                       dosmc_step_box)
 from .common import (ControlOutput, Reference, Saturator, apply_saturate, as_vector, check_dt,
                      check_state_dim, check_terms, control_output, frozen, pack_parameters,
-                     raise_status, record, saturation_box)
+                     raise_status, saturation_box)
 
 PREFIX = "dosmc."
 
@@ -316,6 +317,7 @@ class Dosmc:
         # the kernel sees the same argument types either way (numba specializes on them)
         self._zeros = np.zeros(self.n)
         self._out_shape = (OUT_ROWS, self.n)
+        self._B_shape = (self.n, self.n)
 
     def with_gains(self, gains: DosmcGains) -> "Dosmc":
         """Same law and saturation with other gains; states stay valid."""
@@ -341,17 +343,31 @@ class Dosmc:
     def step(self, state: DosmcState, *, dt: float, q, qd, reference: Reference, terms,
              d_hat=None) -> tuple[ControlOutput, DosmcState]:
         n = self.n
-        dt = check_dt(dt)
-        q = as_vector("q", q, n)
-        qd = as_vector("qd", qd, n)
+        # the common case inline (a positive finite float, float64 vectors of length n, the
+        # model's own terms); anything else goes through the checks that convert or name it
+        if type(dt) is not float or not 0.0 < dt < _INF:
+            dt = check_dt(dt)
+        if type(q) is not _ndarray or q.dtype is not _F64 or q.ndim != 1 or len(q) != n:
+            q = as_vector("q", q, n)
+        if type(qd) is not _ndarray or qd.dtype is not _F64 or qd.ndim != 1 or len(qd) != n:
+            qd = as_vector("qd", qd, n)
         zeros = self._zeros
-        q_d, qd_d, qdd_d = reference.resolve(n, finite=False, zeros=zeros)
-        F, B = check_terms(terms, n, finite_B=False)
-        d = zeros if d_hat is None else as_vector("d_hat", d_hat, n)
+        q_d, qd_d, qdd_d = reference.vectors(n, zeros)
+        F = terms.F
+        B = terms.B
+        if F.ndim != 1 or len(F) != n or B.shape != self._B_shape:
+            F, B = check_terms(terms, n, finite_B=False)
+        if d_hat is None:
+            d = zeros
+        elif (type(d_hat) is not _ndarray or d_hat.dtype is not _F64 or d_hat.ndim != 1
+              or len(d_hat) != n):
+            d = as_vector("d_hat", d_hat, n)
+        else:
+            d = d_hat
         zeta = state.zeta
         P = self._P
         out = np.empty(self._out_shape)
-        saturated = np.empty(n, dtype=bool)
+        saturated = np.empty(n, _BOOL)
         if self._clips:
             code = dosmc_step_box(P, dt, q, qd, q_d, qd_d, qdd_d, F, d, zeta, B, out, saturated)
         else:
@@ -366,10 +382,18 @@ class Dosmc:
         u_c = out[OUT_U_C]
         if code & STATE_UPDATED:
             zeta_next = frozen(out[OUT_STATE])
-            new_state = record(DosmcState, zeta=zeta_next)
+            new_state = _new_object(DosmcState)        # as common.record, without its kwargs
+            new_state.__dict__["zeta"] = zeta_next
         else:
             zeta_next = zeta
             new_state = state
         extras = {"e": out[OUT_E], "s": out[OUT_S], "zeta": zeta, "zeta_next": zeta_next}
         return control_output(out[OUT_TAU], out[OUT_U] if code & SATURATED else u_c, u_c,
                               out[OUT_DELTA_U], saturated, extras), new_state
+
+
+_ndarray = np.ndarray
+_F64 = np.dtype(np.float64)
+_BOOL = np.dtype(np.bool_)
+_INF = math.inf
+_new_object = object.__new__
