@@ -310,6 +310,29 @@ def test_terms_F_is_state_form_drift():
         arm.terms(q[:3], qd)
 
 
+def test_terms_are_six_separate_writable_arrays_whatever_the_input_form():
+    """``Arm.terms`` fills rows of one block: each term is its own C-contiguous, writable
+    array, overlapping no other, and a list or int input gives the bits of float64 vectors."""
+    arm = make_arm(2, True)
+    q = np.array([0.25, -0.5, 0.0, 0.125, 0.5, -0.125])
+    qd = np.array([1.0, 0.0, -2.0, 0.5, 0.25, 1.0])
+    t = arm.terms(q, qd)
+    arrays = [t.B, t.Cqd, t.G, t.Kq, t.Dqd, t.F]
+    assert [a.shape for a in arrays] == [(arm.n, arm.n)] + [(arm.n,)] * 5
+    for i, a in enumerate(arrays):
+        assert a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64
+        assert not any(np.shares_memory(a, b) for b in arrays[i + 1:])
+    assert np.array_equal(t.Kq, arm.K * q) and np.array_equal(t.Dqd, arm.D * qd)
+    for q_other, qd_other in ((q.tolist(), qd.tolist()), (np.repeat(q, 2)[::2], qd)):
+        other = arm.terms(q_other, qd_other)
+        for name in ("B", "Cqd", "G", "Kq", "Dqd", "F"):
+            assert np.array_equal(getattr(other, name), getattr(t, name)), name
+    ints = arm.terms(np.ones(arm.n, dtype=int), np.zeros(arm.n, dtype=int))
+    assert np.array_equal(ints.F, arm.terms(np.ones(arm.n), np.zeros(arm.n)).F)
+    with pytest.raises(DimensionError, match=r"qd: expected shape"):
+        arm.terms(q, np.zeros((1, arm.n)))
+
+
 # ------------------------------------------------------------------------------ loading
 ARM_YAML = {
     "segments": ["seg1"],

@@ -37,6 +37,10 @@ from .spec import (ChamberSpec, SegmentSpec, rigid_inverse, rotation_rpy,  # noq
                    select_segments)
 from .terms import ModelTerms
 
+_ndarray = np.ndarray
+_F64 = np.dtype(np.float64)
+_new_object = object.__new__
+
 _TRACKED_ALL = [0, 1, 3]   # columns of the 4x4 transform: R e_x, R e_y, position
 
 
@@ -289,14 +293,29 @@ class Arm:
         """All terms of (1) and the drift ``F`` of (3) at one state (one kernel call, one
         Cholesky solve, no inverse). Raises ``numpy.linalg.LinAlgError`` when the inertia is
         not positive definite (e.g. a non-finite state)."""
-        q = np.ascontiguousarray(self._check("q", q))
-        qd = np.ascontiguousarray(self._check("qd", qd))
         n = self.n
-        B = np.empty((n, n))
-        Cqd, G, Kq, Dqd, F = (np.empty(n) for _ in range(5))
+        # a float64 vector of length n passes without _check's asarray and shape tuple (the
+        # per-tick path of the controller and observer nodes); anything else goes through it
+        if not (type(q) is _ndarray and q.dtype is _F64 and q.ndim == 1 and len(q) == n):
+            q = self._check("q", q)
+        if not (type(qd) is _ndarray and qd.dtype is _F64 and qd.ndim == 1 and len(qd) == n):
+            qd = self._check("qd", qd)
+        q = np.ascontiguousarray(q)
+        qd = np.ascontiguousarray(qd)
+        # one allocation for all six results (rows of one block, each C-contiguous)
+        block = np.empty((n + 5, n))
+        B = block[:n]
+        Cqd = block[n]
+        G = block[n + 1]
+        Kq = block[n + 2]
+        Dqd = block[n + 3]
+        F = block[n + 4]
         if not _k.terms(self.kernel_params, q, qd, B, Cqd, G, Kq, Dqd, F):
             raise np.linalg.LinAlgError(f"inertia not positive definite at q={q.tolist()}")
-        return ModelTerms(B=B, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, F=F)
+        # ModelTerms(B=..., ...) without the frozen __init__'s object.__setattr__ per field
+        terms = _new_object(ModelTerms)
+        terms.__dict__.update(B=B, Cqd=Cqd, G=G, Kq=Kq, Dqd=Dqd, F=F)
+        return terms
 
     def accelerations(self, q, qd, tau_q) -> np.ndarray:
         """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)`` with one solve (one kernel call).
