@@ -1,22 +1,44 @@
-"""One-shot vent of a VTEM: every setpoint 0, wait for the chambers to exhaust, regulation off.
+"""Vent of a VTEM: every setpoint 0, wait for the chambers to exhaust, regulation off.
 
     python -m soft_dosmc_ros.drivers.vtem.vent --host HOST [--port 502] [--params-file FILE]
                                                [--convention offset|literal] [--device-id N]
                                                [--exhaust-s S] [--timeout S] [--attempts N]
+                                               [--driver-log FILE [--watch-pid PID [--grace-s S]]]
 
-What ``scripts/run_hardware.sh`` runs when ``vtem_driver_node`` is gone without its own
+What ``scripts/run_hardware.sh`` writes when ``vtem_driver_node`` is gone without its own
 switch-off (SIGKILL, a crash): nothing else writes to the terminal then, and a VTEM keeps the
 setpoints it last received, so the chambers would stay pressurised. Writes 0 to all 16 valves
 and switches all 8 slots off (harmless on unused ones), so it needs no valve map. The address
 convention, device id and exhaust time come from ``vtem_driver_node``'s ``vtem.*`` section of
 ``--params-file`` (the scenario the driver ran with), command-line options override them.
 Retries the connection ``--attempts`` times (default 5, 0.2 s apart: a terminal that was
-paused answers late). Exit status 0 when the vent was written, 1 when it could not be (the
-message says why: the operator must then exhaust the chambers by hand), 2 for a usage error.
+paused answers late).
+
+``--driver-log FILE``: write nothing when the driver's log shows its own switch-off
+(:func:`switched_off`, the one test of it: the script asks it through this option).
+
+``--watch-pid PID`` (with ``--driver-log``) makes it the *vent sentinel* the script starts
+once the driver is READY: imports done and settings read, it prints ``READY``, waits for the
+driver's exit (``sentinel.DriverWatch``: a pidfd, no polling; never connecting while the
+driver lives), then decides and vents at once. It ends with the script (``SDR_PARENT_PID``),
+after giving a driver that got its stop signal too ``--grace-s`` (default ``exhaust_s`` +
+10 s) to switch off by itself.
+
+The last line is the verdict, one of (``run_hardware.sh`` reads them by these words)::
+
+    vent written: VTEM at HOST:PORT: all setpoints 0, exhausted S s, regulation off
+    vent not needed: vtem_driver_node switched the VTEM off itself (FILE)
+    vent FAILED: ...; exhaust the chambers by hand
+
+Exit status 0 for the first two, 1 when the vent could not be written (the operator must then
+exhaust the chambers by hand), 2 for a usage error.
 """
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import re
 import sys
 import time
 
@@ -24,6 +46,25 @@ import yaml
 
 from . import registers as R
 from .errors import VtemError
+
+#: vtem_driver_node's log line after its switch-off sequence was written
+#: ("VTEM at HOST:PORT: setpoints 0, exhausted S s, regulation off")
+SWITCH_OFF_LINE = re.compile(r"VTEM at \S+: setpoints 0, exhausted \S+ s, regulation off")
+
+#: the script's environment variable naming the process whose death ends this one (lib.sh)
+PARENT_ENV = "SDR_PARENT_PID"
+#: the sentinel's wait for a driver that got its stop signal too, beyond ``exhaust_s``, s
+GRACE_MARGIN_S = 10.0
+
+
+def switched_off(driver_log: str) -> bool:
+    """Whether ``vtem_driver_node``'s log shows its own switch-off (an unreadable log does
+    not: then the vent is written)."""
+    try:
+        with open(driver_log, encoding="utf-8", errors="replace") as handle:
+            return SWITCH_OFF_LINE.search(handle.read()) is not None
+    except OSError:
+        return False
 
 
 def driver_settings(path: str) -> dict:
@@ -39,16 +80,19 @@ def driver_settings(path: str) -> dict:
     return found
 
 
+def _convention(name: str) -> R.AddressConvention:
+    if name not in R.CONVENTIONS:
+        raise ValueError(f"convention: expected one of {sorted(R.CONVENTIONS)}, got {name!r}")
+    return R.CONVENTIONS[name]
+
+
 def vent(host: str, port: int, *, convention: str = "offset", device_id: int = 1,
          exhaust_s: float = 1.0, timeout: float = 0.5, attempts: int = 5) -> None:
     """Write the vent; raises :class:`VtemError` when it could not be written."""
     from .client import VtemClient
 
-    if convention not in R.CONVENTIONS:
-        raise ValueError(f"convention: expected one of {sorted(R.CONVENTIONS)}, got "
-                         f"{convention!r}")
     client = VtemClient(host, port, device_id=device_id, timeout=timeout,
-                        convention=R.CONVENTIONS[convention])
+                        convention=_convention(convention))
     last: Exception | None = None
     for attempt in range(max(1, attempts)):
         try:
@@ -66,6 +110,26 @@ def vent(host: str, port: int, *, convention: str = "offset", device_id: int = 1
                     f"{last}")
 
 
+def _watch(args, settings: dict):
+    """The sentinel's set-up, all before the death: the client made once (pymodbus imported,
+    the settings checked), the driver held (``sentinel.DriverWatch``), the script followed;
+    prints READY."""
+    from ...processes import end_with_parent
+    from .client import VtemClient
+    from .sentinel import DriverWatch
+
+    VtemClient(args.host, args.port, device_id=settings["device_id"], timeout=args.timeout,
+               convention=_convention(settings["address_convention"])).close()
+    watch = DriverWatch(args.watch_pid)
+    parent = os.environ.get(PARENT_ENV, "")
+    follows = end_with_parent(int(parent)) if parent.isdigit() else False
+    print(f"READY vtem_sentinel: watching vtem_driver_node pid {args.watch_pid} "
+          f"({watch.method}{', its process group' if watch.leads_group else ''}); at its exit, "
+          f"unless {args.driver_log} shows its switch-off, vents {args.host}:{args.port}"
+          f"{'; ends with the script' if follows else ''}", flush=True)
+    return watch
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--host", required=True)
@@ -76,7 +140,18 @@ def main(argv=None) -> int:
     parser.add_argument("--exhaust-s", type=float, default=None)
     parser.add_argument("--timeout", type=float, default=0.5)
     parser.add_argument("--attempts", type=int, default=5)
+    parser.add_argument("--driver-log", default=None,
+                        help="vtem_driver_node's log: nothing is written if it shows the "
+                             "driver's own switch-off")
+    parser.add_argument("--watch-pid", type=int, default=None,
+                        help="sentinel: first wait for this process (vtem_driver_node) to exit")
+    parser.add_argument("--grace-s", type=float, default=None,
+                        help="sentinel: after SIGINT/SIGTERM/SIGHUP, the driver's time to stop "
+                             "by itself before it is SIGKILLed (default exhaust_s + 10 s)")
     args = parser.parse_args(argv)
+    if args.watch_pid is not None and not args.driver_log:
+        parser.error("--watch-pid needs --driver-log (the sentinel vents only if the driver "
+                     "did not switch off)")
     settings = {"address_convention": "offset", "device_id": 1, "exhaust_s": 1.0}
     if args.params_file:
         try:
@@ -88,18 +163,41 @@ def main(argv=None) -> int:
                        ("exhaust_s", args.exhaust_s)):
         if value is not None:
             settings[key] = value
+    try:   # every setting checked before a sentinel waits, not after the death
+        settings["device_id"] = device_id = int(settings["device_id"])
+        exhaust_s = float(settings["exhaust_s"])
+        if not 0.0 <= exhaust_s < math.inf:
+            raise ValueError(f"exhaust_s: expected a non-negative float, got {exhaust_s}")
+        grace_s = exhaust_s + GRACE_MARGIN_S if args.grace_s is None else args.grace_s
+        if not 0.0 <= grace_s < math.inf:
+            raise ValueError(f"--grace-s: expected a non-negative float, got {grace_s}")
+        watch = None if args.watch_pid is None else _watch(args, settings)
+    except ValueError as error:
+        print(f"vent: {error}", file=sys.stderr)
+        return 2
     try:
+        if watch is not None:
+            note = watch.wait(grace_s)
+            print(f"vtem_driver_node (pid {args.watch_pid}) "
+                  f"{'exited' if note is None else note}", flush=True)
+        if args.driver_log and switched_off(args.driver_log):
+            print(f"vent not needed: vtem_driver_node switched the VTEM off itself "
+                  f"({args.driver_log})")
+            return 0
         vent(args.host, args.port, convention=settings["address_convention"],
-             device_id=int(settings["device_id"]), exhaust_s=float(settings["exhaust_s"]),
-             timeout=args.timeout, attempts=args.attempts)
+             device_id=device_id, exhaust_s=exhaust_s, timeout=args.timeout,
+             attempts=args.attempts)
     except ValueError as error:
         print(f"vent: {error}", file=sys.stderr)
         return 2
     except VtemError as error:
         print(f"vent FAILED: {error}; exhaust the chambers by hand", file=sys.stderr)
         return 1
-    print(f"VTEM at {args.host}:{args.port}: all setpoints 0, exhausted "
-          f"{settings['exhaust_s']} s, regulation off")
+    finally:
+        if watch is not None:      # a stop signal while venting changed nothing
+            watch.close()
+    print(f"vent written: VTEM at {args.host}:{args.port}: all setpoints 0, exhausted "
+          f"{exhaust_s} s, regulation off")
     return 0
 
 
