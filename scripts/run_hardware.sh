@@ -41,11 +41,18 @@
 #     reference_node; with --record the bag also gets /soft_arm/markers, /tf, /tf_static.
 #   * Runs for --duration seconds (default: until Ctrl-C). On Ctrl-C, SIGTERM, SIGHUP or
 #     when any node dies it stops everything; the driver's shutdown vents all chambers,
-#     waits for them to exhaust and switches regulation off before it exits. When the driver
-#     is gone without that switch-off (SIGKILL, a crash, the link down at its stop), the
-#     script writes it itself (python -m soft_dosmc_ros.drivers.vtem.vent, log vtem_vent.log)
-#     and exits 1 if even that fails. (A SIGKILL of the script itself runs no trap: its
-#     driver then stops on SIGTERM from the kernel and vents as at Ctrl-C.)
+#     waits for them to exhaust and switches regulation off before it exits.
+#   * The vent sentinel (vtem_sentinel, log vtem_sentinel.log: python -m
+#     soft_dosmc_ros.drivers.vtem.vent --watch-pid ...), started once the driver is READY,
+#     waits for the driver's exit (a pidfd: the kernel wakes it) and, when the driver is gone
+#     without that switch-off (SIGKILL, a crash, the link down at its stop), writes it at
+#     once: the terminal keeps its last setpoints and has no other client. It never connects
+#     while the driver lives. At the stop the script waits for the sentinel's verdict; without
+#     one (the sentinel itself gone, or the driver dead before the sentinel started) it vents
+#     from a fresh process (log vtem_vent.log). Exit 1 if the vent could not be written.
+#     (A SIGKILL of the script itself runs no trap: the driver and the sentinel then get
+#     SIGTERM from the kernel; the driver vents as at Ctrl-C, the sentinel waits for it and
+#     vents only if the driver did not.)
 #   * Stopping: Ctrl-C at a terminal, SIGTERM or SIGHUP stop the run (exit 130 / 143 / 129
 #     unless a node failed). Started in the background by another script or a supervisor,
 #     this script has SIGINT ignored (POSIX: a non-interactive shell starts background jobs
@@ -103,8 +110,11 @@ PY
 fi
 read -r MOCAP_TOPICS MOCAP_TYPE <<< "$MOCAP_FACTS"
 
+# the verdict lines of drivers/vtem/vent.py (its docstring): written, not needed, FAILED
+VENT_VERDICT='^vent (written|not needed|FAILED): '
+
 finish() {
-    local status=$? stop_rc=0 pid
+    local status=$? stop_rc=0 pid sentinel verdict=""
     trap - EXIT INT TERM HUP
     # The driver first and alone: it vents, waits for the chambers to exhaust and switches
     # regulation off while the link (and, with --emulate, the emulator) is still up.
@@ -114,19 +124,34 @@ finish() {
         for (( i = 0; i < 200; i++ )); do kill -0 "$pid" 2>/dev/null || break; sleep 0.05; done
     fi
     # A driver gone without its own switch-off (SIGKILL, a crash, a failed switch-off) leaves
-    # the terminal at its last setpoints, and nothing else writes to it: vent from here (after
-    # making sure the driver cannot write after us).
-    if [[ -n "$pid" && -n "${HOST:-}" ]] \
-            && ! grep -q "setpoints 0, exhausted .* regulation off" "${SDR_LOGS[vtem_driver_node]}" 2>/dev/null; then
+    # the terminal at its last setpoints, and nothing else writes to it. The sentinel vented
+    # at the death (or, seeing the switch-off in the driver's log, wrote nothing); without
+    # its verdict a fresh process decides the same way. Nothing may write after that vent:
+    # the driver, if it ignored SIGTERM, is killed first (the sentinel is waiting for that).
+    if [[ -n "$pid" && -n "${HOST:-}" ]]; then
         kill -KILL -- "-${SDR_PGIDS[vtem_driver_node]}" 2>/dev/null || true
-        sdr_log "vtem_driver_node did not switch the VTEM off; venting $HOST:$PORT from the script"
-        if "$SDR_PYTHON" -m soft_dosmc_ros.drivers.vtem.vent --host "$HOST" --port "$PORT" \
-                --params-file "$SCENARIO" >"$LOG_DIR/vtem_vent.log" 2>&1; then
-            sdr_log "$(tail -n 1 "$LOG_DIR/vtem_vent.log")"
-        else
-            sdr_log "$(tail -n 1 "$LOG_DIR/vtem_vent.log")"
-            status=1
+        sentinel="${SDR_PIDS[vtem_sentinel]:-}"
+        if [[ -n "$sentinel" ]]; then
+            # its vent waits exhaust_s between the zeros and regulation off (attempts: ~4 s)
+            for (( i = 0; i < 1200; i++ )); do kill -0 "$sentinel" 2>/dev/null || break; sleep 0.05; done
+            verdict="$(grep -E "$VENT_VERDICT" "${SDR_LOGS[vtem_sentinel]}" 2>/dev/null | tail -n 1 || true)"
+            if [[ -z "$verdict" ]]; then
+                kill -KILL -- "-${SDR_PGIDS[vtem_sentinel]}" 2>/dev/null || true
+                sdr_log "the vent sentinel gave no verdict (see ${SDR_LOGS[vtem_sentinel]})"
+            fi
         fi
+        if [[ -z "$verdict" ]]; then
+            "$SDR_PYTHON" -m soft_dosmc_ros.drivers.vtem.vent --host "$HOST" --port "$PORT" \
+                --params-file "$SCENARIO" --driver-log "${SDR_LOGS[vtem_driver_node]}" \
+                >"$LOG_DIR/vtem_vent.log" 2>&1 || true
+            verdict="$(grep -E "$VENT_VERDICT" "$LOG_DIR/vtem_vent.log" | tail -n 1 || true)"
+            [[ -n "$verdict" ]] || verdict="vent FAILED: $(tail -n 1 "$LOG_DIR/vtem_vent.log")"
+        fi
+        case "$verdict" in
+            "vent not needed:"*) ;;
+            "vent written:"*) sdr_log "vtem_driver_node did not switch the VTEM off; $verdict" ;;
+            *) sdr_log "vtem_driver_node did not switch the VTEM off; $verdict"; status=1 ;;
+        esac
     fi
     sdr_stop_all 15 || stop_rc=$?
     [[ "$status" != 0 || "$stop_rc" == 0 ]] || status=1
@@ -204,6 +229,12 @@ if [[ -n "$RECORD" ]]; then
 fi
 start vtem_driver_node --ros-args --params-file "$SCENARIO" --params-file \
     "$(sdr_node_params "$LOG_DIR/vtem_override.yaml" vtem_driver_node "${DRIVER_PARAMS[@]}")"
+# The vent sentinel, ready before anything can command pressure: it holds the driver (pidfd)
+# and vents the moment the driver is gone without its switch-off.
+sdr_start vtem_sentinel "$LOG_DIR" "$SDR_PYTHON" -m soft_dosmc_ros.drivers.vtem.vent \
+    --watch-pid "${SDR_PIDS[vtem_driver_node]}" --driver-log "${SDR_LOGS[vtem_driver_node]}" \
+    --host "$HOST" --port "$PORT" --params-file "$SCENARIO"
+sdr_wait_ready vtem_sentinel 30 || { sdr_log "the vent sentinel failed to start (see $LOG_DIR/vtem_sentinel.log)"; exit 1; }
 ctl=(--ros-args --params-file "$SCENARIO")
 if [[ -n "$CONTROLLER" ]]; then
     ctl+=(--params-file "$(sdr_node_params "$LOG_DIR/controller_node.params.yaml" \
@@ -230,7 +261,7 @@ sdr_log "running on VTEM $HOST:$PORT; Ctrl-C stops and vents"
 deadline=""
 [[ -z "$DURATION" ]] || deadline=$(sdr_deadline_ns "$DURATION")
 while :; do
-    [[ -z "$INTERRUPTED" ]] || { sdr_log "stopping (vent, exhaust, regulation off)"; exit 0; }
+    [[ -z "$INTERRUPTED" ]] || { sdr_log "stopping (vent, exhaust, regulation off)"; exit "$INTERRUPTED"; }
     sdr_check_alive || { sdr_log "a node died: stopping everything (the driver vents)"; exit 1; }
     if [[ -n "$deadline" ]] && (( $(date +%s%N) > deadline )); then exit 0; fi
     sleep 0.1

@@ -11,8 +11,12 @@ while it injects one fault. Rows tested here:
   script exits non-zero naming the node;
 * SIGTERM of vtem_driver_node: its own shutdown writes the setpoints 0 at once; the script
   exits non-zero naming it;
-* SIGKILL of vtem_driver_node: the script writes the vent itself (every setpoint 0 within 5 s:
-  it notices the death, then starts ``python -m soft_dosmc_ros.drivers.vtem.vent``);
+* SIGKILL of vtem_driver_node: the vent sentinel the script started beside the driver
+  (``python -m soft_dosmc_ros.drivers.vtem.vent --watch-pid``, waiting on the driver's pidfd)
+  writes the vent at the death (every setpoint 0 within 5 s here; the benchmark measures it);
+  the script reads its verdict and vents no second time;
+* SIGKILL of the vent sentinel: the script stops the graph naming it, the driver switches
+  off itself, and the script's fallback (a fresh ``vent`` process) writes nothing;
 * the test-only fault hook raising in ik_node's callback: the command stream stops and the
   setpoints reach 0 within 1.5 s (``--emulate`` gives pressure_node's stale vent 0.5 s);
 * SIGSTOP of controller_node, 1.5 s (three times ``--emulate``'s 0.5 s timeouts, so a loaded
@@ -64,16 +68,37 @@ def test_dead_node_zeroes_the_setpoints_and_the_script_names_it(node, fault, ros
     assert case.script_rc not in (None, 0) and case.script_named, case
 
 
-def test_sigkilled_driver_is_vented_by_the_script(ros_domain, ros_env, tmp_path):
+def test_sigkilled_driver_is_vented_by_the_sentinel(ros_domain, ros_env, tmp_path):
     """A SIGKILLed vtem_driver_node cannot switch the terminal off, and a VTEM keeps its last
-    setpoints: the script notices the death and writes the vent itself (drivers/vtem/vent.py).
-    Before, the setpoints stayed at their last value for good."""
+    setpoints: the sentinel, waiting on the driver's pidfd, writes the vent at the death
+    (drivers/vtem/vent.py); the script takes its verdict and vents no second time. Before
+    the script noticed the death in its 0.1 s loop and started a fresh Python process."""
     case = _case("vtem_driver_node", "kill", ros_domain, ros_env, tmp_path)
     assert case.t_safe_s is not None and case.t_safe_s < 5.0, case
     assert case.bad_values == 0 and not case.resumed_after_latch, case
     assert case.script_rc not in (None, 0) and case.script_named, case
-    vent_log = Path(case.logs) / "vtem_vent.log"
-    assert vent_log.exists() and "all setpoints 0" in vent_log.read_text(), case
+    logs = Path(case.logs)
+    sentinel = (logs / "vtem_sentinel.log").read_text()
+    assert "vtem_driver_node (pid" in sentinel and ") exited" in sentinel, sentinel
+    assert "vent written: VTEM at 127.0.0.1:" in sentinel and "all setpoints 0" in sentinel
+    assert not (logs / "vtem_vent.log").exists(), "the script vented a second time"
+    assert "did not switch the VTEM off; vent written: " in (logs / "script.stderr").read_text()
+
+
+def test_sigkilled_sentinel_stops_the_graph_and_the_driver_switches_off(ros_domain, ros_env,
+                                                                         tmp_path):
+    """Without its sentinel the graph stops (the script names it, exits 1); the driver
+    switches off itself, so the script's fallback vent, given the driver's log, writes
+    nothing."""
+    case = _case("vtem_sentinel", "kill", ros_domain, ros_env, tmp_path)
+    assert case.t_safe_s is not None and case.t_safe_s < 5.0, case
+    assert case.bad_values == 0 and not case.resumed_after_latch, case
+    assert case.script_rc not in (None, 0) and case.script_named, case
+    logs = Path(case.logs)
+    assert "setpoints 0, exhausted" in (logs / "vtem_driver_node.log").read_text()
+    fallback = (logs / "vtem_vent.log").read_text()
+    assert fallback.startswith("vent not needed: vtem_driver_node switched the VTEM off"), fallback
+    assert "the vent sentinel gave no verdict" in (logs / "script.stderr").read_text()
 
 
 def test_exception_in_the_ik_callback_zeroes_the_setpoints(ros_domain, ros_env, tmp_path):

@@ -2,14 +2,21 @@
 
 vtem_driver_node talks Modbus TCP to vtem_emulator on 127.0.0.1; the mocap stand-in is the
 simulated arm driven by the emulator's *actual* pressures. The closed loop must converge, and
-on stop the driver must vent, wait for the exhaust and switch regulation off before exiting.
+on stop the driver must vent, wait for the exhaust and switch regulation off before exiting,
+and every stop path (Ctrl-C, SIGTERM, the script SIGKILLed) leaves no process behind, the vent
+sentinel included.
 """
 from __future__ import annotations
 
+import os
+import re
+import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 import ros_harness
@@ -39,6 +46,9 @@ def test_emulated_hardware_loop_converges_and_vents_on_stop(ros_env, tmp_path):
     assert override["pressure_node"]["ros__parameters"]["pressure"]["watchdog_timeout_s"] == 0.5
     driver_log = (logs / "vtem_driver_node.log").read_text()
     assert "switch-off not written" not in driver_log
+    # the driver switched off itself: its vent sentinel wrote nothing, nor did the script
+    assert "vent not needed: " in (logs / "vtem_sentinel.log").read_text()
+    assert not (logs / "vtem_vent.log").exists()
     run = load_run_from_bag(str(bag), str(SCENARIO))
     s = run["series"]
     # The estimate (no ground truth on hardware) follows the reference 6 to 9 s after the
@@ -101,3 +111,63 @@ def test_refuses_to_start_without_mocap(ros_env, tmp_path):
                    "--log-dir", tmp_path / "logs"], env, timeout=60)
     assert result.returncode == 3, result.stderr[-2000:]
     assert "no mocap" in result.stderr
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "gone"
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL],
+                         ids=["SIGINT", "SIGTERM", "SIGKILL"])
+def test_every_stop_path_leaves_no_process_and_the_sentinel_writes_nothing(ros_env, tmp_path,
+                                                                           signum):
+    """Ctrl-C (the script in a session of its own, as at a terminal: SIGINT is not ignored),
+    SIGTERM, and SIGKILL of the script (no trap: the kernel's SIGTERM to every process,
+    SDR_PARENT_PID): the driver switches off itself, the vent sentinel waits for it and writes
+    nothing, and no process is left running."""
+    env = dict(ros_env, SDR_PYTHON=sys.executable)
+    logs = tmp_path / "logs"
+    err_path = tmp_path / "script.err"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen(["bash", str(SCRIPT), str(SCENARIO), "--emulate", "--duration",
+                                 "120", "--log-dir", str(logs)], env=env, cwd=str(REPO),
+                                stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    started: dict[str, int] = {}
+    try:
+        ros_harness.wait_until(lambda: "running on VTEM" in err_path.read_text()
+                               or proc.poll() is not None, 180.0, interval=0.2,
+                               message="the graph running")
+        assert proc.poll() is None, err_path.read_text()[-3000:]
+        started = {m[0]: int(m[1]) for m in
+                   re.findall(r"started (\w+) \(pid (\d+)", err_path.read_text())}
+        assert {"vtem_driver_node", "vtem_sentinel"} <= set(started), started
+        os.kill(proc.pid, signum)
+        rc = proc.wait(60)
+        if signum != signal.SIGKILL:
+            assert rc == 128 + signum, err_path.read_text()[-3000:]
+        # with SIGKILL nothing reaps the orphans at once: a zombie has ended.
+        # vtem_emulator is not a node and does not follow the script (no SDR_PARENT_PID
+        # handling): left out of the SIGKILL case, stopped below.
+        expected = [name for name in started
+                    if not (signum == signal.SIGKILL and name == "vtem_emulator")]
+        ros_harness.wait_until(
+            lambda: all(_state(started[name]) in ("gone", "Z") for name in expected), 60.0,
+            interval=0.1, message=f"every process of {expected} ended")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        for pid in started.values():
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except OSError:
+                pass
+    assert "setpoints 0, exhausted" in (logs / "vtem_driver_node.log").read_text()
+    sentinel = (logs / "vtem_sentinel.log").read_text()
+    assert "vent not needed: " in sentinel and "vent written" not in sentinel, sentinel
+    if signum == signal.SIGKILL:   # the kernel's SIGTERM reached the sentinel too
+        assert "SIGTERM: vtem_driver_node" in sentinel, sentinel
+    assert not (logs / "vtem_vent.log").exists()
