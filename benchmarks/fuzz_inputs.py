@@ -8,14 +8,15 @@ node counted on ``/diagnostics`` by reason (against the expected count), the val
 answered (%), output violations (non-finite or out of range), callback exceptions and
 crashes (the node not alive at the end). Exit status 1 when any node misses a target.
 
-``clock_chain`` fuzzes ``/clock`` on the lockstep chain instead (``test/fuzz_clock.py``:
+``clock_chain`` (one process, as ``--container``) and ``clock_separate`` (four processes)
+fuzz ``/clock`` on the lockstep chain instead (``test/fuzz_clock.py``:
 bad clocks by class, each node's counts, ticks answered), ``recorder`` / ``recorder_sim`` the
 recorder (``test/fuzz_recorder.py``: per topic what was published, what a raw reader got, what
 the recorder counted and what the bag holds).
 
 Run: ``python benchmarks/fuzz_inputs.py --examples 2000 --frames 400 --seed 1``
-(``--nodes ik_pose,observer`` for a subset; ``--nodes clock_chain,recorder,recorder_sim`` for
-the clock and the recorder).
+(``--nodes ik_pose,observer`` for a subset; ``--nodes
+clock_chain,clock_separate,recorder,recorder_sim`` for the clock and the recorder).
 """
 from __future__ import annotations
 
@@ -48,6 +49,8 @@ CAMPAIGNS = {
     "vtem": ("vtem_driver_node", None, None, 0.0),       # needs the emulator: run_vtem
     # /clock on the lockstep chain (ik, observer, controller, pressure in one process)
     "clock_chain": ("chain_container", None, None, 0.0),
+    # the same with the four nodes as separate processes (run_sim.sh --lockstep)
+    "clock_separate": ("ik_node", None, None, 0.0),
     # recorder_node: wall clock, and use_sim_time with bad clocks between the ticks
     "recorder": ("recorder_node", None, None, 0.0),
     "recorder_sim": ("recorder_node", None, None, 0.0),
@@ -63,6 +66,7 @@ def run_one(name: str, examples: int, seed: int, frames: int, scenario, workdir:
     env = ros_harness.ros_environment(lease.domain_id)
     os.environ.update({k: v for k, v in env.items() if k.startswith("ROS_")})
     emulator = None
+    extra: list = []                            # more processes of the campaign's graph
     if name == "vtem":
         from soft_dosmc_ros.drivers.vtem.emulator import EmulatorServer
 
@@ -78,17 +82,23 @@ def run_one(name: str, examples: int, seed: int, frames: int, scenario, workdir:
         def campaign(listener, proc, _scenario, examples, seed, frames):
             return fc.vtem_campaign(listener, proc, emulator, VTEM_VALVES, VTEM_CEILING_MBAR,
                                     examples, seed, frames)
-    elif name == "clock_chain":
+    elif name in ("clock_chain", "clock_separate"):
         import fuzz_clock
 
         overlay = ros_harness.write_params(workdir / "lockstep.yaml", fuzz_clock.LOCKSTEP_PARAMS)
-        cmd = ros_harness.node_command(executable, CONFIG, ["--params-file", str(overlay)],
-                                       env=env)
+        lockstep = ["--params-file", str(overlay)]
+        cmd = ros_harness.node_command(executable, CONFIG, lockstep, env=env)
         executable = "ik_node"                  # the container's last READY line
+        if name == "clock_separate":
+            for node in ("pressure_node", "controller_node", "observer_node"):
+                extra.append(ros_harness.NodeProcess(
+                    ros_harness.node_command(node, CONFIG, lockstep, env=env),
+                    workdir / f"{name}_{node}.log", env, name=node))
 
         def campaign(listener, proc, scenario, examples, seed, frames):
-            return fuzz_clock.chain_campaign(listener, proc.alive, scenario, examples, seed,
-                                             frames)
+            return fuzz_clock.chain_campaign(
+                listener, lambda: all(p.alive() for p in [proc, *extra]), scenario, examples,
+                seed, frames)
     elif name in ("recorder", "recorder_sim"):
         import fuzz_recorder
 
@@ -106,7 +116,8 @@ def run_one(name: str, examples: int, seed: int, frames: int, scenario, workdir:
     proc = ros_harness.NodeProcess(cmd, workdir / f"{name}.log", env, name=executable)
     listener = None
     try:
-        proc.wait_ready(60.0)
+        for process in [*extra, proc]:
+            process.wait_ready(60.0)
         listener = ros_harness.Listener(f"fuzz_bench_{name}", domain_id=lease.domain_id)
         start = time.monotonic()
         result = campaign(listener, proc, scenario, examples, seed, frames)
@@ -116,11 +127,15 @@ def run_one(name: str, examples: int, seed: int, frames: int, scenario, workdir:
             result.exit_code = proc.stop(timeout=15.0)
         elif getattr(result, "exit_code", None) is None:
             result.exit_code = proc.proc.poll()
+        for process in extra:                   # the worst exit status of the graph
+            code = process.stop(timeout=15.0) if process.alive() else process.proc.poll()
+            result.exit_code = result.exit_code or code
         return result
     finally:
         if listener is not None:
             listener.close()
-        proc.kill()
+        for process in [proc, *extra]:
+            process.kill()
         if emulator is not None:
             emulator.stop()
         lease.release()
@@ -160,7 +175,8 @@ def report(name: str, result) -> bool:
 
 
 def report_clock(name: str, result) -> bool:
-    _head(f"{name} (ik, observer, controller, pressure in one process, use_sim_time)", result,
+    where = "one process" if name == "clock_chain" else "four processes"
+    _head(f"{name} (ik, observer, controller, pressure in {where}, use_sim_time)", result,
           "bad clocks", "valid ticks", "class")
     print("  per node: negative clocks counted (rejects.clock.negative_time), other rejects, "
           "callback exceptions, time restarts")
@@ -216,7 +232,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="fuzz_inputs_") as tmp:
         for name in names:
             result = run_one(name, args.examples, args.seed, args.frames, scenario, Path(tmp))
-            if name == "clock_chain":
+            if name in ("clock_chain", "clock_separate"):
                 ok = report_clock(name, result) and ok
             elif name in ("recorder", "recorder_sim"):
                 ok = report_recorder(name, result) and ok
