@@ -896,6 +896,23 @@ def test_split_by_size_and_file_count(tmp_path):
     assert values == [float(i) for i in range(100)]
 
 
+def test_splitting_goes_on_after_a_receive_time_far_ahead(tmp_path):
+    """Under use_sim_time a fuzzed /clock once stamped a file's first message 1e9 s ahead:
+    the next split point followed it and the file then grew for the rest of the run. The
+    span now counts from the file's earliest message."""
+    writer = BagWriter(tmp_path / "bag", max_file_duration_s=1.0).open()
+    h = writer.add_topic("/x", "std_msgs/msg/Float64MultiArray")
+    writer.write_message(h, mf.float64_multi_array([-1.0]), recv_ns=T0 + 10**18)
+    for i in range(500):
+        writer.write_message(h, mf.float64_multi_array([float(i)]), recv_ns=T0 + i * PERIOD)
+    writer.close()
+    assert writer.file_count == 5
+    with open_bag(tmp_path / "bag") as bag:
+        assert bag.clean and bag.message_count == 501
+        values = sorted(msg.data[0] for _raw, msg in bag.decoded("/x"))
+    assert values == [-1.0] + [float(i) for i in range(500)]
+
+
 def test_killed_split_bag_recovers_every_file_in_numeric_order(tmp_path):
     # 12 files: a name sort would read bag_10 and bag_11 before bag_2
     writer = BagWriter(tmp_path / "bag", max_file_duration_s=0.1).open()

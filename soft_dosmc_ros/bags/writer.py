@@ -266,6 +266,11 @@ class _JazzyWriter(Writer):
         rosbags uses for ``metadata.yaml``."""
         if recv_ns >= self._split_at or self._file_bytes >= self._max_bytes:
             self._split()
+        elif self._file_count and recv_ns < self._file_min and self._max_duration_ns:
+            # time went back before this file's first message (a sim clock that jumped far
+            # ahead and came back, a restarted simulation): count the file's span from its
+            # earliest message, or one far-future message would stop the splitting for good
+            self._split_at = recv_ns + self._max_duration_ns
         self.mcap.add_message(channel, recv_ns, data, pub_ns)  # type: ignore[union-attr]
         self.counts[connection.id] += 1
         if recv_ns < self.min_timestamp:
