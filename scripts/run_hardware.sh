@@ -26,8 +26,9 @@
 #     (chain_container: the same nodes, names, parameters and topics on one executor).
 #     benchmarks/hardware_loop.py compares both with --emulate; on this 2-core machine the
 #     difference was within the spread of its load.
-#   * --emulate also gives pressure_node's stale-input vent and the driver's watchdog 0.5 s
-#     (80 / 100 ms on the arm): a loaded 2-core machine running the whole loop stalls longer.
+#   * --emulate also gives pressure_node's stale-input vent and the driver's silence vent and
+#     watchdog 0.5 s (80 / 80 / 100 ms on the arm): a loaded 2-core machine running the whole
+#     loop stalls longer.
 #     --arm-timeouts keeps both at the scenario's values (the arm's), to measure the arm's
 #     reaction times here (benchmarks/fault_matrix.py --arm-timeouts); a stall of the host
 #     longer than them then vents or latches as it would on the arm. The Modbus request
@@ -205,7 +206,7 @@ DRIVER_PARAMS=("vtem.host:=\"$HOST\"" "vtem.port:=$PORT")
 # a loaded 2-core machine, and a latched driver stays vented until re-armed.
 # (--arm-timeouts: the watchdogs stay the scenario's, only the link keeps its slack.)
 [[ "$EMULATE" == 0 ]] || DRIVER_PARAMS+=(vtem.timeout_s:=1.0)
-[[ "$EMULATE" == 0 || "$ARM_TIMEOUTS" == 1 ]] || DRIVER_PARAMS+=(vtem.watchdog_timeout_s:=0.5)
+[[ "$EMULATE" == 0 || "$ARM_TIMEOUTS" == 1 ]] || DRIVER_PARAMS+=(vtem.watchdog_timeout_s:=0.5 vtem.silence_vent_s:=0.5)
 # And for pressure_node's stale-input vent (80 ms on the arm): a CI run of the emulated loop
 # once stalled the chain for 80-170 ms fifty times in 20 s, and each vent deflated the arm.
 PRESSURE_OVERRIDE=()

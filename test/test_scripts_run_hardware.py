@@ -44,6 +44,9 @@ def test_emulated_hardware_loop_converges_and_vents_on_stop(ros_env, tmp_path):
     # loop at 28 Hz with 80-170 ms stalls, and the 80 ms vent fired 50 times
     override = yaml.safe_load((logs / "pressure_node.params.yaml").read_text())
     assert override["pressure_node"]["ros__parameters"]["pressure"]["watchdog_timeout_s"] == 0.5
+    driver = yaml.safe_load((logs / "vtem_override.yaml").read_text())
+    vtem = driver["vtem_driver_node"]["ros__parameters"]["vtem"]
+    assert vtem["watchdog_timeout_s"] == 0.5 and vtem["silence_vent_s"] == 0.5, vtem
     driver_log = (logs / "vtem_driver_node.log").read_text()
     assert "switch-off not written" not in driver_log
     # the driver switched off itself: its vent sentinel wrote nothing, nor did the script
