@@ -308,14 +308,20 @@ def _judge(case: Case, graph: str, node: str, fault: str, t0: float, probe: Topi
                 case.notes.append(f"driver refused {case.driver_stale} stale command(s)")
         # every stale tau on the topic reaches pressure_node; the ones it dropped (its
         # diagnostics' stale_tau, published at 1 Hz: read after the observation) are not applied
-        before = [age for t, age, _ in taus if t0 - 1.0 <= t < t0]
+        before = [age for t, age, _, _ in taus if t0 - 1.0 <= t < t0]
         case.tau_age_s = statistics.median(before) if before else 0.0
         # by stamp, not by the age at this probe's receipt (this process lags under load):
         # a state from more than STALE_S before the SIGCONT, reaching pressure_node after it
         cont_epoch = t_cont + epoch_offset
         stale_s = EMULATE_STALE_S if graph == "hardware" and not case.arm_timeouts else STALE_S
-        stale = [cont_epoch - stamp for t, _, stamp in taus
-                 if t >= t_cont and stamp < cont_epoch - case.tau_age_s - stale_s]
+        # Written after the SIGSTOP only (DDS source timestamp): a tau the stopped node wrote
+        # just before it can reach this probe after the SIGCONT although pressure_node had it
+        # in time (shared-memory delivery notifies the readers one after the other, and the
+        # SIGSTOP can fall in between: a test run here counted one, stamped 73 ms before the stop)
+        stop_epoch = t0 + epoch_offset
+        stale = [cont_epoch - stamp for t, _, stamp, written in taus
+                 if t >= t_cont and written >= stop_epoch
+                 and stamp < cont_epoch - case.tau_age_s - stale_s]
         with probe.lock:
             dropped = probe.stale_dropped or 0
         case.stale_after_resume = max(0, len(stale) - dropped)

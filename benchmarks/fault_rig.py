@@ -55,7 +55,9 @@ class TopicProbe:
         self.listener = ros_harness.Listener("fault_matrix_probe", domain_id=domain_id)
         self.lock = threading.Lock()
         self.commands: list[tuple[float, tuple]] = []     # (monotonic, values)
-        self.taus: list[tuple[float, float, float]] = []  # (monotonic, stamp age s, stamp)
+        # (monotonic receipt, stamp age s, stamp, DDS source timestamp: when the writer wrote
+        # it, epoch s)
+        self.taus: list[tuple[float, float, float, float]] = []
         self.stale_dropped: Optional[int] = None          # pressure_node's stale_tau count
         self.driver_stale: Optional[int] = None           # the driver's stale rejects
         node = self.listener.node
@@ -69,10 +71,11 @@ class TopicProbe:
         with self.lock:
             self.commands.append((time.monotonic(), tuple(msg.data)))
 
-    def _on_tau(self, msg) -> None:
+    def _on_tau(self, msg, info) -> None:
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        written = info["source_timestamp"] * 1e-9
         with self.lock:
-            self.taus.append((time.monotonic(), time.time() - stamp, stamp))
+            self.taus.append((time.monotonic(), time.time() - stamp, stamp, written))
 
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
