@@ -151,11 +151,11 @@ def test_every_stop_path_leaves_no_process_and_the_sentinel_writes_nothing(ros_e
         rc = proc.wait(60)
         if signum != signal.SIGKILL:
             assert rc == 128 + signum, err_path.read_text()[-3000:]
-        # with SIGKILL nothing reaps the orphans at once: a zombie has ended.
-        # vtem_emulator is not a node and does not follow the script (no SDR_PARENT_PID
-        # handling): left out of the SIGKILL case, stopped below.
-        expected = [name for name in started
-                    if not (signum == signal.SIGKILL and name == "vtem_emulator")]
+        # with SIGKILL nothing reaps the orphans at once: a zombie has ended. vtem_emulator
+        # follows the script too, and after its death serves until its link is idle (the
+        # driver's switch-off, asserted below, goes through it)
+        expected = list(started)
+        assert "vtem_emulator" in expected, started
         ros_harness.wait_until(
             lambda: all(_state(started[name]) in ("gone", "Z") for name in expected), 60.0,
             interval=0.1, message=f"every process of {expected} ended")

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import os
 import signal
 import sys
 import threading
@@ -239,6 +240,7 @@ class EmulatorServer:
         self._stop_async: asyncio.Event | None = None
         self._ready = threading.Event()
         self._error: BaseException | None = None
+        self.last_request_t: float | None = None   # steady clock of the last request served
 
     @property
     def convention(self) -> R.AddressConvention:
@@ -261,6 +263,7 @@ class EmulatorServer:
         # Called by pymodbus for every valid request with the live register list of the block;
         # inputs are refreshed from the model, writes are forwarded to it.
         now = time.monotonic()
+        self.last_request_t = now
         conv = self.convention
         in_block = conv.input_base <= address < conv.input_base + R.INPUT_BLOCK_SIZE
         fault = self.model.take_fault("read" if set_values is None else "write")
@@ -375,6 +378,42 @@ def parse_write(line: str) -> WriteRecord | None:
     return WriteRecord(float(parts[1]), int(parts[2]), tuple(int(v) for v in parts[3].split(",")))
 
 
+#: started by a script (``scripts/lib.sh``): the script's pid, the emulator ends with it
+PARENT_ENV = "SDR_PARENT_PID"
+#: after its script died: serve on while clients still talk to it (the driver's switch-off
+#: and the vent sentinel's vent come after the script's death), until this long without a
+#: request, and never longer than LINGER_MAX_S
+LINGER_IDLE_S = 2.0
+LINGER_MAX_S = 30.0
+
+
+def _follow_parent() -> int:
+    """SIGTERM when the script named by ``SDR_PARENT_PID`` dies (``processes.end_with_parent``),
+    so a SIGKILLed script leaves no emulator behind; -> that pid, 0 when not set."""
+    from soft_dosmc_ros.processes import end_with_parent
+
+    try:
+        parent = int(os.environ.get(PARENT_ENV, "0") or 0)
+    except ValueError:
+        return 0
+    if parent > 0:
+        end_with_parent(parent)
+    return max(parent, 0)
+
+
+def _linger(server: "EmulatorServer") -> None:
+    """The script died (not a plain stop): the nodes it started got the same SIGTERM and the
+    driver is switching the terminal off through this server. Keep serving until the link has
+    been idle for LINGER_IDLE_S (or LINGER_MAX_S passed), so that switch-off and the
+    sentinel's vent are not cut off by the emulator's own exit."""
+    start = time.monotonic()
+    while time.monotonic() - start < LINGER_MAX_S and server.running:
+        last = server.last_request_t
+        if time.monotonic() - (start if last is None else max(last, start)) >= LINGER_IDLE_S:
+            return
+        time.sleep(0.1)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not 0 <= args.port <= 65535:
@@ -391,6 +430,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"vtem_emulator: {err}", file=sys.stderr)
         return 2
     stop = threading.Event()
+    parent = _follow_parent()
 
     def on_signal(signum, _frame):
         stop.set()
@@ -408,6 +448,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not server.running:
                 print("vtem_emulator: server thread ended unexpectedly", file=sys.stderr)
                 return 1
+        if parent and os.getppid() != parent:
+            _linger(server)
         return 0
     finally:
         server.stop()
