@@ -9,6 +9,8 @@ median what the machine allowed. Figures:
   a batch of 1000 states, one observer + DOSMC step including the model terms;
 - IK of 2 segments from mocap frames plus the velocity update (experiment arm);
 - B + C qd + G evaluated inside a numba loop: the compiled cost without the Python call;
+- the experiment's plant substep (its 4-coordinate arm's accelerations, scratch allocated
+  once as the integrator does) inside a numba loop;
 - the 25 s two-segment paper simulation, closed loop with DOSMC, 1 kHz plant substeps
   (the scenario's 500 Hz chain), with the fused loop (engine "kernel", what
   ``run_closed_loop`` picks) and with the Python loop of stage objects, and the floor that
@@ -60,6 +62,17 @@ def _in_kernel_loop(params, q, qd, count):
     for _ in range(count):
         model_kernels.dynamics(params, q, qd, B, Cqd, G)
     return B[0, 0]
+
+
+@numba.njit
+def _plant_substep_loop(params, q, qd, tau, count):
+    """``count`` plant accelerations with the scratch allocated once, as the plant's
+    integrator evaluates them (``plant_kernels.advance``)."""
+    qdd = np.empty(q.shape[0])
+    work = model_kernels.model_work(q.shape[0])
+    for _ in range(count):
+        model_kernels.accelerations_in(params, q, qd, tau, qdd, work)
+    return qdd[0]
 
 
 def main(argv=None) -> int:
@@ -120,6 +133,12 @@ def main(argv=None) -> int:
                  "<= 10 us"))
     rows.append(("B, C qd, G inside a kernel loop (no Python call)",
                  median_us(lambda: _in_kernel_loop(arm.kernel_params, q, qd, 200),
+                           max(args.repeat // 20, 20), per=200), "(the compiled cost)"))
+    q4 = rng.uniform(-0.3, 0.3, exp.arm.n)
+    qd4 = rng.normal(size=exp.arm.n)
+    tau4 = rng.normal(size=exp.arm.n) * 0.01
+    rows.append(("experiment plant substep (4 coords): accelerations inside a kernel loop",
+                 median_us(lambda: _plant_substep_loop(exp.arm.kernel_params, q4, qd4, tau4, 200),
                            max(args.repeat // 20, 20), per=200), "(the compiled cost)"))
     print()
     print("| quantity | median | best | target |")

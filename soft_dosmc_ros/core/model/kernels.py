@@ -56,11 +56,50 @@ def _compose_add(A, B, hom, scale, out, c0):
 
 
 @kernel(inline=True)
+def _zero(out, c0):
+    """``out = 0`` for a (3, 4) matrix, columns ``c0..3``."""
+    for r in range(3):
+        for c in range(c0, 4):
+            out[r, c] = 0.0
+
+
+@kernel(inline=True)
+def _copy(X, out, c0):
+    """``out = X`` for (3, 4) matrices, columns ``c0..3``."""
+    for r in range(3):
+        for c in range(c0, 4):
+            out[r, c] = X[r, c]
+
+
+@kernel(inline=True)
 def _axpy(a, X, out, c0):
     """``out += a X`` for (3, 4) matrices, columns ``c0..3``, without a temporary."""
     for r in range(3):
         for c in range(c0, 4):
             out[r, c] += a * X[r, c]
+
+
+@kernel(inline=True)
+def _add_node_terms(wn, rot, gravity, dTn, Tddn, top, B, Cqd, G):
+    """``B += sum w J^T J``, ``C qd += sum w J^T acc``, ``G -= w_t J_t^T g`` of one node, from
+    its partials ``dTn (>= top, 3, 4)`` and acceleration ``Tddn (3, 4)``; ``wn (3,)`` the
+    node's weights (``R e_x, R e_y, t``). Only the upper triangle of ``B`` is written."""
+    for ci in range(3):
+        if ci < 2 and rot == 0:
+            continue
+        c = 3 if ci == 2 else ci
+        wt = wn[ci]
+        if wt == 0.0:
+            continue
+        for j in range(top):
+            Jj0 = dTn[j, 0, c]
+            Jj1 = dTn[j, 1, c]
+            Jj2 = dTn[j, 2, c]
+            Cqd[j] += wt * (Jj0 * Tddn[0, c] + Jj1 * Tddn[1, c] + Jj2 * Tddn[2, c])
+            if ci == 2:
+                G[j] -= wt * (Jj0 * gravity[0] + Jj1 * gravity[1] + Jj2 * gravity[2])
+            for m in range(j, top):
+                B[j, m] += wt * (Jj0 * dTn[m, 0, c] + Jj1 * dTn[m, 1, c] + Jj2 * dTn[m, 2, c])
 
 
 @kernel
@@ -73,36 +112,45 @@ def node_jets(params, q, qd, want_jd, T, dT, Tdd, dTd):
     Partials with respect to coordinates of later segments are zero. Without rotational
     inertia (``rot == 0``) and without ``want_jd`` only the position column of the node
     arrays is written."""
+    ws, H, fx = chain_work(q.shape[0])
+    _chain(params, q, qd, True, want_jd, T, dT, Tdd, dTd, np.empty((0, 0)), np.empty(0),
+           np.empty(0), ws, H, fx)
+
+
+@kernel
+def _chain(params, q, qd, store, want_jd, T, dT, Tdd, dTd, B, Cqd, G, ws, H, fx):
+    """The chain walk of :func:`node_jets` (``store``: write the node arrays) or of
+    :func:`dynamics` (not ``store``: add each node's terms to ``B`` (upper triangle),
+    ``C qd``, ``G``, which the caller zeroed, and keep no node arrays). ``ws, H, fx``: the
+    scratch of :func:`chain_work`, whose contents on entry do not matter."""
     seg_int, seg_f, sigma, w, gravity, K, D, rot = params
     S = seg_int.shape[0]
     Q = sigma.shape[0]
     n = q.shape[0]
-    # the prefix: the previous tip X, its partials, rates and the rates of its partials
-    # one allocation for all the scratch (a dozen small ones cost more than the arithmetic)
-    m12 = 12 * n
-    ws = np.zeros(8 * 12 + 4 * m12 + 36 + 108 + 36 + 6)
-    X = ws[0:12].reshape((3, 4))
-    Xd = ws[12:24].reshape((3, 4))
-    Xdd = ws[24:36].reshape((3, 4))
-    L = ws[36:48].reshape((3, 4))
-    Ld = ws[48:60].reshape((3, 4))
-    Ldd = ws[60:72].reshape((3, 4))
-    Tn = ws[72:84].reshape((3, 4))
-    Tddn = ws[84:96].reshape((3, 4))
-    o = 96
-    dX = ws[o:o + m12].reshape((n, 3, 4))
-    dXd = ws[o + m12:o + 2 * m12].reshape((n, 3, 4))
-    dTn = ws[o + 2 * m12:o + 3 * m12].reshape((n, 3, 4))
-    dTdn = ws[o + 3 * m12:o + 4 * m12].reshape((n, 3, 4))
-    o += 4 * m12
-    dL = ws[o:o + 36].reshape((3, 3, 4))
-    H = ws[o + 36:o + 144].reshape((3, 3, 3, 4))
-    Hq = ws[o + 144:o + 180].reshape((3, 3, 4))
-    fx = ws[o + 180:o + 186]
+    # the prefix: the previous tip X, its partials, rates and the rates of its partials;
+    # the scratch is rows of ``ws (>= 8 + 4 n + 6, 3, 4)`` (see :func:`chain_work`)
+    X = ws[0]
+    Xd = ws[1]
+    Xdd = ws[2]
+    L = ws[3]
+    Ld = ws[4]
+    Ldd = ws[5]
+    Tn = ws[6]
+    Tddn = ws[7]
+    o = 8
+    dX = ws[o:o + n]
+    dXd = ws[o + n:o + 2 * n]
+    dTn = ws[o + 2 * n:o + 3 * n]
+    dTdn = ws[o + 3 * n:o + 4 * n]
+    o += 4 * n
+    dL = ws[o:o + 3]
+    Hq = ws[o + 3:o + 6]
+    _zero(X, 0)
     X[0, 0] = X[1, 1] = X[2, 2] = 1.0
-    dT[:] = 0.0
-    if want_jd:
-        dTd[:] = 0.0
+    if store:
+        dT[:] = 0.0
+        if want_jd:
+            dTd[:] = 0.0
     for i in range(S):
         start = seg_int[i, 0]
         k = seg_int[i, 1]
@@ -122,31 +170,42 @@ def node_jets(params, q, qd, want_jd, T, dT, Tdd, dTd):
             c0 = 0 if (tip or rot != 0 or want_jd) else 3
             local_jets(dx, dy, dl, s, L0, d, k, L, dL, H, fx, c0)
             # rates of the local transform along qd (own coordinates)
-            Ld[:] = 0.0
-            Ldd[:] = 0.0
+            _zero(Ld, c0)
+            _zero(Ldd, c0)
             for j in range(k):
                 v = qd[start + j]
-                Hq[j] = 0.0
+                _zero(Hq[j], c0)
                 for m in range(k):
                     _axpy(qd[start + m], H[j, m], Hq[j], c0)
                 _axpy(v, dL[j], Ld, c0)
                 _axpy(v, Hq[j], Ldd, c0)
-            _compose(X, L, 1.0, Tn, c0)
-            for j in range(p):
-                _compose(dX[j], L, 1.0, dTn[j], c0)
-            for j in range(k):
-                _compose(X, dL[j], 0.0, dTn[start + j], c0)
-            _compose(Xdd, L, 1.0, Tddn, c0)
-            _compose_add(Xd, Ld, 0.0, 2.0, Tddn, c0)
-            _compose_add(X, Ldd, 0.0, 1.0, Tddn, c0)
-            if want_jd:                # rates of the partials: only for C itself
+            if i == 0:                 # the prefix is the base: X = I, Xd = Xdd = 0, no dX
+                _copy(L, Tn, c0)
+                for j in range(k):
+                    _copy(dL[j], dTn[j], c0)
+                _copy(Ldd, Tddn, c0)
+                if want_jd:
+                    for j in range(k):
+                        _copy(Hq[j], dTdn[j], c0)
+            else:
+                _compose(X, L, 1.0, Tn, c0)
+                for j in range(p):
+                    _compose(dX[j], L, 1.0, dTn[j], c0)
+                for j in range(k):
+                    _compose(X, dL[j], 0.0, dTn[start + j], c0)
+                _compose(Xdd, L, 1.0, Tddn, c0)
+                _compose_add(Xd, Ld, 0.0, 2.0, Tddn, c0)
+                _compose_add(X, Ldd, 0.0, 1.0, Tddn, c0)
+            if want_jd and i > 0:      # rates of the partials: only for C itself
                 for j in range(p):
                     _compose(dXd[j], L, 1.0, dTdn[j], c0)
                     _compose_add(dX[j], Ld, 0.0, 1.0, dTdn[j], c0)
                 for j in range(k):
                     _compose(Xd, dL[j], 0.0, dTdn[start + j], c0)
                     _compose_add(X, Hq[j], 0.0, 1.0, dTdn[start + j], c0)
-            if not tip:
+            if not tip and not store:
+                _add_node_terms(w[i, node], rot, gravity, dTn, Tddn, top, B, Cqd, G)
+            elif not tip:
                 g = i * Q + node
                 for r in range(3):
                     for c in range(c0, 4):
@@ -160,8 +219,11 @@ def node_jets(params, q, qd, want_jd, T, dT, Tdd, dTd):
         if not last:                  # the tip becomes the next segment's prefix
             # Xd = d/dt (X L) = Xd L + X Ld, from the old prefix before it changes; Ldd is
             # free now and takes the new Xd
-            _compose(Xd, L, 1.0, Ldd, 0)
-            _compose_add(X, Ld, 0.0, 1.0, Ldd, 0)
+            if i == 0:
+                _copy(Ld, Ldd, 0)
+            else:
+                _compose(Xd, L, 1.0, Ldd, 0)
+                _compose_add(X, Ld, 0.0, 1.0, Ldd, 0)
             for r in range(3):
                 for c in range(4):
                     Xd[r, c] = Ldd[r, c]
@@ -174,42 +236,6 @@ def node_jets(params, q, qd, want_jd, T, dT, Tdd, dTd):
 
 
 @kernel
-def _assemble(params, dT, Tdd, B, Cqd, G):
-    """``B, C qd, G`` from the node kinematics (only the tracked columns, weighted)."""
-    seg_int, seg_f, sigma, w, gravity, K, D, rot = params
-    S = seg_int.shape[0]
-    Q = sigma.shape[0]
-    n = B.shape[0]
-    B[:] = 0.0
-    Cqd[:] = 0.0
-    G[:] = 0.0
-    for i in range(S):
-        top = seg_int[i, 0] + seg_int[i, 1]      # later coordinates do not move this segment
-        for node in range(Q):
-            g = i * Q + node
-            for ci in range(3):
-                if ci < 2 and rot == 0:
-                    continue
-                c = 3 if ci == 2 else ci
-                wt = w[i, node, ci]
-                if wt == 0.0:
-                    continue
-                for j in range(top):
-                    Jj0 = dT[j, g, 0, c]
-                    Jj1 = dT[j, g, 1, c]
-                    Jj2 = dT[j, g, 2, c]
-                    Cqd[j] += wt * (Jj0 * Tdd[g, 0, c] + Jj1 * Tdd[g, 1, c] + Jj2 * Tdd[g, 2, c])
-                    if ci == 2:
-                        G[j] -= wt * (Jj0 * gravity[0] + Jj1 * gravity[1] + Jj2 * gravity[2])
-                    for m in range(j, top):
-                        B[j, m] += wt * (Jj0 * dT[m, g, 0, c] + Jj1 * dT[m, g, 1, c]
-                                         + Jj2 * dT[m, g, 2, c])
-    for j in range(n):
-        for m in range(j + 1, n):
-            B[m, j] = B[j, m]
-
-
-@kernel
 def _scratch(params, n):
     N = params[0].shape[0] * params[2].shape[0]
     return (np.empty((N, 3, 4)), np.empty((n, N, 3, 4)), np.empty((N, 3, 4)),
@@ -217,11 +243,41 @@ def _scratch(params, n):
 
 
 @kernel
+def chain_work(n):
+    """Scratch of one chain walk of ``n`` coordinates ``(ws, H, fx)``: allocated once by a
+    caller that evaluates the model many times (:func:`model_work`), else per call."""
+    return np.zeros((14 + 4 * n, 3, 4)), np.zeros((3, 3, 3, 4)), np.zeros(6)
+
+
+@kernel
+def model_work(n):
+    """Scratch of :func:`dynamics_in`, :func:`terms_in` and :func:`accelerations_in` for
+    ``n`` coordinates: ``(ws, H, fx, B, Cqd, G, rhs, L)``; reusable from call to call."""
+    ws, H, fx = chain_work(n)
+    return (ws, H, fx, np.empty((n, n)), np.empty(n), np.empty(n), np.empty(n),
+            np.empty((n, n)), np.empty((0, 3, 4)), np.empty((0, 0, 3, 4)))
+
+
+@kernel
 def dynamics(params, q, qd, B, Cqd, G):
     """``B (n, n)``, ``C qd (n,)`` and ``G (n,)`` at one state."""
-    T, dT, Tdd, dTd = _scratch(params, q.shape[0])
-    node_jets(params, q, qd, False, T, dT, Tdd, dTd)
-    _assemble(params, dT, Tdd, B, Cqd, G)
+    dynamics_in(params, q, qd, B, Cqd, G, model_work(q.shape[0]))
+
+
+@kernel
+def dynamics_in(params, q, qd, B, Cqd, G, work):
+    """:func:`dynamics` with the scratch ``work`` of :func:`model_work`: each node's terms are
+    added as the chain walk reaches it (no node arrays), in the order of the nodes."""
+    B[:] = 0.0
+    Cqd[:] = 0.0
+    G[:] = 0.0
+    ws, H, fx = work[0], work[1], work[2]
+    nodes, partials = work[8], work[9]
+    _chain(params, q, qd, False, False, nodes, partials, nodes, partials, B, Cqd, G, ws, H, fx)
+    n = B.shape[0]
+    for j in range(n):
+        for m in range(j + 1, n):
+            B[m, j] = B[j, m]
 
 
 @kernel
@@ -229,33 +285,43 @@ def terms(params, q, qd, B, Cqd, G, Kq, Dqd, F):
     """All terms of (1) and the drift ``F = -B^-1 (C qd + G + K q + D qd)`` of (3) at one
     state, by a Cholesky solve. Returns ``False`` when ``B`` is not positive definite (then
     ``F`` is undefined)."""
+    return terms_in(params, q, qd, B, Cqd, G, Kq, Dqd, F, model_work(q.shape[0]))
+
+
+@kernel
+def terms_in(params, q, qd, B, Cqd, G, Kq, Dqd, F, work):
+    """:func:`terms` with the scratch ``work`` of :func:`model_work`."""
     K = params[5]
     D = params[6]
-    dynamics(params, q, qd, B, Cqd, G)
+    dynamics_in(params, q, qd, B, Cqd, G, work)
     n = q.shape[0]
-    h = np.empty(n)
+    h = work[6]
     for j in range(n):
         Kq[j] = K[j] * q[j]
         Dqd[j] = D[j] * qd[j]
         h[j] = -(Cqd[j] + G[j] + Kq[j] + Dqd[j])
-    return cholesky_solve(B, h, F, np.empty((n, n)))
+    return cholesky_solve(B, h, F, work[7])
 
 
 @kernel
 def accelerations(params, q, qd, tau_q, qdd):
     """``qdd = B^-1 (tau_q - C qd - G - K q - D qd)``; ``False`` if ``B`` is not positive
     definite. The plant's hot path: callable from other kernels."""
+    return accelerations_in(params, q, qd, tau_q, qdd, model_work(q.shape[0]))
+
+
+@kernel
+def accelerations_in(params, q, qd, tau_q, qdd, work):
+    """:func:`accelerations` with the scratch ``work`` of :func:`model_work` (allocated once
+    by the plant's integrator for all its substeps)."""
     K = params[5]
     D = params[6]
     n = q.shape[0]
-    B = np.empty((n, n))
-    Cqd = np.empty(n)
-    G = np.empty(n)
-    dynamics(params, q, qd, B, Cqd, G)
-    rhs = np.empty(n)
+    B, Cqd, G, rhs = work[3], work[4], work[5], work[6]
+    dynamics_in(params, q, qd, B, Cqd, G, work)
     for j in range(n):
         rhs[j] = tau_q[j] - Cqd[j] - G[j] - K[j] * q[j] - D[j] * qd[j]
-    return cholesky_solve(B, rhs, qdd, np.empty((n, n)))
+    return cholesky_solve(B, rhs, qdd, work[7])
 
 
 @kernel(parallel=True)

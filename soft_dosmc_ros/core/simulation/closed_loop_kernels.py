@@ -49,7 +49,7 @@ from ..estimation.velocity_kernels import kalman_update, savgol_update
 from ..jit import kernel
 from ..linalg import lu_solve_vector
 from ..model.ik import mocap_inverse_kinematics
-from ..model.kernels import frames, terms
+from ..model.kernels import frames, model_work, terms_in
 from ..observer import observer_step
 from . import plant_kernels as _pk
 from .mocap_kernels import perturb_poses
@@ -192,6 +192,7 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
     Kq = np.empty(nc)
     Dqd = np.empty(nc)
     F = np.empty(nc)
+    ctl_work = model_work(nc)           # the controlled model's scratch, every tick
     obs_prev = np.zeros((4, nc))
     obs_next = np.empty((4, nc))
     obs_first = True
@@ -342,7 +343,7 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
             have_control = True
             if not (math.isfinite(ctl_dt) and ctl_dt > 0.0):
                 return STATUS_DT, k, skipped
-            if not terms(ctl_model, q_c, qd_c, B, Cqd, G, Kq, Dqd, F):
+            if not terms_in(ctl_model, q_c, qd_c, B, Cqd, G, Kq, Dqd, F, ctl_work):
                 return STATUS_TERMS, k, skipped
             if observer_step(obs_gains, obs_phi, obs_substeps, ctl_dt, qd_c, F, u_applied,
                              obs_prev, obs_first, obs_next) != 0:
@@ -401,7 +402,7 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
             q_i[i] = q[idx[i]]
             qd_i[i] = qd[idx[i]]
             tau_i[i] = tau_full[idx[i]]
-        if not terms(ctl_model, q_i, qd_i, Bn, Cqd, G, Kq, Dqd, Fn):
+        if not terms_in(ctl_model, q_i, qd_i, Bn, Cqd, G, Kq, Dqd, Fn, ctl_work):
             return STATUS_GROUND_TRUTH, k, skipped
         if not lu_solve_vector(Bn, tau_i, solved):
             return STATUS_GROUND_TRUTH, k, skipped

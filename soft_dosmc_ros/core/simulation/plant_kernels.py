@@ -30,6 +30,7 @@ import numpy as np
 from ..actuation.regulator_kernels import lag_gain, regulator_substep, sanitize_command
 from ..jit import kernel
 from ..model.kernels import accelerations as model_accelerations
+from ..model.kernels import accelerations_in, model_work
 
 DIST_NONE = 0
 DIST_PAPER = 1
@@ -102,11 +103,12 @@ def in_range(q, qd, dl_index, rest_length):
 
 @kernel
 def _qdd(model, q, qd, tau, t, dist_kind, dist_params, dist_table, s, stage, dl_index,
-         rest_length, out):
+         rest_length, out, work):
     """True acceleration plus disturbance at ``(q, qd)`` into ``out``: ``OK``; ``SINGULAR``
     when the model finds the inertia not positive definite at a state inside the model's
-    range, ``OUT_OF_RANGE`` when it does so outside it (non-finite, a length <= 0)."""
-    if not model_accelerations(model, q, qd, tau, out):
+    range, ``OUT_OF_RANGE`` when it does so outside it (non-finite, a length <= 0).
+    ``work``: the model's scratch (``model.kernels.model_work``)."""
+    if not accelerations_in(model, q, qd, tau, out, work):
         return SINGULAR if in_range(q, qd, dl_index, rest_length) else OUT_OF_RANGE
     add_disturbance(dist_kind, dist_params, dist_table, s, stage, t, out)
     return OK
@@ -152,6 +154,7 @@ def advance(model, A, t, until, internal_dt, rk4, q, qd, p, pending, cmd, bounds
     k3v = np.empty(r)
     k4v = np.empty(r)
     qs = np.empty(r)
+    work = model_work(n)                       # the model's scratch, for every substep
     s = 0
     remaining = until - t
     while remaining > 1e-12:
@@ -164,20 +167,20 @@ def advance(model, A, t, until, internal_dt, rk4, q, qd, p, pending, cmd, bounds
                 acc += A[i, j] * p[j]
             tau[i] = acc
         status = _qdd(model, q, qd, tau, t, dist_kind, dist_params, dist_table, s, 0,
-                      dl_index, rest_length, k1v)
+                      dl_index, rest_length, k1v, work)
         if status == OK and rk4:
             half = 0.5 * h
             for i in range(n):
                 k2q[i] = qd[i] + half * k1v[i]
                 qs[i] = q[i] + half * qd[i]
             status = _qdd(model, qs, k2q, tau, t + half, dist_kind, dist_params, dist_table,
-                          s, 1, dl_index, rest_length, k2v)
+                          s, 1, dl_index, rest_length, k2v, work)
             if status == OK:
                 for i in range(n):
                     k3q[i] = qd[i] + half * k2v[i]
                     qs[i] = q[i] + half * k2q[i]
                 status = _qdd(model, qs, k3q, tau, t + half, dist_kind, dist_params,
-                              dist_table, s, 1, dl_index, rest_length, k3v)
+                              dist_table, s, 1, dl_index, rest_length, k3v, work)
                 stage_qd = k3q
             else:
                 stage_qd = k2q
@@ -186,7 +189,7 @@ def advance(model, A, t, until, internal_dt, rk4, q, qd, p, pending, cmd, bounds
                     k4q[i] = qd[i] + h * k3v[i]
                     qs[i] = q[i] + h * k3q[i]
                 status = _qdd(model, qs, k4q, tau, t + h, dist_kind, dist_params, dist_table,
-                              s, 2, dl_index, rest_length, k4v)
+                              s, 2, dl_index, rest_length, k4v, work)
                 stage_qd = k4q
             if status == OK:
                 sixth = h / 6.0
