@@ -70,7 +70,8 @@ from fault_rig import (  # noqa: E402  (the probes and the graph runner)
 SIM_NODES = ("reference_node", "pressure_node", "controller_node", "observer_node", "ik_node",
              "sim_plant_node")
 HARDWARE_NODES = ("vtem_emulator", "sim_plant_node", "vtem_driver_node", "pressure_node",
-                  "observer_node", "ik_node", "controller_node", "reference_node")
+                  "observer_node", "ik_node", "controller_node", "reference_node",
+                  "vtem_sentinel")
 CHAIN = ("ik_node", "observer_node", "controller_node", "pressure_node")
 #: nodes whose fault stops the command stream (the chain's input, the chain, the consumer):
 #: the 100 ms target applies to them; a dead reference_node or VTEM emulator leaves the

@@ -240,6 +240,35 @@ def test_stopped_sentinel_gives_the_driver_grace_then_kills_and_vents(emulator, 
         stand_in.kill()
 
 
+def test_sentinel_stopped_alone_writes_nothing_and_leaves_the_driver_running(emulator,
+                                                                             tmp_path):
+    """A stop signal to the sentinel alone, its script (here: this test, SDR_PARENT_PID)
+    alive and the driver running, is the sentinel being stopped, not the graph: it ends at
+    once with 128 + the signal and no verdict, writes nothing and leaves the driver alone
+    (the script then names it and stops the graph). Before, it gave the running driver
+    ``--grace-s``, SIGKILLed it and vented, and the script named the driver."""
+    stand_in = start_stand_in(tmp_path, emulator, "clean")
+    env = dict(_env(), SDR_PARENT_PID=str(os.getpid()))
+    sentinel = ros_harness.NodeProcess(
+        [*SENTINEL, "--watch-pid", str(stand_in.proc.pid), "--driver-log",
+         str(stand_in.log_path), "--host", LOOPBACK, "--port", str(emulator.port),
+         "--exhaust-s", "0.05", "--grace-s", "1.0"],
+        tmp_path / "vtem_sentinel.log", env, name="vtem_sentinel")
+    try:
+        sentinel.wait_ready(WAIT_S)
+        assert "ends with the script" in sentinel.log(), sentinel.tail()
+        sentinel.signal(signal.SIGTERM)
+        assert sentinel.wait(WAIT_S) == 128 + signal.SIGTERM, sentinel.tail()
+        log = sentinel.log()
+        assert "SIGTERM: stopped while vtem_driver_node" in log, log
+        assert not re.search(r"^vent (written|not needed|FAILED): ", log, re.M), log
+        assert stand_in.proc.poll() is None          # the driver runs on
+        assert_untouched(emulator, stand_in)
+    finally:
+        sentinel.kill()
+        stand_in.kill()
+
+
 def test_sentinel_ends_after_its_killed_parent_once_the_driver_switched_off(emulator,
                                                                              tmp_path):
     """The script SIGKILLed: the kernel's SIGTERM (SDR_PARENT_PID) reaches the sentinel, which

@@ -19,7 +19,11 @@ lives: a terminal has one client at a time.
   vents itself: it gets ``grace_s`` from the first signal, then its group is SIGKILLed (so
   that it cannot write after the vent) and the wait goes on as after a death. The handlers
   stay installed until :meth:`DriverWatch.close`: call it after the vent, which a signal
-  must not cut short.
+  must not cut short. A stop signal while the script (``parent_pid``) is alive and the driver
+  runs is the sentinel itself being stopped, not the graph: :class:`StoppedWhileDriverRuns`
+  is raised at once (the script sees the sentinel gone, stops the graph, and the driver
+  switches off itself; before, the sentinel waited ``grace_s``, then SIGKILLed the running
+  driver and vented, and the script named the driver, not the sentinel).
 
 Linux only (``/proc`` for the group's members and the fallback's zombie check).
 """
@@ -101,6 +105,14 @@ def _open_pidfd(pid: int) -> tuple[Optional[int], bool]:
         return None, False
 
 
+class StoppedWhileDriverRuns(Exception):
+    """A stop signal reached the sentinel alone: its script lives and so does the driver."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
 class DriverWatch:
     """Watches process ``pid`` (and its group, when it leads one) from construction on.
 
@@ -109,10 +121,11 @@ class DriverWatch:
     :meth:`wait` blocks until the driver is gone.
     """
 
-    def __init__(self, pid: int) -> None:
+    def __init__(self, pid: int, parent_pid: Optional[int] = None) -> None:
         if pid <= 0:
             raise ValueError(f"watch-pid: expected a positive process id, got {pid}")
         self.pid = pid
+        self.parent_pid = parent_pid
         self.signalled: Optional[int] = None      # the first stop signal received
         stat = _proc_stat(pid)
         self.leads_group = stat is not None and stat[1] == pid
@@ -199,6 +212,9 @@ class DriverWatch:
                 told = True
                 print(f"vtem_driver_node (pid {self.pid}) exited; waiting for the rest of its "
                       f"process group (pid {pid})", flush=True)
+            if (self.signalled is not None and self.parent_pid is not None
+                    and os.getppid() == self.parent_pid):
+                raise StoppedWhileDriverRuns(self.signalled)
             now = time.monotonic()
             if self.signalled is not None and deadline is None and note is None:
                 deadline = now + grace_s

@@ -22,7 +22,9 @@ once the driver is READY: imports done and settings read, it prints ``READY``, w
 driver's exit (``sentinel.DriverWatch``: a pidfd, no polling; never connecting while the
 driver lives), then decides and vents at once. It ends with the script (``SDR_PARENT_PID``),
 after giving a driver that got its stop signal too ``--grace-s`` (default ``exhaust_s`` +
-10 s) to switch off by itself.
+10 s) to switch off by itself. Stopped alone (SIGINT/SIGTERM/SIGHUP while the script and the
+driver live) it writes nothing and exits 128 + the signal without a verdict: the script then
+stops the graph, and its fallback decides once the driver has stopped.
 
 The last line is the verdict, one of (``run_hardware.sh`` reads them by these words)::
 
@@ -31,7 +33,7 @@ The last line is the verdict, one of (``run_hardware.sh`` reads them by these wo
     vent FAILED: ...; exhaust the chambers by hand
 
 Exit status 0 for the first two, 1 when the vent could not be written (the operator must then
-exhaust the chambers by hand), 2 for a usage error.
+exhaust the chambers by hand), 2 for a usage error, 128 + N when stopped alone by signal N.
 """
 from __future__ import annotations
 
@@ -46,6 +48,7 @@ import yaml
 
 from . import registers as R
 from .errors import VtemError
+from .sentinel import StoppedWhileDriverRuns
 
 #: vtem_driver_node's log line after its switch-off sequence was written
 #: ("VTEM at HOST:PORT: setpoints 0, exhausted S s, regulation off")
@@ -120,9 +123,9 @@ def _watch(args, settings: dict):
 
     VtemClient(args.host, args.port, device_id=settings["device_id"], timeout=args.timeout,
                convention=_convention(settings["address_convention"])).close()
-    watch = DriverWatch(args.watch_pid)
     parent = os.environ.get(PARENT_ENV, "")
     follows = end_with_parent(int(parent)) if parent.isdigit() else False
+    watch = DriverWatch(args.watch_pid, parent_pid=int(parent) if follows else None)
     print(f"READY vtem_sentinel: watching vtem_driver_node pid {args.watch_pid} "
           f"({watch.method}{', its process group' if watch.leads_group else ''}); at its exit, "
           f"unless {args.driver_log} shows its switch-off, vents {args.host}:{args.port}"
@@ -177,7 +180,14 @@ def main(argv=None) -> int:
         return 2
     try:
         if watch is not None:
-            note = watch.wait(grace_s)
+            try:
+                note = watch.wait(grace_s)
+            except StoppedWhileDriverRuns as stopped:
+                # no verdict line: the script's fallback then decides after the driver's stop
+                print(f"{stopped}: stopped while vtem_driver_node (pid {args.watch_pid}) runs "
+                      f"and the script lives: not watching any more, nothing written",
+                      flush=True)
+                return 128 + stopped.signum
             print(f"vtem_driver_node (pid {args.watch_pid}) "
                   f"{'exited' if note is None else note}", flush=True)
         if args.driver_log and switched_off(args.driver_log):
