@@ -38,6 +38,21 @@ def stamp_ns(msg) -> int:
     return msg.header.stamp.sec * NS + msg.header.stamp.nanosec
 
 
+def until_answered(listener, send, topic: str, kind, predicate, attempts: int = 15) -> bool:
+    """``send()`` again (best effort at the node: a message can be overwritten) until a
+    message on ``topic`` published after it satisfies ``predicate``, at most ``attempts``
+    times 0.3 s."""
+    for _ in range(attempts):
+        since = listener.count(topic)
+        send()
+        try:
+            listener.wait_for(topic, kind, predicate, timeout=0.3, since=since)
+            return True
+        except TimeoutError:
+            continue
+    return False
+
+
 def between_ticks(listener, schedule, answer, t0: int) -> tuple[int, dict]:
     """Valid ticks 10 ms apart after ``t0``, answered by ``answer(t_ns) -> bool``, with the
     schedule's bad clocks spread between them -> (answered ticks, bad clocks sent by class)."""
@@ -79,18 +94,11 @@ def test_reference_node_survives_a_fuzzed_clock(start_node, listener):
     listener.wait_for_publishers(REF, JointState)
     listener.wait_for_subscribers("/clock", Clock, count=2)   # rclpy's time source + the node's
 
-    def tick(t_ns: int, attempts: int = 15) -> bool:
-        """Publish a valid tick (again while unanswered: /clock is best effort at the node)."""
-        for _ in range(attempts):
-            since = listener.count(REF)
+    def tick(t_ns: int) -> bool:
+        """A valid tick, answered by the reference stamped at it."""
+        def send():
             listener.publish("/clock", Clock(clock=Time(sec=t_ns // NS, nanosec=t_ns % NS)))
-            try:
-                listener.wait_for(REF, JointState, lambda m: stamp_ns(m) == t_ns, timeout=0.3,
-                                  since=since)
-                return True
-            except TimeoutError:
-                continue
-        return False
+        return until_answered(listener, send, REF, JointState, lambda m: stamp_ns(m) == t_ns)
 
     t0 = 1 * NS
     assert tick(t0), f"no reference for the first tick\n{proc.tail()}"
@@ -134,20 +142,14 @@ def test_shape_viz_node_survives_a_fuzzed_clock(start_node, listener):
     listener.wait_for_publishers("/soft_arm/markers", MarkerArray)
 
     def drawn(t_ns: int) -> bool:
-        for _ in range(15):       # best effort, depth 1: again while not drawn
-            since = listener.count("/soft_arm/markers")
+        """A valid tick and a joint state stamped at it, answered by markers with that stamp."""
+        def send():
             listener.publish("/clock", Clock(clock=Time(sec=t_ns // NS, nanosec=t_ns % NS)))
             msg = JointState(name=names, position=[0.01 * (t_ns // 10_000_000 % 7)] * len(names))
             msg.header.stamp = Time(sec=t_ns // NS, nanosec=t_ns % NS)
             listener.publish("/soft_arm/joint_states", msg, qos=INPUT_QOS)
-            try:
-                listener.wait_for("/soft_arm/markers", MarkerArray,
-                                  lambda m: bool(m.markers) and stamp_ns(m.markers[0]) == t_ns,
-                                  timeout=0.3, since=since)
-                return True
-            except TimeoutError:
-                continue
-        return False
+        return until_answered(listener, send, "/soft_arm/markers", MarkerArray,
+                              lambda m: bool(m.markers) and stamp_ns(m.markers[0]) == t_ns)
 
     t0 = 1 * NS
     assert drawn(t0), f"nothing drawn for the first tick\n{proc.tail()}"

@@ -40,7 +40,6 @@ from ..core.config import Section
 from ..core.errors import ConfigError
 from ..core.simulation.reference import load_reference
 from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
-from .common import InputRejected
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "reference_node"
@@ -112,9 +111,8 @@ class ReferenceNode(SoftArmNode):
         self._publish_at(self.get_clock().now().nanoseconds)
 
     def _on_clock(self, msg: Clock) -> None:
-        if msg.clock.sec < 0:       # not a time: dropped (under use_sim_time the node's time
-            if not self.get_clock().ros_time_is_active:     # source counts it, common.node)
-                self.reject("clock", InputRejected("negative_time", f"/clock at {msg.clock.sec} s"))
+        # not a time: dropped (under use_sim_time the time source already counted it)
+        if self.negative_clock(msg, count=not self.get_clock().ros_time_is_active):
             return
         now_ns = stamp_to_ns(msg.clock)
         if self.last_ns is not None and now_ns == self.last_ns:

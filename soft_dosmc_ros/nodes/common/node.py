@@ -239,17 +239,23 @@ class SoftArmNode(Node):
         apply = source.clock_callback
 
         def clock_callback(msg) -> None:
-            if msg.clock.sec < 0:
-                self.reject("clock", InputRejected(
-                    "negative_time", f"/clock at {msg.clock.sec} s {msg.clock.nanosec} ns"))
-                return
-            apply(msg)
+            if not self.negative_clock(msg):
+                apply(msg)
 
         guarded_callback = self.guard(clock_callback, name="time source /clock")
         source.clock_callback = guarded_callback    # a subscription made later (use_sim_time set)
         if source._clock_sub is not None:            # noqa: SLF001 - made in Node.__init__
             source._clock_sub.callback = guarded_callback
 
+    def negative_clock(self, msg, count: bool = True) -> bool:
+        """Whether a ``rosgraph_msgs/Clock`` is before the epoch (``sec < 0``, not a time);
+        counted as ``rejects.clock.negative_time`` when ``count``."""
+        if msg.clock.sec >= 0:
+            return False
+        if count:
+            self.reject("clock", InputRejected(
+                "negative_time", f"/clock at {msg.clock.sec} s {msg.clock.nanosec} ns"))
+        return True
 
     #: exception types that end the node (:meth:`fail`, exit status 1) instead of being
     #: logged and counted by the guard: conditions that every later callback would hit again
