@@ -4,6 +4,7 @@ excitation schedule's pressure commands (Pa, within every chamber's limit) on
 and the rest command again when stopped."""
 from __future__ import annotations
 
+import math
 import signal
 from pathlib import Path
 
@@ -87,17 +88,30 @@ def test_run_hardware_excitation_records_an_open_loop_bag_that_identify_reads(ro
     assert report["configuration_source"] == "mocap"
     assert report["pressure_source"] == "measured"
     values = {v["name"]: v for v in report["values"]}
-    # the emulated arm is the nominal one; the emulator lags 50 ms (vtem_emulator default).
-    # 8 s through a real-time graph: 0.1 % off on a quiet host, 5.1 % in a CI run beside
-    # other jobs (the pressure/mocap timing jitters); a stiffness off by more than 10 % would
-    # be a broken path, not jitter
-    for i in (0, 1):
-        assert abs(values[f"seg2.stiffness[{i}]"]["value"] / 1.2544 - 1.0) < 0.10
-    # the emulator's lag runs in a Python thread of a real-time graph: on a loaded host its
-    # timing jitters and the fit may refuse the lag for its standard error, never accept a
-    # wrong one
-    lag = values["regulator.time_constant_s"]
-    if lag["refused"] is None:
-        assert abs(lag["value"] / 0.05 - 1.0) < 0.1
-    else:
-        assert lag["refused"].startswith("relative standard error")
+    # The emulated arm is the nominal one and the emulator lags 50 ms (vtem_emulator default),
+    # but its arm and its lag run in Python threads of a real-time graph beside the driver and
+    # the recorder: on a loaded host their timing jitters, the estimates drift (stiffness 0.1 %
+    # off on a quiet host, 5 % with six CPU hogs beside the graph) and their standard errors
+    # grow (one CI run: 4.0 % for a stiffness, 2.1 % for the lag, all three refused). The
+    # precision of the fit itself is asserted on simulated bags (test_core_identification.py, test_cli_identify.py); here:
+    # 1. the command's contract: a value it accepts is right, a refusal is for the error;
+    for name, truth in (("seg2.stiffness[0]", 1.2544), ("seg2.stiffness[1]", 1.2544),
+                        ("regulator.time_constant_s", 0.05)):
+        if values[name]["refused"] is None:
+            assert abs(values[name]["value"] / truth - 1.0) < 0.10, values[name]
+        else:
+            assert values[name]["refused"].startswith("relative standard error"), values[name]
+    # 2. the path is the real one, whatever the load: with the refusal turned off, the raw
+    # estimates from this bag are near the truth (a wrong unit, area, topic or sign is off
+    # by far more than 20 %)
+    from soft_dosmc_ros.cli.identify import read_recording
+    from soft_dosmc_ros.core.identification import identify
+    from soft_dosmc_ros.core.simulation.scenario import load_scenario
+    scenario = load_scenario(CONFIG)
+    raw = identify(scenario.arm, read_recording(str(bag), scenario), ["seg2"],
+                   {"stiffness", "regulator"}, nominal_tau=0.03, max_relative_se=math.inf)
+    stiffness = [e for e in raw.segments[0].estimates if e.name.startswith("seg2.stiffness")]
+    assert len(stiffness) == 2
+    for est in stiffness:
+        assert est.refused is None and abs(est.value / 1.2544 - 1.0) < 0.20, est
+    assert abs(raw.regulator.estimate.value / 0.05 - 1.0) < 0.20, raw.regulator.estimate
