@@ -88,6 +88,22 @@ def test_auto_takes_the_kernel_and_frames_are_optional(scenarios, monkeypatch):
                                              engine="python"))
 
 
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_without_ground_truth_only_d_goes(scenarios, name):
+    """ground_truth=False (what soft-dosmc sweep runs): no ``d`` series, every other series
+    the same to the bit, in both engines, and a second run of the same scenario (its sampled
+    reference kept) the same again."""
+    scenario = scenarios[name]
+    full = run_closed_loop(scenario, "dosmc", duration_s=DURATION_S, engine="kernel")
+    for engine in ("kernel", "python", "kernel"):
+        lean = run_closed_loop(scenario, "dosmc", duration_s=DURATION_S, engine=engine,
+                               ground_truth=False)
+        assert list(lean.series) == [key for key in full.series if key != "d"]
+        for key, series in lean.series.items():
+            assert np.array_equal(series, full.series[key], equal_nan=True), (engine, key)
+    assert np.isfinite(full.series["d"]).any()
+
+
 def test_savgol_velocity_estimator(scenarios):
     """The Savitzky-Golay estimator, with dropped frames (its exact-weights path)."""
     base = scenarios["circle_tracking.yaml"]

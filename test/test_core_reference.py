@@ -164,3 +164,21 @@ def test_load_circle():
 def test_loading_errors_name_the_key(mapping, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         load_reference(mapping)
+
+
+@pytest.mark.parametrize("ref", [paper_steps(), paper_steps(smoothing=0.5),
+                                 RampReference(["a", "b"], [0.0, 1.0], [[0.0, 0.1], [0.2, -0.1]]),
+                                 CircleReference(["a", "b"], ["a", "b"], [0.0, 0.0], 0.1, 2.0,
+                                                 ramp_in=0.5)])
+def test_sampled_is_at_tick_by_tick_kept_and_read_only(ref):
+    """``sampled(n, dt)``: the calls ``at(k dt)`` to the bit, computed once per (n, dt), and
+    read-only (the runs that share it cannot change it for the others)."""
+    q_d, qd_d, qdd_d = ref.sampled(300, 0.01)
+    for k in (0, 1, 57, 99, 100, 101, 150, 299):
+        for got, want in zip((q_d[k], qd_d[k], qdd_d[k]), ref.at(k * 0.01)):
+            assert np.array_equal(got, want)
+    assert q_d.shape == (300, 2) and not q_d.flags.writeable
+    assert ref.sampled(300, 0.01)[0] is q_d
+    assert ref.sampled(200, 0.01)[0].shape == (200, 2)
+    with pytest.raises(ValueError):
+        q_d[0, 0] = 1.0

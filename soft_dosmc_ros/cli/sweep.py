@@ -65,7 +65,9 @@ def run_sample(base: dict, plan, index: int, bound: float) -> list[dict]:
             outcome = failed_outcome(problem)
         else:
             try:
-                outcome = outcome_of_run(run_closed_loop(scenario, controller), bound)
+                # metrics only: no true disturbance series (an eighth of a run)
+                outcome = outcome_of_run(run_closed_loop(scenario, controller,
+                                                         ground_truth=False), bound)
             except Exception as err:  # noqa: BLE001 - likewise
                 outcome = failed_outcome(f"{type(err).__name__}: {err}")
         rows.append({**ident, "controller": controller, **outcome,

@@ -110,7 +110,7 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
                     record_frames: bool = False,
                     fault: Callable[[float, np.ndarray], np.ndarray] | None = None,
                     engine: str = "auto", velocity_source: str = "estimator",
-                    use_observer: bool = True) -> RunResult:
+                    use_observer: bool = True, ground_truth: bool = True) -> RunResult:
     """Run a scenario offline with one controller; returns the recorded time series.
 
     ``record_frames`` also keeps every mocap frame (``mocap_poses (K, n_seg, 4, 4)``,
@@ -132,6 +132,12 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
     estimator's (the estimator still runs and ``qd_est`` records it): a bound on what a better
     estimator could give; ``use_observer=False`` runs the law with ``d_hat = 0``. Both run the
     Python loop (``engine="kernel"`` refuses them).
+
+    ``ground_truth=False`` skips the true lumped disturbance ``d`` of every tick (the plant's
+    true acceleration and the nominal terms at the true state: two model evaluations a tick,
+    an eighth of a run of the experiment) and leaves ``d`` out of the series; every other
+    series is the same to the bit. For callers that only need the metrics (``soft-dosmc
+    sweep``); a failure of the true model then shows at the plant's next substep instead.
     """
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {list(ENGINES)}, got {engine!r}")
@@ -139,7 +145,8 @@ def run_closed_loop(scenario: Scenario, controller: str | None = None, *,
         raise ValueError(f"velocity_source: expected one of {list(VELOCITY_SOURCES)}, got "
                          f"{velocity_source!r}")
     controller = controller or scenario.controller
-    options = {"velocity_source": velocity_source, "use_observer": bool(use_observer)}
+    options = {"velocity_source": velocity_source, "use_observer": bool(use_observer),
+               "ground_truth": bool(ground_truth)}
     setup = _Setup(scenario, controller, duration_s, **options)
     if engine != "python":
         reason = kernel_unsupported(setup, fault=fault)
@@ -160,10 +167,12 @@ class _Setup:
     """The stage objects of one run, built in the order the loop always built them."""
 
     def __init__(self, scenario: Scenario, controller: str, duration_s: float | None, *,
-                 velocity_source: str = "estimator", use_observer: bool = True) -> None:
+                 velocity_source: str = "estimator", use_observer: bool = True,
+                 ground_truth: bool = True) -> None:
         self.scenario = scenario
         self.controller = controller
         self.true_velocity = velocity_source == "true"
+        self.ground_truth = ground_truth
         self.rng = np.random.default_rng(scenario.seed)
         self.plant = plant = make_plant(scenario)
         self.mocap = mocap = MocapEmulator(plant.arm, scenario.plant.mocap)
@@ -222,10 +231,11 @@ def _run_python(setup: _Setup, progress, record_frames: bool, fault) -> RunResul
             zeta = out.extras.get("zeta", zeta)
         # True lumped disturbance of (3) on the controlled coordinates at t_k: the true
         # acceleration minus the nominal drift and the applied virtual input.
-        qdd_true = plant.accelerations(t, state.q, state.qd, state.p_actual)
-        nominal = stack.model.terms(state.q[idx], state.qd[idx])
-        tau_applied = (plant.arm.A @ state.p_actual)[idx]
-        d_true = qdd_true[idx] - nominal.F - nominal.solve(tau_applied)
+        if setup.ground_truth:
+            qdd_true = plant.accelerations(t, state.q, state.qd, state.p_actual)
+            nominal = stack.model.terms(state.q[idx], state.qd[idx])
+            tau_applied = (plant.arm.A @ state.p_actual)[idx]
+            rec["d"].append(qdd_true[idx] - nominal.F - nominal.solve(tau_applied))
         # Advance the plant to t_{k+1}, switching commands when they arrive.
         t_next = (k + 1) * dt
         while pending and pending[0][0] < t_next - 1e-12:
@@ -241,7 +251,6 @@ def _run_python(setup: _Setup, progress, record_frames: bool, fault) -> RunResul
         rec["qd_est"].append(est.qd[idx] if est is not None else np.full(len(idx), np.nan))
         rec["q_d"].append(q_d)
         rec["qd_d"].append(qd_d)
-        rec["d"].append(d_true)
         rec["d_hat"].append(stack.obs_state.d_hat.copy())
         rec["u"].append(stack.u_applied.copy())
         rec["u_c"].append(out.u_c if out is not None else np.full(len(idx), np.nan))
@@ -386,10 +395,8 @@ def _kernel_arguments(setup: "_Setup", record_frames: bool):
     S = len(arm.segments)
     dt = scenario.dt
     # the reference at every tick, as the loop asks for it (one Python call per tick: most
-    # of what this run costs outside the kernel)
-    at = scenario.reference.at
-    table = np.array([at(k * dt) for k in range(K)], dtype=float).reshape(K, 3, nc)
-    reference = tuple(np.ascontiguousarray(table[:, j]) for j in range(3))
+    # of what a run costs outside the kernel, so kept by the reference for the next run)
+    reference = scenario.reference.sampled(K, dt)
     F = K if record_frames else 0
     shapes = {"q": (K, nc), "q_full": (K, n), "q_meas": (K, nc), "qd": (K, nc),
               "qd_est": (K, nc), "d": (K, nc), "d_hat": (K, nc), "u": (K, nc),
@@ -402,7 +409,8 @@ def _kernel_arguments(setup: "_Setup", record_frames: bool):
            for key in _KERNEL_SERIES}
     args = (K, float(dt), float(setup.mocap.latency), setup.rng, mocap, estimator, control,
             pressure, plant_args, state, reference,
-            tuple(rec[key] for key in _KERNEL_SERIES), bool(record_frames))
+            tuple(rec[key] for key in _KERNEL_SERIES), bool(record_frames),
+            bool(setup.ground_truth))
     return args, rec, reference
 
 
@@ -421,11 +429,12 @@ def _run_kernel(setup: "_Setup", record_frames: bool) -> RunResult | None:
     if K:
         dt = scenario.dt
         rec["time"] = np.arange(K, dtype=float) * dt      # k * dt, the same digits
-        rec["q_d"], rec["qd_d"] = reference[0], reference[1]
+        rec["q_d"], rec["qd_d"] = reference[0].copy(), reference[1].copy()
         rec["tau_c"] = rec["tau"].copy()          # no law reports a tau_c of its own
         rec["latency_s"] = np.full(K, float(setup.mocap.latency))
-        keys = _SERIES_ORDER if record_frames else tuple(
-            key for key in _SERIES_ORDER if key not in _FRAME_SERIES)
+        keys = tuple(key for key in _SERIES_ORDER
+                     if (record_frames or key not in _FRAME_SERIES)
+                     and (setup.ground_truth or key != "d"))
         series = {key: rec[key] for key in keys}
     return RunResult(scenario=scenario.name, controller=setup.controller,
                      coordinate_names=scenario.controlled.coordinate_names,

@@ -116,9 +116,11 @@ def plant_advance(plant, q, qd, p, reg_pending, t0, until, command, rng, p_meas,
 
 @kernel
 def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant, state,
-              reference, rec, record_frames):
+              reference, rec, record_frames, ground_truth):
     """Ticks ``0 .. n_ticks - 1`` of the offline loop (module doc). Returns
-    ``(status, tick, skipped)``.
+    ``(status, tick, skipped)``. ``ground_truth``: evaluate the true disturbance ``d`` of
+    every tick (two more model evaluations a tick; ``rec``'s ``d`` is left unwritten
+    without it).
 
     ``mocap``: ``(true_model, tip_sigma (1,), base_in_world (4, 4), markers (S, 4, 4),
     position_noise, rotation_noise, drop_probability)``;
@@ -393,21 +395,22 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
         # 5. ground truth d_true at t_k on the controlled coordinates
         # (the plant's A @ p as SimulatedPlant.accelerations forms it, the arm's A @ p as
         # run_closed_loop does: numpy's dgemv digits, by np.dot, for either layout)
-        np.dot(plant[1], p, tau_full)
-        if not _pk.true_accelerations(plant[0], q, qd, tau_full, t, dist_kind, dist_params,
-                                      qdd_true):
-            return STATUS_GROUND_TRUTH, k, skipped
-        np.dot(A_arm, p, tau_full)
-        for i in range(nc):
-            q_i[i] = q[idx[i]]
-            qd_i[i] = qd[idx[i]]
-            tau_i[i] = tau_full[idx[i]]
-        if not terms_in(ctl_model, q_i, qd_i, Bn, Cqd, G, Kq, Dqd, Fn, ctl_work):
-            return STATUS_GROUND_TRUTH, k, skipped
-        if not lu_solve_vector(Bn, tau_i, solved):
-            return STATUS_GROUND_TRUTH, k, skipped
-        for i in range(nc):
-            r_d[k, i] = qdd_true[idx[i]] - Fn[i] - solved[i]
+        if ground_truth:
+            np.dot(plant[1], p, tau_full)
+            if not _pk.true_accelerations(plant[0], q, qd, tau_full, t, dist_kind, dist_params,
+                                          qdd_true):
+                return STATUS_GROUND_TRUTH, k, skipped
+            np.dot(A_arm, p, tau_full)
+            for i in range(nc):
+                q_i[i] = q[idx[i]]
+                qd_i[i] = qd[idx[i]]
+                tau_i[i] = tau_full[idx[i]]
+            if not terms_in(ctl_model, q_i, qd_i, Bn, Cqd, G, Kq, Dqd, Fn, ctl_work):
+                return STATUS_GROUND_TRUTH, k, skipped
+            if not lu_solve_vector(Bn, tau_i, solved):
+                return STATUS_GROUND_TRUTH, k, skipped
+            for i in range(nc):
+                r_d[k, i] = qdd_true[idx[i]] - Fn[i] - solved[i]
         # 6. the plant to t_{k+1}, switching commands as they arrive
         t_next = (k + 1) * dt
         while head < tail and queue_t[head] < t_next - 1e-12:

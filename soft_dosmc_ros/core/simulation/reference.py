@@ -71,6 +71,22 @@ class ReferenceSchedule:
         """Instants at which a step (a new set point) starts; empty for smooth kinds."""
         return ()
 
+    def sampled(self, n_ticks: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``at(k dt)`` for ``k = 0 .. n_ticks - 1``: three read-only ``(n_ticks, n)`` arrays
+        ``(q_d, qd_d, qdd_d)``, the same digits as the calls one by one. Kept per
+        ``(n_ticks, dt)``: the runs of one scenario (a sweep sample's controllers) sample it
+        once."""
+        cache = self.__dict__.setdefault("_sampled", {})
+        key = (int(n_ticks), float(dt))
+        if key not in cache:
+            table = np.array([np.concatenate(self.at(k * key[1])) for k in range(key[0])],
+                             dtype=float).reshape(key[0], 3, self.n)
+            parts = tuple(np.ascontiguousarray(table[:, j]) for j in range(3))
+            for part in parts:
+                part.flags.writeable = False
+            cache[key] = parts
+        return cache[key]
+
 
 def _check_names(coordinates: Sequence[str]) -> tuple[str, ...]:
     names = tuple(coordinates)
