@@ -56,6 +56,7 @@ here, so ``from .common import X`` is the one import the nodes use):
 * ``parameters.py`` - declared parameter groups and the set-parameters callbacks;
 * ``node.py`` - ``SoftArmNode``, the base class;
 * ``process.py`` - the executor, signal handling and ``run_node`` / ``run_nodes``;
+* ``intra.py`` - in-process delivery between the nodes of one ``run_nodes`` container;
 * ``rejects.py`` - input checks and their counts by reason (``rejects.<input>.<reason>``).
 """
 from __future__ import annotations

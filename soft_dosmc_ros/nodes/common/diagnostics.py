@@ -18,7 +18,8 @@ class Diagnostics:
     The status aggregates: every registered :class:`InputWatch` (stale -> WARN), the callback
     exception count (> 0 -> WARN), the node's input rejects by reason (``rejects.*``), the
     matched counts of the node's endpoints
-    (:func:`matched_counts`, read by :class:`MatchGate`), and any ``add_task(fn)`` where
+    (:func:`matched_counts`, read by :class:`MatchGate`), in a container the in-process
+    delivery (``in_process.*``, :meth:`.intra.Container.report`), and any ``add_task(fn)`` where
     ``fn()`` returns ``(level, message, {key: value})`` (level is ``DiagnosticStatus.OK/WARN/ERROR``, as bytes).
     Runs on a steady-clock timer, so it also reports while a simulation clock is stopped.
     """
@@ -58,6 +59,9 @@ class Diagnostics:
         values["time_restarts"] = str(self._node.time_restarts)
         values.update({k: str(v) for k, v in self._node.rejects.values().items()})
         values.update(matched_counts(self._node))
+        container = getattr(self._node, "in_process", None)
+        if container is not None:
+            values.update(container.report(self._node))
         if stats.exceptions:
             level = max(level, self.WARN)
             messages.append(f"{stats.exceptions} callback exception(s), last {stats.last_error}")

@@ -16,12 +16,15 @@ MATCHED_SUBSCRIBERS = ".matched_subscribers"
 
 def matched_counts(node: Node) -> dict[str, str]:
     """``{"<topic>.matched_publishers": n, "<topic>.matched_subscribers": m}`` for the node's
-    own subscriptions and publishers (the smallest count when it has several on one topic).
+    own subscriptions and publishers (the smallest count when it has several on one topic),
+    the subscriptions a container serves in process included (``parked_subscriptions``:
+    they are in the graph like any other).
 
     Only the node itself can see this side of a link; :class:`MatchGate` reads it from the
     node's diagnostics."""
     counts: dict[str, int] = {}
-    for endpoints, suffix, count in ((node.subscriptions, MATCHED_PUBLISHERS,
+    subscriptions = [*node.subscriptions, *getattr(node, "parked_subscriptions", ())]
+    for endpoints, suffix, count in ((subscriptions, MATCHED_PUBLISHERS,
                                       lambda e: e.get_publisher_count()),
                                      (node.publishers, MATCHED_SUBSCRIBERS,
                                       lambda e: e.get_subscription_count())):

@@ -15,6 +15,7 @@ from rclpy.qos import QoSProfile
 from ...core.config import nest_dotted
 from ...core.errors import ConfigError
 from ...core.params import ParamSpec, parse_params
+from . import intra
 from .callbacks import CallbackStats, guarded
 from .parameters import (_STRICT_HINT, _ParamGroup, _descriptor, _plain, _ros_default,
                          read_only_except)
@@ -34,12 +35,19 @@ class SoftArmNode(Node):
       (rclpy would otherwise raise ``ParameterAlreadyDeclaredException``);
     * ``subscribe``/``every`` wrap callbacks with :func:`guarded`;
     * ``on_shutdown()`` is the safe-state hook called by :func:`run_node` before the context
-      is shut down; ``publish_final`` publishes and waits for reliable delivery.
+      is shut down; ``publish_final`` publishes and waits for reliable delivery;
+    * built inside a container (``run_nodes``, :mod:`.intra`), its publishers deliver to the
+      container's subscriptions in process and every guarded callback is an entry point of
+      that delivery; built alone, none of this exists (``in_process`` is None).
     """
 
     def __init__(self, node_name: str, **kwargs) -> None:
         kwargs.setdefault("automatically_declare_parameters_from_overrides", True)
         super().__init__(node_name, **kwargs)
+        #: the in-process container this node belongs to (:mod:`.intra`), or None
+        self.in_process: Optional[intra.Container] = intra.building()
+        #: DDS subscriptions served in process instead (in the graph, never taken from)
+        self.parked_subscriptions: list = []
         self.callback_stats = CallbackStats()
         self.rejects = Rejects()            # on /diagnostics as rejects.<input>.<reason>
         self._groups: dict[str, _ParamGroup] = {}
@@ -266,7 +274,10 @@ class SoftArmNode(Node):
         :meth:`fail` (with :meth:`fatal_message`), and once it has failed no callback runs."""
         if self.FATAL_ERRORS:
             callback = self._ends_on_fatal(callback)
-        return guarded(callback, logger=self.get_logger(), stats=self.callback_stats, name=name)
+        wrapped = guarded(callback, logger=self.get_logger(), stats=self.callback_stats, name=name)
+        if self.in_process is not None:
+            return self.in_process.entry(wrapped)
+        return wrapped
 
     def _ends_on_fatal(self, callback: Callable) -> Callable:
         fatal = self.FATAL_ERRORS
@@ -351,7 +362,16 @@ class SoftArmNode(Node):
             watch.tick()
             inner(msg)
 
-        return self.create_subscription(msg_type, topic, on_message, qos)
+        subscription = self.create_subscription(msg_type, topic, on_message, qos)
+        if self.in_process is not None:
+            self.in_process.add_input(self, subscription, on_message)
+        return subscription
+
+    def create_publisher(self, msg_type, topic, qos_profile, **kwargs):
+        """rclpy's publisher; in a container its in-process form (:class:`.intra.LocalPublisher`)."""
+        publisher = super().create_publisher(msg_type, topic, qos_profile, **kwargs)
+        container = getattr(self, "in_process", None)    # None while Node.__init__ runs
+        return publisher if container is None else container.publisher(self, publisher)
 
     def every(self, period_s: float, callback: Callable, *, steady: bool = False,
               name: Optional[str] = None):

@@ -1,6 +1,7 @@
 """Process main: run_node / run_nodes (part of :mod:`soft_dosmc_ros.nodes.common`)."""
 from __future__ import annotations
 
+import contextlib
 import faulthandler
 import os
 import signal
@@ -16,6 +17,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from ...processes import end_with_parent
+from . import intra
 
 
 #: environment variable naming the process whose death must stop this one (scripts/lib.sh)
@@ -85,33 +87,42 @@ TEARDOWN_TIMEOUT_S = 5.0
 def run_node(node_class: Callable[..., Node], args: Optional[Sequence[str]] = None,
              spin_timeout_s: float = 0.1, **kwargs) -> int:
     """The ``main()`` body of every node; returns the process exit code (see module docstring)."""
-    return run_nodes([node_class], args=args, spin_timeout_s=spin_timeout_s, **kwargs)
+    return run_nodes([node_class], args=args, spin_timeout_s=spin_timeout_s, in_process=False,
+                     **kwargs)
 
 
 def run_nodes(node_classes: Sequence[Callable[..., Node]], args: Optional[Sequence[str]] = None,
-              spin_timeout_s: float = 0.1, **kwargs) -> int:
+              spin_timeout_s: float = 0.1, in_process: Optional[bool] = None, **kwargs) -> int:
     """Several nodes in one process and one executor (a launch-free node container).
 
     Each node keeps its name, its parameters (from the same ``--ros-args``: every node reads
-    its own section of a params file) and its topics; messages between them stay on DDS, so
-    other processes see the same graph, but one hop costs no process switch. A configuration
-    error in any node is exit 2 before anything spins; a shutdown requested by any node (or a
-    signal) stops all of them, and each one's ``on_shutdown`` runs while the context is valid."""
+    its own section of a params file) and its topics; other processes see the same graph, and
+    one hop costs no process switch. With ``in_process`` (default: when there is more than one
+    node; ``SOFT_DOSMC_IN_PROCESS=0`` turns it off) a message from one of these nodes to
+    another is handed over in process (:mod:`.intra`): no serialization, DDS take or executor
+    wake-up, while DDS still carries it to every listener outside. A configuration error in
+    any node is exit 2 before anything spins; a shutdown requested by any node (or a signal)
+    stops all of them, and each one's ``on_shutdown`` runs while the context is valid."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     latch = _SignalLatch()
     latch.install()
     follow_parent()
     nodes: list = []
     executor = None
+    container = intra.Container() if intra.wanted(in_process, len(node_classes)) else None
     code = 0
     try:
-        for node_class in node_classes:
-            try:
-                nodes.append(node_class(**kwargs))
-            except (ValueError, ParameterException) as error:
-                logger = rclpy.logging.get_logger(_node_label(node_class, kwargs))
-                logger.error(f"invalid configuration: {error}")
-                return 2
+        with container.building() if container is not None else contextlib.nullcontext():
+            for node_class in node_classes:
+                try:
+                    nodes.append(node_class(**kwargs))
+                except (ValueError, ParameterException) as error:
+                    logger = rclpy.logging.get_logger(_node_label(node_class, kwargs))
+                    logger.error(f"invalid configuration: {error}")
+                    return 2
+        if container is not None:
+            served = container.finalize()
+            nodes[0].get_logger().info("in-process delivery: " + ("; ".join(served) or "none"))
         executor = make_executor()
         for node in nodes:
             executor.add_node(node)
@@ -122,6 +133,8 @@ def run_nodes(node_classes: Sequence[Callable[..., Node]], args: Optional[Sequen
             if any(flag.is_set() for flag in requested):
                 break
             executor.spin_once(timeout_sec=spin_timeout_s)
+            if container is not None:
+                container.after_spin()
         if latch.signum is not None:
             for node in nodes:
                 node.get_logger().info(
@@ -159,6 +172,8 @@ def run_nodes(node_classes: Sequence[Callable[..., Node]], args: Optional[Sequen
                     executor.shutdown(timeout_sec=1.0)
                 except Exception:  # noqa: BLE001
                     pass
+            if container is not None:
+                container.close()
             for node in nodes:
                 try:
                     node.destroy_node()
