@@ -83,8 +83,9 @@ import math
 
 import numpy as np
 
-from .control.common import (PHI_MIN, as_vector, blame_nonfinite, check_dt, check_state_dim,
-                             check_vector, frozen, record)
+from .arrays import as_vector, is_f64_vector
+from .control.common import (PHI_MIN, blame_nonfinite, check_dt, check_state_dim, check_vector,
+                             frozen, record)
 from .control.kernels import sign
 from .errors import ConfigError, DimensionError
 from .jit import kernel
@@ -378,11 +379,11 @@ class SlidingModeObserver:
         # anything else goes through the checks that convert it or raise naming it
         if type(dt) is not float or not 0.0 < dt < _INF:
             dt = check_dt(dt)
-        if type(qd) is not _ndarray or qd.dtype is not _F64 or qd.ndim != 1 or len(qd) != n:
+        if not is_f64_vector(qd, n):
             qd = as_vector("qd", qd, n)       # finiteness: checked on the result (kernel)
-        if type(F) is not _ndarray or F.dtype is not _F64 or F.ndim != 1 or len(F) != n:
+        if not is_f64_vector(F, n):
             F = as_vector("F", F, n)
-        if type(u) is not _ndarray or u.dtype is not _F64 or u.ndim != 1 or len(u) != n:
+        if not is_f64_vector(u, n):
             u = as_vector("u", u, n)
         prev = state.__dict__.get("_packed")
         if prev is None:
@@ -414,8 +415,6 @@ class SlidingModeObserver:
 
 
 _new_object = object.__new__
-_ndarray = np.ndarray
-_F64 = np.dtype(np.float64)
 _INF = math.inf
 
 

@@ -23,6 +23,7 @@ from typing import Callable, NoReturn
 import numpy as np
 
 from ..actuation.chambers import saturation_box  # noqa: F401  (the laws import it from here)
+from ..arrays import as_vector, is_f64_vector  # noqa: F401  (the laws import them from here)
 from ..errors import DimensionError
 from . import kernels as K
 from .kernels import PHI_MIN, SAT_ATOL, SAT_RTOL  # noqa: F401  (defined beside the kernels)
@@ -76,27 +77,6 @@ def check_vector(name: str, value, n: int) -> np.ndarray:
     arr = as_vector(name, value, n)
     if not all_finite(arr):
         raise ValueError(f"{name}: expected finite values, got {arr}")
-    return arr
-
-
-_F64 = np.dtype(np.float64)
-_ndarray = np.ndarray
-
-
-def as_vector(name: str, value, n: int) -> np.ndarray:
-    """A float vector of shape (n,), else DimensionError naming ``name``.
-
-    The per-tick steps check only shapes on the way in: every input flows into the command,
-    so one finiteness check of the result catches a non-finite input, and only then
-    :func:`blame_nonfinite` looks for the input to name (a dozen checks fewer per tick).
-    A float64 array passes as it is (no ``np.asarray`` call), and the shape is checked by
-    ``ndim`` and ``len`` (``.shape`` builds a tuple): a third of the cost each, about 7 times
-    per tick.
-    """
-    arr = value if type(value) is _ndarray and value.dtype is _F64 else \
-        np.asarray(value, dtype=float)
-    if arr.ndim != 1 or len(arr) != n:
-        raise DimensionError(f"{name}: expected shape ({n},), got {arr.shape}")
     return arr
 
 
@@ -165,7 +145,7 @@ def _derivative(name: str, value, n: int, zeros: np.ndarray) -> np.ndarray:
     vector of length ``n`` as it is, anything else through :func:`as_vector`."""
     if value is None:
         return zeros
-    if type(value) is _ndarray and value.dtype is _F64 and value.ndim == 1 and len(value) == n:
+    if is_f64_vector(value, n):
         return value
     return as_vector(name, value, n)
 
@@ -204,7 +184,7 @@ class Reference:
         of length ``n`` pass without a call each; anything else goes through
         :func:`as_vector` (converted, or a DimensionError naming the entry)."""
         q_d = self.q_d
-        if type(q_d) is not _ndarray or q_d.dtype is not _F64 or q_d.ndim != 1 or len(q_d) != n:
+        if not is_f64_vector(q_d, n):
             q_d = as_vector("reference.q_d", q_d, n)
         return (q_d, _derivative("reference.qd_d", self.qd_d, n, zeros),
                 _derivative("reference.qdd_d", self.qdd_d, n, zeros))

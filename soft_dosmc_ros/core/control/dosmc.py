@@ -100,7 +100,8 @@ from . import kernels as K
 from .kernels import (OUT_DELTA_U, OUT_E, OUT_ROWS, OUT_S, OUT_STATE, OUT_TAU, OUT_TAU_C, OUT_U,
                       OUT_U_C, SATURATED, STATE_UPDATED, dosmc_command, dosmc_finish,
                       dosmc_step_box)
-from .common import (ControlOutput, Reference, Saturator, apply_saturate, as_vector, check_dt,
+from ..arrays import as_vector, is_f64_vector
+from .common import (ControlOutput, Reference, Saturator, apply_saturate, check_dt,
                      check_state_dim, check_terms, control_output, frozen, pack_parameters,
                      raise_status, saturation_box)
 
@@ -347,9 +348,9 @@ class Dosmc:
         # model's own terms); anything else goes through the checks that convert or name it
         if type(dt) is not float or not 0.0 < dt < _INF:
             dt = check_dt(dt)
-        if type(q) is not _ndarray or q.dtype is not _F64 or q.ndim != 1 or len(q) != n:
+        if not is_f64_vector(q, n):
             q = as_vector("q", q, n)
-        if type(qd) is not _ndarray or qd.dtype is not _F64 or qd.ndim != 1 or len(qd) != n:
+        if not is_f64_vector(qd, n):
             qd = as_vector("qd", qd, n)
         zeros = self._zeros
         q_d, qd_d, qdd_d = reference.vectors(n, zeros)
@@ -359,8 +360,7 @@ class Dosmc:
             F, B = check_terms(terms, n, finite_B=False)
         if d_hat is None:
             d = zeros
-        elif (type(d_hat) is not _ndarray or d_hat.dtype is not _F64 or d_hat.ndim != 1
-              or len(d_hat) != n):
+        elif not is_f64_vector(d_hat, n):
             d = as_vector("d_hat", d_hat, n)
         else:
             d = d_hat
@@ -392,8 +392,6 @@ class Dosmc:
                               out[OUT_DELTA_U], saturated, extras), new_state
 
 
-_ndarray = np.ndarray
-_F64 = np.dtype(np.float64)
 _BOOL = np.dtype(np.bool_)
 _INF = math.inf
 _new_object = object.__new__

@@ -30,6 +30,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.polynomial.legendre import leggauss
 
+from ..arrays import is_f64_vector
 from ..errors import DimensionError
 from . import ik as _ik
 from . import kernels as _k
@@ -37,8 +38,6 @@ from .spec import (ChamberSpec, SegmentSpec, rigid_inverse, rotation_rpy,  # noq
                    select_segments)
 from .terms import ModelTerms
 
-_ndarray = np.ndarray
-_F64 = np.dtype(np.float64)
 _new_object = object.__new__
 
 _TRACKED_ALL = [0, 1, 3]   # columns of the 4x4 transform: R e_x, R e_y, position
@@ -296,9 +295,9 @@ class Arm:
         n = self.n
         # a float64 vector of length n passes without _check's asarray and shape tuple (the
         # per-tick path of the controller and observer nodes); anything else goes through it
-        if not (type(q) is _ndarray and q.dtype is _F64 and q.ndim == 1 and len(q) == n):
+        if not is_f64_vector(q, n):
             q = self._check("q", q)
-        if not (type(qd) is _ndarray and qd.dtype is _F64 and qd.ndim == 1 and len(qd) == n):
+        if not is_f64_vector(qd, n):
             qd = self._check("qd", qd)
         q = np.ascontiguousarray(q)
         qd = np.ascontiguousarray(qd)
