@@ -134,6 +134,27 @@ def test_metrics_closed_forms():
     assert abs(m2["overshoot_pct"][0]["overshoot_pct"] - 10.0) < 1e-9
 
 
+def test_a_step_response_ends_where_the_disturbance_switches():
+    """A disturbance that starts inside a step's interval (the paper's offsets at 14 s, inside
+    the 10 s step) is not part of that step's settling or overshoot: the response is judged
+    until the onset, and the disturbance window's RMSE sees the rest."""
+    t = np.arange(0.0, 10.0, 0.01)
+    q_d = np.ones((t.size, 1))
+    q = (1.0 - np.exp(-t / 0.5))[:, None]
+    bump = (t >= 6.0) & (t < 7.0)                 # the disturbance pushes it out of band
+    q[bump] += 0.2
+    args = (t, q, q_d, np.zeros_like(q), np.zeros_like(q, dtype=bool))
+    blind = compute_metrics(*args, step_times=[0.0], names=["x"])
+    assert abs(blind["settling_time_s"][0]["settling_time_s"] - 7.0) < 0.011
+    assert blind["overshoot_pct"][0]["overshoot_pct"] > 10.0
+    for window in ((6.0, 8.0), (6.0, 20.0), (-1.0, 6.0)):
+        m = compute_metrics(*args, step_times=[0.0], names=["x"], disturbance_window=window)
+        assert abs(m["settling_time_s"][0]["settling_time_s"] + 0.5 * np.log(0.02)) < 0.011
+        assert m["overshoot_pct"][0]["overshoot_pct"] == 0.0
+    assert compute_metrics(*args, step_times=[0.0], names=["x"], disturbance_window=(
+        6.0, 8.0))["disturbance_window_rmse"] > 0.1
+
+
 def test_scenario_errors_name_the_key(tmp_path):
     text = EXPERIMENT.read_text().replace("duration_s: 16.0", "duration_s: -16.0")
     bad = tmp_path / "bad.yaml"

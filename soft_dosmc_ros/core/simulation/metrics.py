@@ -7,11 +7,15 @@ All are computed on the controlled coordinates from ``time``, ``q`` (true config
 - ``iae``: integral of the absolute error, summed over coordinates;
 - ``settling_time_s``: per reference step, the time after the step until every coordinate
   stays inside 2 % of its step size for the rest of that step's interval (``null`` if it
-  never does); the initial transient from the starting pose counts as the step at ``t = 0``;
+  never does); the initial transient from the starting pose counts as the step at ``t = 0``.
+  A step's interval ends at the next step, or where the disturbance window starts or ends
+  inside it, whichever is first: what the disturbance does is ``disturbance_window_rmse``'s
+  to say, not the step response's (in the paper's simulations the offsets at 14 s fall inside
+  the 10 s step and made that step's settling the time to reject them);
 - ``settling_time_5pct_s``: the same with a 5 % band (with mocap noise of a few 1e-3 the
   2 % band of a 0.3 step is inside the noise);
 - ``overshoot_pct``: per step, the largest excursion beyond the new target in the step's
-  direction, in % of the step size (0 when it never crosses);
+  direction, in % of the step size (0 when it never crosses), on the same interval;
 - ``disturbance_window_rmse``: the RMSE on the scenario's disturbance window, if any;
 - ``saturation_fraction``: share of ticks where any input was at its limit;
 - ``max_abs_tau``; ``tau_total_variation``: sum of |tau_k - tau_{k-1}| (chattering).
@@ -49,6 +53,8 @@ def compute_metrics(time, q, q_d, tau, saturated, *, step_times=(), names=(),
     settling, settling5, overshoot = [], [], []
     for i, t0 in enumerate(steps):
         t1 = steps[i + 1] if i + 1 < len(steps) else time[-1] + dt
+        if disturbance_window is not None:     # the response ends where d(t) switches
+            t1 = min([t1] + [float(edge) for edge in disturbance_window if t0 < edge < t1])
         window = (time >= t0 - 1e-9) & (time < t1 - 1e-9)
         if not window.any():
             continue
