@@ -18,6 +18,14 @@
 # The observer (4) is homogeneous: d scaled by c keeps its behaviour with k1 * sqrt(c),
 # k2 * c. We use c = 1000: k1 = 9.4 sqrt(1000) = 297.3, k2 = 5.6 * 1000 = 5600.
 #
+# The reaching gain stays the paper's, kappa1 = diag(5.1, 4.7), and with it DOSMC settles in
+# seconds, not the paper's 0.5 s (measured 7.04 / 2.51 s after the 0 s / 8 s steps, 5 % band):
+# the issue 14 study (README, "Why the experiment settles in seconds") traced that to the
+# 100 Hz hold against the arm's bending mode, wn h = 1.35. The rule that fixes it on principle,
+# kappa1_i = 2 wn_i (wn_i = sqrt((B(0)^-1 K)_ii) of the controlled model), is the overlay
+# config/overlays/paper_experiment_auto.yaml (kappa1: "auto"; 0.35 / 0.38 s, GC-PID and ISMC
+# never settle); it is not the default so that this file keeps the paper's published gains.
+#
 # The true arm equals the nominal model here (plant.scale = 1): as in the paper, the
 # uncertainty is the unmodelled passive segment, plus the regulator lag and the mocap noise,
 # latency and dropped frames. circle_tracking.yaml adds parametric mismatch.
