@@ -26,8 +26,8 @@ it, as in ROS 2 C++ intra-process communication:
   removes. Not creating the DDS subscription at all would change the graph that the
   scripts and the match gate count;
 * a publisher *outside* the container on a topic served in process: its messages would
-  reach only the parked reader. The container looks at the graph every
-  :data:`POLL_S` seconds; a topic with more publishers than the container's own goes back
+  reach only the parked reader. Every :data:`POLL_S` seconds the container compares each
+  parked reader's matched writers with its own; a topic with more goes back
   to DDS for good (its parked subscriptions are emptied of the copies they hold and handed
   to the executor, the container's publishers stop delivering it in process), so the
   subscribers hear every publisher as separate nodes do. Logged once, and named in
@@ -242,13 +242,15 @@ class Container:
 
     # ------------------------------------------------------------------ outside publishers
     def check_outside(self) -> None:
-        """A served topic with a publisher outside the container goes back to DDS."""
-        for topic in sorted({item.topic for item in self._inputs if item.parked}):
-            node = next(item.node for item in self._inputs if item.topic == topic)
-            local = sum(1 for p in self._publishers if p.topic == topic)
-            outside = node.count_publishers(topic) - local
+        """A served topic with a publisher outside the container goes back to DDS: a parked
+        reader matched by more writers than the container's own (its matched count, one rmw
+        call; no graph query)."""
+        for item in [item for item in self._inputs if item.parked]:
+            if not item.parked:                  # gone back to DDS with an earlier one
+                continue
+            outside = item.subscription.get_publisher_count() - len(self._writers(item))
             if outside > 0:
-                self._to_dds(topic, outside)
+                self._to_dds(item.topic, outside)
 
     def _to_dds(self, topic: str, outside: int) -> None:
         self._fallback[topic] = outside
