@@ -48,7 +48,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ..core.actuation.mapper import PressureMapper
 from ..core.params import ParamSpec
-from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
+from .common import OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
 from .common import InputRejected, read_joint_state
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import float_array, stamp_to_ns

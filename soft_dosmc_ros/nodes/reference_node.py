@@ -39,7 +39,7 @@ from sensor_msgs.msg import JointState
 from ..core.config import Section
 from ..core.errors import ConfigError
 from ..core.simulation.reference import load_reference
-from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
+from .common import OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
 NODE_NAME = "reference_node"

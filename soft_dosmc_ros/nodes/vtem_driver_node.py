@@ -83,7 +83,7 @@ from std_srvs.srv import Trigger
 
 from ..core.errors import ConfigError
 from ..core.params import ParamSpec
-from .common import CONTROL_QOS, OUTPUT_QOS, Diagnostics, SoftArmNode, run_node
+from .common import OUTPUT_QOS, Diagnostics, SoftArmNode, run_node
 from .common import InputRejected, check_command
 from .conversions import float_array
 

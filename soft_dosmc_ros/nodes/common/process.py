@@ -5,7 +5,6 @@ import contextlib
 import faulthandler
 import os
 import signal
-import sys
 import traceback
 from typing import Any, Callable, Optional, Sequence
 
