@@ -331,11 +331,12 @@ def test_silence_vent_zeroes_without_latching_and_the_next_command_is_written(
     """The first stage of the watchdog: a command source gone quiet for longer than
     ``vtem.silence_vent_s`` (pressure_node killed or stopped) gets every chamber vented
     within the silence and one poll period, without the latch; the next command is written
-    again, no rearm needed. (Widened to 0.15 s / 2 s for a loaded test machine.)"""
+    again, no rearm needed. (Widened to 0.15 s / 6 s for a loaded test machine: the latch must
+    not come before the command resumes, and the resume waits for a /diagnostics report.)"""
     from diagnostic_msgs.msg import DiagnosticStatus
 
     node = start_node(NODE, name=NODE, params=params(emu.port, silence_vent_s=0.15,
-                                                     watchdog_timeout_s=2.0))
+                                                     watchdog_timeout_s=6.0))
     connect(listener)
     cmd = stream([10000.0] * 4)
     cmd.resume()
@@ -353,7 +354,7 @@ def test_silence_vent_zeroes_without_latching_and_the_next_command_is_written(
     assert "vented: no pressure command for more than 0.15 s" in status.message
     assert values["latched_reason"] == "" and int(values["silence_vents"]) >= 1
     cmd.resume([12000.0] * 4)
-    assert time.monotonic() - t_vented < 1.5, "resumed too late to test the silence stage"
+    assert time.monotonic() - t_vented < 4.5, "resumed too late to test the silence stage"
     wait_setpoints(emu, [120] * 4)             # written again without a rearm
     since = diag_count(listener)
     _, values = wait_diag(listener, lambda s, v: v.get("silence_vented") == "false", since)
