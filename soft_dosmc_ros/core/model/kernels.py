@@ -103,18 +103,23 @@ def _add_node_terms(wn, rot, gravity, dTn, Tddn, top, B, Cqd, G):
 
 
 @kernel
-def node_jets(params, q, qd, want_jd, T, dT, Tdd, dTd):
+def node_jets(params, q, qd, T, dT, Tdd, dTd):
     """Kinematics at every quadrature node of every segment for one state.
 
     Writes ``T (N, 3, 4)`` the node frames, ``dT (n, N, 3, 4)`` their partials, ``Tdd (N, 3, 4)``
-    their second time derivative at zero acceleration and, if ``want_jd``, ``dTd (n, N, 3, 4)``
-    the time derivative of the partials (for the Christoffel matrix ``C``). ``N = S Q``.
-    Partials with respect to coordinates of later segments are zero. Without rotational
-    inertia (``rot == 0``) and without ``want_jd`` only the position column of the node
-    arrays is written."""
+    their second time derivative at zero acceleration and, unless ``dTd`` is empty
+    (``(0, ...)``), ``dTd (n, N, 3, 4)`` the time derivative of the partials (for the
+    Christoffel matrix ``C``). ``N = S Q``. Partials with respect to coordinates of later
+    segments are zero. Without rotational inertia (``rot == 0``) and without ``dTd`` only the
+    position column of the node arrays is written.
+
+    Whether ``dTd`` is wanted is read from its shape, not passed as a constant: numba
+    compiles a kernel once per literal argument, so ``True`` from one caller and ``False``
+    from another would compile this kernel and the whole chain walk twice more (about 8 s
+    each, cold)."""
     ws, H, fx = chain_work(q.shape[0])
-    _chain(params, q, qd, True, want_jd, T, dT, Tdd, dTd, np.empty((0, 0)), np.empty(0),
-           np.empty(0), ws, H, fx)
+    _chain(params, q, qd, True, dTd.shape[0] > 0, T, dT, Tdd, dTd, np.empty((0, 0)),
+           np.empty(0), np.empty(0), ws, H, fx)
 
 
 @kernel
@@ -352,7 +357,7 @@ def coriolis(params, q, qd, C):
     seg_int, seg_f, sigma, w, gravity, K, D, rot = params
     n = q.shape[0]
     T, dT, Tdd, dTd = _scratch(params, n)
-    node_jets(params, q, qd, True, T, dT, Tdd, dTd)
+    node_jets(params, q, qd, T, dT, Tdd, dTd)
     Q = sigma.shape[0]
     C[:] = 0.0
     for i in range(seg_int.shape[0]):
@@ -373,7 +378,7 @@ def coriolis(params, q, qd, C):
 @kernel
 def node_kinematics(params, q, qd, T, dT, Tdd):
     """Node frames, their partials and accelerations (see :func:`node_jets`)."""
-    node_jets(params, q, qd, False, T, dT, Tdd, dT[:0])
+    node_jets(params, q, qd, T, dT, Tdd, dT[:0])
 
 
 @kernel
@@ -384,7 +389,7 @@ def gravitational_energy(params, q, U):
     Q = sigma.shape[0]
     for s in range(q.shape[0]):
         T, dT, Tdd, dTd = _scratch(params, n)
-        node_jets(params, q[s], np.zeros(n), False, T, dT, Tdd, dTd)
+        node_jets(params, q[s], np.zeros(n), T, dT, Tdd, dTd[:0])
         acc = 0.0
         for i in range(seg_int.shape[0]):
             for node in range(Q):

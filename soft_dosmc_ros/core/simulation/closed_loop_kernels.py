@@ -167,8 +167,10 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
     valid = np.empty(S, dtype=np.bool_)
     dp = np.empty((S if pos_noise > 0.0 else 0, 3))
     w = np.empty((S if rot_noise > 0.0 else 0, 3))
-    # estimator
-    have_stamp = False
+    # estimator. Flags and counters handed to kernels start typed as they are later (bool,
+    # int64), not as literals: numba would compile each callee once more for the literal
+    # (the Python callers, the nodes, pass bools and ints too)
+    have_stamp = bool(False)
     stamp = 0.0
     have_velocity = False
     q_est = np.empty(n)
@@ -182,7 +184,7 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
     times = np.empty(W)
     times_new = np.empty(W)
     sg_qd = np.zeros(n)
-    exact_left = 0
+    exact_left = np.int64(0)
     last_dt = sg_last_dt0
     pending_dt = 0.0
     # control stack
@@ -197,7 +199,7 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
     ctl_work = model_work(nc)           # the controlled model's scratch, every tick
     obs_prev = np.zeros((4, nc))
     obs_next = np.empty((4, nc))
-    obs_first = True
+    obs_first = bool(True)
     u_applied = np.zeros(nc)
     law_state = np.zeros(nc)
     out = np.empty((8, nc))
@@ -207,6 +209,7 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
     last_control_t = 0.0
     # mapper and the command queue (apply time, command), oldest first
     t_sub = np.empty(nc)
+    clip_inputs = bool(True)            # the mapper clips to the input bounds
     p_sub = np.empty(base_sub.shape[0])
     queue_t = np.empty(n_ticks)
     queue_cmd = np.empty((n_ticks, m))
@@ -288,7 +291,7 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
                             samples[r, i] = q_est[i]
                     for i in range(n):
                         sg_qd[i] = 0.0
-                    exact_left = 0
+                    exact_left = np.int64(0)
                     last_dt = sg_last_dt0
                 pending_dt = 0.0
                 have_velocity = True
@@ -381,7 +384,7 @@ def run_ticks(n_ticks, dt, latency, rng, mocap, estimator, stack, mapper, plant,
             # 4. pressure mapping, queued for the arrival time
             cmd = queue_cmd[tail]
             if structured_inputs(out[OUT_TAU], base_sub, tau_bounds, s_idx, s_coef, p_idx,
-                                 p_val, zero_act, in_bounds, True, t_sub, p_sub) == -1:
+                                 p_val, zero_act, in_bounds, clip_inputs, t_sub, p_sub) == -1:
                 vented = True
                 for j in range(m):
                     cmd[j] = 0.0

@@ -42,6 +42,14 @@ OK = 0
 SINGULAR = 1        #: the inertia was singular at a finite state: ``info`` says where
 OUT_OF_RANGE = 2    #: the state reached is non-finite or a segment length is <= 0
 
+#: numba compiles a kernel once per *literal* integer argument, and once more for a counter
+#: that starts as a literal ``0`` (type inference tries the literal before the loop widens it
+#: to int64). The disturbance table's indices are therefore numpy integers (typed int64, as a
+#: module global too): the row when there is no table, and the column of each RK4 stage (the
+#: substep's start, middle and end). With literals, ``_qdd`` compiled six times, cold.
+NO_ROW = np.int64(0)
+AT_START, AT_MID, AT_END = np.int64(0), np.int64(1), np.int64(2)
+
 #: layout of :func:`advance`'s ``info`` output: time and substeps reached
 INFO_T = 0
 INFO_SUBSTEPS = 1
@@ -76,7 +84,7 @@ def disturbance_value(kind, params, t, out):
     """``d(t)`` into ``out`` (n,) for a closed-form kind (the Python callables' body)."""
     for i in range(out.shape[0]):
         out[i] = 0.0
-    add_disturbance(kind, params, np.empty((0, 1, out.shape[0])), 0, 0, t, out)
+    add_disturbance(kind, params, np.empty((0, 1, out.shape[0])), NO_ROW, NO_ROW, t, out)
 
 
 @kernel
@@ -85,7 +93,8 @@ def true_accelerations(model, q, qd, tau, t, dist_kind, dist_params, out):
     disturbance; ``False`` when the inertia is not positive definite."""
     if not model_accelerations(model, q, qd, tau, out):
         return False
-    add_disturbance(dist_kind, dist_params, np.empty((0, 1, out.shape[0])), 0, 0, t, out)
+    add_disturbance(dist_kind, dist_params, np.empty((0, 1, out.shape[0])), NO_ROW, NO_ROW, t,
+                    out)
     return True
 
 
@@ -155,7 +164,7 @@ def advance(model, A, t, until, internal_dt, rk4, q, qd, p, pending, cmd, bounds
     k4v = np.empty(r)
     qs = np.empty(r)
     work = model_work(n)                       # the model's scratch, for every substep
-    s = 0
+    s = np.int64(0)                            # int64 from the start (see NO_ROW)
     remaining = until - t
     while remaining > 1e-12:
         h = min(internal_dt, remaining)
@@ -166,7 +175,7 @@ def advance(model, A, t, until, internal_dt, rk4, q, qd, p, pending, cmd, bounds
             for j in range(m):
                 acc += A[i, j] * p[j]
             tau[i] = acc
-        status = _qdd(model, q, qd, tau, t, dist_kind, dist_params, dist_table, s, 0,
+        status = _qdd(model, q, qd, tau, t, dist_kind, dist_params, dist_table, s, AT_START,
                       dl_index, rest_length, k1v, work)
         if status == OK and rk4:
             half = 0.5 * h
@@ -174,13 +183,13 @@ def advance(model, A, t, until, internal_dt, rk4, q, qd, p, pending, cmd, bounds
                 k2q[i] = qd[i] + half * k1v[i]
                 qs[i] = q[i] + half * qd[i]
             status = _qdd(model, qs, k2q, tau, t + half, dist_kind, dist_params, dist_table,
-                          s, 1, dl_index, rest_length, k2v, work)
+                          s, AT_MID, dl_index, rest_length, k2v, work)
             if status == OK:
                 for i in range(n):
                     k3q[i] = qd[i] + half * k2v[i]
                     qs[i] = q[i] + half * k2q[i]
                 status = _qdd(model, qs, k3q, tau, t + half, dist_kind, dist_params,
-                              dist_table, s, 1, dl_index, rest_length, k3v, work)
+                              dist_table, s, AT_MID, dl_index, rest_length, k3v, work)
                 stage_qd = k3q
             else:
                 stage_qd = k2q
@@ -189,7 +198,7 @@ def advance(model, A, t, until, internal_dt, rk4, q, qd, p, pending, cmd, bounds
                     k4q[i] = qd[i] + h * k3v[i]
                     qs[i] = q[i] + h * k3q[i]
                 status = _qdd(model, qs, k4q, tau, t + h, dist_kind, dist_params, dist_table,
-                              s, 2, dl_index, rest_length, k4v, work)
+                              s, AT_END, dl_index, rest_length, k4v, work)
                 stage_qd = k4q
             if status == OK:
                 sixth = h / 6.0
