@@ -59,13 +59,15 @@ def test_warmup_of_one_scenario_and_a_missing_file():
 
 def test_two_lanes_split_the_workload_without_losing_or_repeating_a_step():
     """--jobs 2: every step but the scenario loads runs in exactly one lane (loads in both,
-    first, since the other steps read what they loaded), lane 0 runs the model steps before
-    the Python loops, lane 1 the laws and estimators before the fused loops."""
-    from soft_dosmc_ros.cli.warmup import lane_steps
+    first, since the other steps read what they loaded), lane 0 runs the fused loop's
+    dynamics, then the model steps, then the Python loops; lane 1 the fused loop's
+    kinematics, the laws and estimators before the fused loops."""
+    from soft_dosmc_ros.cli.warmup import FUSED_DYNAMICS, FUSED_KINEMATICS, lane_steps
 
     labels = []
     for name in ("a", "b"):
         labels.append(f"{name}: load")
+        labels += [f"{name}: {FUSED_DYNAMICS}", f"{name}: {FUSED_KINEMATICS}"]
         for controller in ("dosmc", "gc_pid"):
             labels += [f"{name}: run_closed_loop {controller} (kernel)",
                        f"{name}: run_closed_loop {controller} (python)",
@@ -81,10 +83,12 @@ def test_two_lanes_split_the_workload_without_losing_or_repeating_a_step():
     assert sorted(rest[0] + rest[1]) == sorted(set(labels) - set(loads))
     assert not set(rest[0]) & set(rest[1])
     zero, one = lanes[0][2:], lanes[1][2:]
-    assert zero[:2] == ["a: Arm API", "b: Arm API"]
-    assert all(label.endswith("(python)") for label in zero[2:])
+    assert zero[:4] == [f"a: {FUSED_DYNAMICS}", f"b: {FUSED_DYNAMICS}", "a: Arm API",
+                        "b: Arm API"]
+    assert all(label.endswith("(python)") for label in zero[4:])
     assert all(label.endswith("(kernel)") for label in one[-4:])
     assert "velocity estimators" in one and "a: dosmc on message arrays" in one
+    assert one[0] == f"a: {FUSED_KINEMATICS}"
     # the calls travel with their labels
     calls = dict(steps)
     assert all(call is calls[label] for lane in (0, 1) for label, call in lane_steps(steps, lane))

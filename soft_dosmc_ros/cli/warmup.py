@@ -20,11 +20,13 @@ status 1 when a workload step failed, or with ``--strict`` when a kernel was nev
 
 Compiling is single-threaded, so with ``--jobs 2`` (the default on a machine with two or more
 cores) the workload is split in two lanes that compile at the same time: this process takes
-the model (the ``Arm`` API) and then the Python loop (plant, mocap, IK), a second process the
+the dynamics and plant kernels that the fused loop links, then the rest of the ``Arm`` API,
+the Python loop and the batch kernels; a second process the fused loop's kinematics, the
 control laws and the velocity estimators (on terms of the model's types, not evaluated), and
-then, once this process has cached the model kernels, the fused loop, which links them and
-so loads them from the cache instead of compiling them a second time. A final pass in this process then runs the whole
-workload once more (loading everything, compiling whatever a lane missed) and writes the
+then, once this process has cached the dynamics, the fused loop, which links all of them and
+so loads them from the cache instead of compiling them a second time. The laws get the same
+array types from the nodes, the fused loop and this warm-up (writable arrays), so each law
+kernel compiles once. A final pass in this process then runs the whole workload once more (loading everything, compiling whatever a lane missed) and writes the
 report; so the result does not depend on how the lanes raced, only the wall time does.
 
 Run it after installing or changing the core, before starting many processes at once
@@ -151,6 +153,10 @@ def workload(scenario_files: Sequence[Path], duration_s: float):
             holder["scenario"] = load_scenario(path)
 
         steps.append((f"{name}: load", load))
+        steps.append((f"{name}: {FUSED_DYNAMICS}",
+                      lambda holder=holder: _fused_dynamics(holder["scenario"])))
+        steps.append((f"{name}: {FUSED_KINEMATICS}",
+                      lambda holder=holder: _fused_kinematics(holder["scenario"])))
         for i, controller in enumerate(CONTROLLERS):
             for engine in engines:
                 def run(controller=controller, holder=holder, record=(i == 0), engine=engine):
@@ -185,6 +191,45 @@ def workload(scenario_files: Sequence[Path], duration_s: float):
     return steps
 
 
+#: labels of the two steps that compile the model and plant kernels the fused loop links
+FUSED_DYNAMICS = "the fused loop's dynamics and plant"
+FUSED_KINEMATICS = "the fused loop's kinematics"
+
+
+def _fused_dynamics(scenario) -> None:
+    """The dynamics kernels the fused loop (``run_ticks``) links, with the types it calls
+    them with: the controlled arm's terms (the hot chain walk), the true arm's accelerations
+    and a plant substep. With ``--jobs 2`` lane 0 runs this first, lane 1
+    :func:`_fused_kinematics` and the laws, and then lane 1 compiles the fused loop, which
+    loads all of them from the cache instead of compiling them a second time."""
+    import numpy as np
+
+    from ..core.simulation.closed_loop import make_plant
+
+    for arm in (scenario.controlled, scenario.arm):
+        q = np.full(arm.n, 0.05)
+        qd = np.full(arm.n, 0.1)
+        arm.terms(q, qd).solve(np.zeros(arm.n))
+        arm.accelerations(q, qd, np.zeros(arm.n))
+    plant = make_plant(scenario)
+    state = plant.initial_state(scenario.plant.initial_q)
+    plant.accelerations(0.0, state.q, state.qd, state.p_actual)
+    plant.advance(state, np.zeros(plant.m), 2.0 * plant.internal_dt, np.random.default_rng(0))
+
+
+def _fused_kinematics(scenario) -> None:
+    """The kinematics kernels the fused loop links (see :func:`_fused_dynamics`): the true
+    arm's tip frames and the motion capture's IK."""
+    import numpy as np
+
+    arm = scenario.arm
+    q = np.full(arm.n, 0.05)
+    T = arm.forward_kinematics(q)
+    poses = arm.mocap_from_tip_frames(T)
+    arm.inverse_kinematics_from_mocap(poses, iterations=1, q_prev=q)
+    arm.inverse_kinematics_from_mocap(poses, iterations=1)
+
+
 def _parallel_batches(scenario_file: Path) -> None:
     """``Arm.terms_batch`` and ``dynamics_batch`` from 32 states on, where they run the
     ``prange`` kernels (slow to compile; the sweeps and fits call them). The kernels' types do
@@ -202,16 +247,18 @@ def _parallel_batches(scenario_file: Path) -> None:
 
 
 #: lane of a workload step when it is split in two (``--jobs 2``): 0 = the model and the
-#: Python loop (this process), 1 = laws, estimators and the fused loop (a second process).
+#: Python loop (this process), 1 = the fused loop's kinematics, laws, estimators and the
+#: fused loop itself (a second process).
 #: A label ending in one of these goes to lane 1; loading a scenario goes to both.
-_LANE_1_ENDINGS = ("on message arrays", "velocity estimators", "(kernel)")
+_LANE_1_ENDINGS = ("on message arrays", "velocity estimators", FUSED_KINEMATICS, "(kernel)")
 
 
 def lane_steps(steps, lane: int):
     """The steps of ``lane`` (0 or 1) in the order that lane runs them: its scenario loads
-    where they were, then lane 0 runs every ``Arm API`` step before the Python loops and
-    lane 1 the laws and estimators before the fused loops (whose callees the other lane has
-    then mostly compiled)."""
+    where they were, then lane 0 runs the fused loop's dynamics, then every ``Arm API`` step,
+    then the rest (the Python loops, the batch kernels); lane 1 the fused loop's kinematics,
+    the laws and estimators before the fused loops (whose other callees lane 0 has then
+    compiled)."""
     def is_load(label):
         return label.endswith(": load")
 
@@ -220,7 +267,7 @@ def lane_steps(steps, lane: int):
 
     def rank(label):
         if lane == 0:
-            return 0 if label.endswith("Arm API") else 1
+            return 0 if label.endswith(FUSED_DYNAMICS) else (1 if label.endswith("Arm API") else 2)
         return 1 if label.endswith("(kernel)") else 0
 
     mine = [(i, label, call) for i, (label, call) in enumerate(steps)
@@ -359,9 +406,9 @@ def _run_lane(files: Sequence[Path], duration_s: float, lane: int) -> int:
     waited = False
     for label, call in lane_steps(steps, lane):
         if label.endswith("(kernel)") and not waited:
-            # the fused loop links the model kernels that lane 0 compiles first: wait until
-            # they are cached (EOF on stdin) and load them rather than compiling them a
-            # second time beside it (the plant's, it compiles at the same time as lane 0)
+            # the fused loop links the dynamics and plant kernels that lane 0 compiles first:
+            # wait until they are cached (EOF on stdin) and load them rather than compiling
+            # them a second time beside it
             waited = True
             sys.stdin.readline()
         _run_step(label, call)
@@ -406,7 +453,7 @@ def warmup_command(scenarios: Sequence[str] | None = None, *,
         try:
             mine = lane_steps(steps, 0)
             last_model = max((i for i, (label, _) in enumerate(mine)
-                              if label.endswith("Arm API")), default=-1)
+                              if label.endswith(FUSED_DYNAMICS)), default=-1)
             for i, (label, call) in enumerate(mine):
                 _run_step(label, call)
                 if i == last_model:

@@ -121,7 +121,13 @@ def check_terms(terms, n: int, *, need_B: bool = True, finite_B: bool = True):
 
 
 def frozen(arr: np.ndarray) -> np.ndarray:
-    """Mark an array read-only (state arrays are shared, never updated in place)."""
+    """Mark an array read-only: a law's parameter array ``P``, shared by every step.
+
+    The laws' *state* arrays (``DosmcState.zeta``, the integrals) are not marked: they are
+    fresh rows of each step's output and never updated in place by the laws, but they go
+    back into the kernels, and numba compiles a kernel once more for a read-only argument.
+    Writable, they have the types the fused loop and the nodes pass, so one compiled version
+    of each law serves all three (the warm-up's lanes compile it once)."""
     arr.setflags(write=False)          # half the cost of ``arr.flags.writeable = False``
     return arr
 

@@ -102,7 +102,7 @@ from .kernels import (OUT_DELTA_U, OUT_E, OUT_ROWS, OUT_S, OUT_STATE, OUT_TAU, O
                       dosmc_step_box)
 from ..arrays import as_vector, is_f64_vector
 from .common import (ControlOutput, Reference, Saturator, apply_saturate, check_dt,
-                     check_state_dim, check_terms, control_output, frozen, pack_parameters,
+                     check_state_dim, check_terms, control_output, pack_parameters,
                      raise_status, saturation_box)
 
 PREFIX = "dosmc."
@@ -328,7 +328,7 @@ class Dosmc:
 
     def initial_state(self, n: int) -> DosmcState:
         check_state_dim("dosmc.initial_state", n, self.n)
-        return DosmcState(frozen(np.zeros(self.n)))
+        return DosmcState(np.zeros(self.n))
 
     # ----------------------------------------------------------------- saturation law (16)
     def _zeta_update(self, zeta: np.ndarray, delta_u: np.ndarray, s: np.ndarray,
@@ -381,7 +381,7 @@ class Dosmc:
                 ("d_hat", d_hat if d_hat is None else d)), law="dosmc")
         u_c = out[OUT_U_C]
         if code & STATE_UPDATED:
-            zeta_next = frozen(out[OUT_STATE])
+            zeta_next = out[OUT_STATE]
             new_state = _new_object(DosmcState)        # as common.record, without its kwargs
             new_state.__dict__["zeta"] = zeta_next
         else:

@@ -33,7 +33,7 @@ from ..errors import ConfigError, DimensionError
 from ..params import ParamSpec, parse_params
 from . import kernels as K
 from .common import (ControlOutput, Reference, Saturator, apply_saturate, as_vector, check_dt,
-                     check_state_dim, check_terms, control_output, frozen, pack_parameters,
+                     check_state_dim, check_terms, control_output, pack_parameters,
                      raise_status, record, saturation_box)
 
 PREFIX = "gc_pid."
@@ -110,7 +110,7 @@ class GcPid:
 
     def initial_state(self, n: int) -> GcPidState:
         check_state_dim("gc_pid.initial_state", n, self.n)
-        return GcPidState(frozen(np.zeros(self.n)))
+        return GcPidState(np.zeros(self.n))
 
     def step(self, state: GcPidState, *, dt: float, q, qd, reference: Reference, terms,
              d_hat=None) -> tuple[ControlOutput, GcPidState]:
@@ -144,7 +144,7 @@ class GcPid:
                 ("terms.Kq", terms.Kq if g.elastic_compensation else None)),
                 command="tau_c", law="gc_pid")
         u_c = out[K.OUT_U_C]
-        new_state = record(GcPidState, integral=frozen(out[K.OUT_STATE]))
+        new_state = record(GcPidState, integral=out[K.OUT_STATE])
         return control_output(out[K.OUT_TAU], out[K.OUT_U] if code & K.SATURATED else u_c, u_c,
                               out[K.OUT_DELTA_U], saturated,
                               {"e": out[K.OUT_E], "integral": xi}), new_state

@@ -38,7 +38,7 @@ from ..errors import ConfigError
 from ..params import ParamSpec, parse_params
 from . import kernels as K
 from .common import (ControlOutput, Reference, Saturator, apply_saturate, as_vector, check_dt,
-                     check_state_dim, check_terms, control_output, frozen, pack_parameters,
+                     check_state_dim, check_terms, control_output, pack_parameters,
                      raise_status, record, saturation_box)
 
 PREFIX = "ismc."
@@ -117,7 +117,7 @@ class Ismc:
 
     def initial_state(self, n: int) -> IsmcState:
         check_state_dim("ismc.initial_state", n, self.n)
-        return IsmcState(frozen(np.zeros(self.n)))
+        return IsmcState(np.zeros(self.n))
 
     def step(self, state: IsmcState, *, dt: float, q, qd, reference: Reference, terms,
              d_hat=None) -> tuple[ControlOutput, IsmcState]:
@@ -143,7 +143,7 @@ class Ismc:
                 ("q", q), ("qd", qd), *Reference.named(q_d, qd_d, qdd_d), ("terms.F", F)),
                 law="ismc")
         u_c = out[K.OUT_U_C]
-        new_state = record(IsmcState, integral=frozen(out[K.OUT_STATE]))
+        new_state = record(IsmcState, integral=out[K.OUT_STATE])
         return control_output(out[K.OUT_TAU], out[K.OUT_U] if code & K.SATURATED else u_c, u_c,
                               out[K.OUT_DELTA_U], saturated,
                               {"e": out[K.OUT_E], "s": out[K.OUT_S], "integral": xi}), new_state

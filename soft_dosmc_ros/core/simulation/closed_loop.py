@@ -398,6 +398,10 @@ def _kernel_arguments(setup: "_Setup", record_frames: bool):
     # of what a run costs outside the kernel, so kept by the reference for the next run)
     reference = scenario.reference.sampled(K, dt)
     F = K if record_frames else 0
+    # the kernel gets writable copies of the shared read-only samples (a few kB): numba
+    # compiles a law's kernel once per array flag, and the nodes pass writable arrays, so
+    # the fused loop links the very version of each law that the nodes use
+    ref_args = tuple(part.copy() for part in reference)
     shapes = {"q": (K, nc), "q_full": (K, n), "q_meas": (K, nc), "qd": (K, nc),
               "qd_est": (K, nc), "d": (K, nc), "d_hat": (K, nc), "u": (K, nc),
               "u_c": (K, nc), "tau": (K, nc), "pressure_cmd": (K, m),
@@ -408,7 +412,7 @@ def _kernel_arguments(setup: "_Setup", record_frames: bool):
     rec = {key: np.empty(shapes[key], dtype=bool if key in boolean else float)
            for key in _KERNEL_SERIES}
     args = (K, float(dt), float(setup.mocap.latency), setup.rng, mocap, estimator, control,
-            pressure, plant_args, state, reference,
+            pressure, plant_args, state, ref_args,
             tuple(rec[key] for key in _KERNEL_SERIES), bool(record_frames),
             bool(setup.ground_truth))
     return args, rec, reference
