@@ -58,11 +58,23 @@ def bend6(x, out):
     """``out[:] = [f1, f1', f1'', g1, g1', g1'']`` at ``x = theta^2 >= 0``, where
     ``f1 = (1 - cos r) / x`` and ``g1 = sin r / r`` (``r = sqrt x``), derivatives in ``x``."""
     if x < _X_SERIES:
-        for row in range(6):
-            acc = 0.0
-            for j in range(_N_TAYLOR - 1, -1, -1):
-                acc = acc * x + _TAYLOR[row, j]
-            out[row] = acc
+        # six Horner recurrences side by side, not one after the other: each is a chain of
+        # 15 dependent multiply-adds, so interleaved they overlap in the pipeline (the same
+        # operations in the same order per row, the same digits)
+        f0 = f1 = f2 = g0 = g1 = g2 = 0.0
+        for j in range(_N_TAYLOR - 1, -1, -1):
+            f0 = f0 * x + _TAYLOR[0, j]
+            f1 = f1 * x + _TAYLOR[1, j]
+            f2 = f2 * x + _TAYLOR[2, j]
+            g0 = g0 * x + _TAYLOR[3, j]
+            g1 = g1 * x + _TAYLOR[4, j]
+            g2 = g2 * x + _TAYLOR[5, j]
+        out[0] = f0
+        out[1] = f1
+        out[2] = f2
+        out[3] = g0
+        out[4] = g1
+        out[5] = g2
         return
     r = np.sqrt(x)
     s = np.sin(r)
