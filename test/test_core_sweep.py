@@ -290,6 +290,22 @@ def test_influence_ranks_the_parameter_that_moves_the_metric_first():
     assert [k for k, _ in ranked] == ["a", "b"] and ranked[0][1] > 0.9 > ranked[1][1]
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.sampled_from([-1.5, 0.0, 0.25, 2.0, 7.0, math.inf]) | st.floats(-1e6, 1e6),
+                max_size=40))
+def test_average_ranks_are_the_ranks_of_spearmans_rho(values):
+    """Ties (repeated values, several failed runs at inf) share the mean of their places,
+    as scipy.stats.rankdata ranks them; a NaN makes every rank NaN, as it does there."""
+    from scipy.stats import rankdata
+
+    ranks = stats.average_ranks(values)
+    assert ranks.shape == (len(values),)
+    np.testing.assert_array_equal(ranks, rankdata(values) if values else np.empty(0))
+    assert np.isnan(stats.average_ranks([1.0, math.nan, 2.0])).all()
+    if values:                                   # ranks sum to N (N + 1) / 2 whatever the ties
+        assert ranks.sum() == pytest.approx(len(values) * (len(values) + 1) / 2)
+
+
 def test_the_disturbance_amplitude_is_a_sweep_key_on_a_scenario_with_a_disturbance():
     """sim_plant_node.plant.disturbance_scale is not in the file but has a loader default
     (1), so a sweep may vary it; the scenario refuses it where there is no disturbance."""

@@ -93,21 +93,36 @@ def _rate(flags: Iterable[bool]) -> float | None:
     return float(np.mean(flags)) if flags else None
 
 
+def average_ranks(values: Sequence[float]) -> np.ndarray:
+    """Ranks 1..N of ``values``, ties sharing the mean of their places (the ranks of
+    Spearman's rho; ``scipy.stats.rankdata``'s default), all NaN if a value is NaN. In numpy:
+    importing ``scipy.stats`` costs a sweep about a second of its summary."""
+    x = np.asarray(values, dtype=float)
+    if np.isnan(x).any():
+        return np.full(x.shape, np.nan)
+    order = np.argsort(x, kind="mergesort")
+    xs = x[order]
+    starts = np.flatnonzero(np.r_[True, xs[1:] != xs[:-1]])      # first place of each value
+    ends = np.r_[starts[1:], len(xs)]
+    ranks = np.empty(len(xs))
+    ranks[order] = np.repeat(0.5 * (starts + ends + 1), ends - starts)
+    return ranks
+
+
 def influence(rows: Sequence[dict], keys: Sequence[str], controller: str,
               metric: str = "rmse") -> list[tuple[str, float]]:
     """The varied numeric keys ordered by how strongly they move ``controller``'s score on
     ``metric``: ``|Spearman rank correlation|`` over its runs (failures rank last), most
     influential first; a key that takes one value, or whose score is constant, gets 0."""
-    from scipy.stats import rankdata
     mine = [r for r in rows if r["controller"] == controller]
-    target = rankdata([score(r, metric) for r in mine])
+    target = average_ranks([score(r, metric) for r in mine])
     ranked = []
     for key in keys:
         values = [r.get(key) for r in mine]
         if not values or any(isinstance(v, bool) or not isinstance(v, (int, float))
                              for v in values):
             continue
-        x = rankdata(values)
+        x = average_ranks(values)
         if np.ptp(x) == 0 or np.ptp(target) == 0:
             rho = 0.0
         else:
