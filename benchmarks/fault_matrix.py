@@ -217,9 +217,16 @@ def _inject(case: Case, g: Graph, node: str, fault: str, settle_s: float, logs: 
     t0 = time.monotonic()
     os.killpg(pgid, signal.SIGSTOP)
     time.sleep(stop_s)
-    case.notes.append(f"stopped {time.monotonic() - t0:.3f} s")
+    # the SIGCONT's time read just before it: this process can be held up after the call
+    # (the GIL, a loaded host), and a later reading would make every tau the resumed node
+    # sends look older than it is (the stale count judges stamps against this time)
+    t_cont = time.monotonic()
+    case.notes.append(f"stopped {t_cont - t0:.3f} s")
     os.killpg(pgid, signal.SIGCONT)
-    case.t_cont = time.monotonic()
+    held_up = time.monotonic() - t_cont
+    if held_up > 0.01:
+        case.notes.append(f"SIGCONT call returned after {held_up * 1e3:.0f} ms")
+    case.t_cont = t_cont
     return t0
 
 
@@ -320,9 +327,16 @@ def _judge(case: Case, graph: str, node: str, fault: str, t0: float, probe: Topi
         # in time (shared-memory delivery notifies the readers one after the other, and the
         # SIGSTOP can fall in between: a test run here counted one, stamped 73 ms before the stop)
         stop_epoch = t0 + epoch_offset
-        stale = [cont_epoch - stamp for t, _, stamp, written in taus
-                 if t >= t_cont and written >= stop_epoch
-                 and stamp < cont_epoch - case.tau_age_s - stale_s]
+        stale_taus = [(t, cont_epoch - stamp) for t, _, stamp, written in taus
+                      if t >= t_cont and written >= stop_epoch
+                      and stamp < cont_epoch - case.tau_age_s - stale_s]
+        stale = [age for _, age in stale_taus]
+        if stale_taus:
+            # pressure_node's count of the ones it dropped, from a report that reached this
+            # probe a whole report period (1 s) after the last of them did: an older report
+            # would leave a dropped tau counted as applied (CI saw it once on a loaded host)
+            last = max(t for t, _ in stale_taus) + 1.1
+            wait_for(lambda: probe.stale_dropped_t > last, 6.0)
         with probe.lock:
             dropped = probe.stale_dropped or 0
         case.stale_after_resume = max(0, len(stale) - dropped)

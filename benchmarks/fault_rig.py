@@ -59,6 +59,7 @@ class TopicProbe:
         # it, epoch s)
         self.taus: list[tuple[float, float, float, float]] = []
         self.stale_dropped: Optional[int] = None          # pressure_node's stale_tau count
+        self.stale_dropped_t = float("-inf")               # monotonic receipt of that report
         self.driver_stale: Optional[int] = None           # the driver's stale rejects
         node = self.listener.node
         node.create_subscription(Float64MultiArray, "/soft_arm/pressure_command",
@@ -84,6 +85,7 @@ class TopicProbe:
                     if kv.key == "stale_tau":
                         with self.lock:
                             self.stale_dropped = int(kv.value)
+                            self.stale_dropped_t = time.monotonic()
             elif "vtem_driver_node" in status.name:
                 for kv in status.values:
                     if kv.key == "rejects.pressure_command.stale":
