@@ -92,3 +92,39 @@ def test_two_lanes_split_the_workload_without_losing_or_repeating_a_step():
     # the calls travel with their labels
     calls = dict(steps)
     assert all(call is calls[label] for lane in (0, 1) for label, call in lane_steps(steps, lane))
+
+
+ONE_VERSION = r'''
+import importlib
+from soft_dosmc_ros.cli import warmup
+from soft_dosmc_ros.core import jit
+from soft_dosmc_ros.core.simulation.closed_loop import run_closed_loop
+from soft_dosmc_ros.core.simulation.scenario import load_scenario
+
+warmup.import_core()
+scenario = load_scenario("config/paper_experiment.yaml")
+warmup._fused_dynamics(scenario)
+warmup._fused_kinematics(scenario)
+for law in ("dosmc", "gc_pid", "ismc"):
+    warmup._law_with_message_arrays(scenario, law)       # what the nodes pass
+for law in ("dosmc", "gc_pid", "ismc"):
+    run_closed_loop(scenario, law, duration_s=0.05, engine="kernel")
+for state in jit.kernel_states():
+    module, _, name = state.name.rpartition(".")
+    dispatcher = getattr(importlib.import_module(module), name)
+    if len(dispatcher.signatures) > 1:
+        print("SEVERAL", state.name, [str(s) for s in dispatcher.signatures])
+print("CHECKED")
+'''
+
+
+def test_the_nodes_path_and_the_fused_loop_share_one_version_of_every_kernel():
+    """The warm-up's steps for the fused loop and the laws on message arrays (what the nodes
+    pass), then the fused loop itself: every kernel they reach ends with one compiled
+    version. A literal argument between kernels (``True``, ``0``) or a read-only array where
+    the other caller passes a writable one would add a version (compiled again, cold), and
+    the fused loop's lane would no longer load what the other lane compiled for it."""
+    done = subprocess.run([sys.executable, "-c", ONE_VERSION], capture_output=True, text=True,
+                          cwd=str(REPO), timeout=900)
+    assert done.returncode == 0 and "CHECKED" in done.stdout, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "SEVERAL" not in done.stdout, done.stdout

@@ -26,8 +26,9 @@ control laws and the velocity estimators (on terms of the model's types, not eva
 then, once this process has cached the dynamics, the fused loop, which links all of them and
 so loads them from the cache instead of compiling them a second time. The laws get the same
 array types from the nodes, the fused loop and this warm-up (writable arrays), so each law
-kernel compiles once. A final pass in this process then runs the whole workload once more (loading everything, compiling whatever a lane missed) and writes the
-report; so the result does not depend on how the lanes raced, only the wall time does.
+kernel compiles once. A final pass in this process then runs the whole workload once more
+(loading everything, compiling whatever a lane missed) and writes the report; so the result
+does not depend on how the lanes raced, only the wall time does.
 
 Run it after installing or changing the core, before starting many processes at once
 (``scripts/test.sh`` and ``scripts/main_job.sh`` do): otherwise each process compiles the
