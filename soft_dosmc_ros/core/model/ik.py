@@ -18,7 +18,7 @@ import numpy as np
 
 from ..jit import kernel
 from ..linalg import cholesky_solve
-from .pcc import local_jets
+from .pcc import JET_DL, JET_L, JET_ROWS, local_jets
 
 #: Weight of the rotation entries in the misfit (each off-manifold rotation error counts twice
 #: among the nine entries of R).
@@ -72,10 +72,7 @@ def segment_ik(rel, L0, d, k, iterations, hint, has_hint, q):
         chord = np.sqrt(rel[0, 3] ** 2 + rel[1, 3] ** 2 + rel[2, 3] ** 2)
         chord_ratio = half / abs(np.sin(half)) if half > 1e-8 else 1.0 + half * half / 6.0
         q[2] = chord * chord_ratio - L0
-    L = np.empty((3, 4))
-    dL = np.empty((3, 3, 4))
-    H = np.empty((3, 3, 3, 4))
-    fx = np.empty(6)
+    J = np.empty((JET_ROWS, 3, 4))             # the tip's jets (pcc.JET_*)
     r = np.empty(12)
     Jr = np.empty((k, 12))
     JJ = np.empty((k, k))
@@ -86,18 +83,18 @@ def segment_ik(rel, L0, d, k, iterations, hint, has_hint, q):
     wr = ROTATION_WEIGHT
     steps = max(iterations, 0)
     for step in range(steps + 1):
-        local_jets(q[0], q[1], q[2] if k == 3 else 0.0, 1.0, L0, d, k, L, dL, H, fx, 0)
+        local_jets(q[0], q[1], q[2] if k == 3 else 0.0, 1.0, L0, d, k, J, 0, 0)
         for e in range(3):
-            r[e] = (L[e, 3] - rel[e, 3]) * wp
+            r[e] = (J[JET_L, e, 3] - rel[e, 3]) * wp
         for e in range(9):
-            r[3 + e] = (L[e // 3, e % 3] - rel[e // 3, e % 3]) * wr
+            r[3 + e] = (J[JET_L, e // 3, e % 3] - rel[e // 3, e % 3]) * wr
         if step == steps:
             break
         for j in range(k):
             for e in range(3):
-                Jr[j, e] = dL[j, e, 3] * wp
+                Jr[j, e] = J[JET_DL + j, e, 3] * wp
             for e in range(9):
-                Jr[j, 3 + e] = dL[j, e // 3, e % 3] * wr
+                Jr[j, 3 + e] = J[JET_DL + j, e // 3, e % 3] * wr
         for j in range(k):
             acc = 0.0
             for e in range(12):

@@ -28,78 +28,119 @@ import numpy as np
 
 from ..jit import kernel, prange
 from ..linalg import cholesky_solve
-from .pcc import local_jets
+from .pcc import JET_DL, JET_H, JET_L, JET_ROWS, local_jets
+
+
+# The chain's matrices are rows of one stack ``M (rows, 3, 4)`` (see :func:`_chain`) and the
+# helpers below take row indices. Each reads a row's inputs into registers before it writes
+# the row: written through a possibly aliasing output, the compiled product reloaded its
+# inputs for every entry (the model evaluation was about 8 % slower, the same digits).
+
+@kernel(inline=True)
+def _row_product(M, a, b, hom, r, c0):
+    """Row ``r`` of ``M[a] M[b]`` for (3, 4) tops of 4x4 matrices, ``(v0, v1, v2, v3)``,
+    columns ``c0..3`` only (the others 0); ``hom`` is ``M[b]``'s bottom-right entry (1 for a
+    transform, 0 for a derivative)."""
+    a0 = M[a, r, 0]
+    a1 = M[a, r, 1]
+    a2 = M[a, r, 2]
+    v3 = a0 * M[b, 0, 3] + a1 * M[b, 1, 3] + a2 * M[b, 2, 3]
+    if hom != 0.0:
+        v3 += M[a, r, 3] * hom
+    v0 = v1 = v2 = 0.0
+    if c0 == 0:
+        v0 = a0 * M[b, 0, 0] + a1 * M[b, 1, 0] + a2 * M[b, 2, 0]
+        v1 = a0 * M[b, 0, 1] + a1 * M[b, 1, 1] + a2 * M[b, 2, 1]
+        v2 = a0 * M[b, 0, 2] + a1 * M[b, 1, 2] + a2 * M[b, 2, 2]
+    return v0, v1, v2, v3
 
 
 @kernel(inline=True)
-def _compose(A, B, hom, out, c0):
-    """``out = A B`` for (3, 4) tops of 4x4 matrices, columns ``c0..3`` only; ``hom`` is B's
-    bottom-right entry (1 for a transform, 0 for a derivative). ``out`` must not alias ``A``
-    or ``B``."""
+def _compose(M, a, b, hom, o, c0):
+    """``M[o] = M[a] M[b]``, columns ``c0..3`` (see :func:`_row_product`); ``o`` is neither
+    ``a`` nor ``b``."""
+    for r in range(3):
+        v0, v1, v2, v3 = _row_product(M, a, b, hom, r, c0)
+        if c0 == 0:
+            M[o, r, 0] = v0
+            M[o, r, 1] = v1
+            M[o, r, 2] = v2
+        M[o, r, 3] = v3
+
+
+@kernel(inline=True)
+def _compose_add(M, a, b, hom, scale, o, c0):
+    """``M[o] += scale * M[a] M[b]`` (see :func:`_compose`)."""
+    for r in range(3):
+        v0, v1, v2, v3 = _row_product(M, a, b, hom, r, c0)
+        if c0 == 0:
+            M[o, r, 0] += scale * v0
+            M[o, r, 1] += scale * v1
+            M[o, r, 2] += scale * v2
+        M[o, r, 3] += scale * v3
+
+
+@kernel(inline=True)
+def _zero(M, o, c0):
+    """``M[o] = 0``, columns ``c0..3``."""
     for r in range(3):
         for c in range(c0, 4):
-            acc = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
-            if c == 3 and hom != 0.0:
-                acc += A[r, 3] * hom
-            out[r, c] = acc
+            M[o, r, c] = 0.0
 
 
 @kernel(inline=True)
-def _compose_add(A, B, hom, scale, out, c0):
-    """``out += scale * A B`` (see :func:`_compose`)."""
+def _copy(M, x, o, c0):
+    """``M[o] = M[x]``, columns ``c0..3``."""
     for r in range(3):
         for c in range(c0, 4):
-            acc = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
-            if c == 3 and hom != 0.0:
-                acc += A[r, 3] * hom
-            out[r, c] += scale * acc
+            M[o, r, c] = M[x, r, c]
 
 
 @kernel(inline=True)
-def _zero(out, c0):
-    """``out = 0`` for a (3, 4) matrix, columns ``c0..3``."""
+def _local_rates(M, qd, start, k, dL, H, Hq, Ld, Ldd, c0):
+    """Rates of the local transform along ``qd`` (its own coordinates ``start .. start+k-1``),
+    columns ``c0..3``: ``M[Hq + j] = sum_m qd_m M[H + 3 j + m]`` (the rate of ``dL_j``),
+    ``M[Ld] = sum_j qd_j M[dL + j]``, ``M[Ldd] = sum_j qd_j M[Hq + j]``. Summed entry by
+    entry from zero in registers, in the order of a zeroed matrix summed into (which
+    compiled to a ``memset`` call per matrix)."""
     for r in range(3):
         for c in range(c0, 4):
-            out[r, c] = 0.0
+            ld = 0.0
+            ldd = 0.0
+            for j in range(k):
+                hq = 0.0
+                for m in range(k):
+                    hq += qd[start + m] * M[H + 3 * j + m, r, c]
+                M[Hq + j, r, c] = hq
+                v = qd[start + j]
+                ld += v * M[dL + j, r, c]
+                ldd += v * hq
+            M[Ld, r, c] = ld
+            M[Ldd, r, c] = ldd
 
 
 @kernel(inline=True)
-def _copy(X, out, c0):
-    """``out = X`` for (3, 4) matrices, columns ``c0..3``."""
-    for r in range(3):
-        for c in range(c0, 4):
-            out[r, c] = X[r, c]
-
-
-@kernel(inline=True)
-def _axpy(a, X, out, c0):
-    """``out += a X`` for (3, 4) matrices, columns ``c0..3``, without a temporary."""
-    for r in range(3):
-        for c in range(c0, 4):
-            out[r, c] += a * X[r, c]
-
-
-@kernel(inline=True)
-def _add_node_terms(wn, rot, gravity, dTn, Tddn, top, B, Cqd, G):
+def _add_node_terms(w, i, node, rot, gravity, M, dT0, tdd, top, B, Cqd, G):
     """``B += sum w J^T J``, ``C qd += sum w J^T acc``, ``G -= w_t J_t^T g`` of one node, from
-    its partials ``dTn (>= top, 3, 4)`` and acceleration ``Tddn (3, 4)``; ``wn (3,)`` the
+    its partials ``M[dT0 + j]`` (``j < top``) and acceleration ``M[tdd]``; ``w[i, node]`` the
     node's weights (``R e_x, R e_y, t``). Only the upper triangle of ``B`` is written."""
     for ci in range(3):
         if ci < 2 and rot == 0:
             continue
         c = 3 if ci == 2 else ci
-        wt = wn[ci]
+        wt = w[i, node, ci]
         if wt == 0.0:
             continue
         for j in range(top):
-            Jj0 = dTn[j, 0, c]
-            Jj1 = dTn[j, 1, c]
-            Jj2 = dTn[j, 2, c]
-            Cqd[j] += wt * (Jj0 * Tddn[0, c] + Jj1 * Tddn[1, c] + Jj2 * Tddn[2, c])
+            Jj0 = M[dT0 + j, 0, c]
+            Jj1 = M[dT0 + j, 1, c]
+            Jj2 = M[dT0 + j, 2, c]
+            Cqd[j] += wt * (Jj0 * M[tdd, 0, c] + Jj1 * M[tdd, 1, c] + Jj2 * M[tdd, 2, c])
             if ci == 2:
                 G[j] -= wt * (Jj0 * gravity[0] + Jj1 * gravity[1] + Jj2 * gravity[2])
             for m in range(j, top):
-                B[j, m] += wt * (Jj0 * dTn[m, 0, c] + Jj1 * dTn[m, 1, c] + Jj2 * dTn[m, 2, c])
+                B[j, m] += wt * (Jj0 * M[dT0 + m, 0, c] + Jj1 * M[dT0 + m, 1, c]
+                                 + Jj2 * M[dT0 + m, 2, c])
 
 
 @kernel
@@ -117,41 +158,36 @@ def node_jets(params, q, qd, T, dT, Tdd, dTd):
     compiles a kernel once per literal argument, so ``True`` from one caller and ``False``
     from another would compile this kernel and the whole chain walk twice more (about 8 s
     each, cold)."""
-    ws, H, fx = chain_work(q.shape[0])
     _chain(params, q, qd, True, dTd.shape[0] > 0, T, dT, Tdd, dTd, np.empty((0, 0)),
-           np.empty(0), np.empty(0), ws, H, fx)
+           np.empty(0), np.empty(0), chain_work(q.shape[0]))
 
 
 @kernel
-def _chain(params, q, qd, store, want_jd, T, dT, Tdd, dTd, B, Cqd, G, ws, H, fx):
+def _chain(params, q, qd, store, want_jd, T, dT, Tdd, dTd, B, Cqd, G, M):
     """The chain walk of :func:`node_jets` (``store``: write the node arrays) or of
     :func:`dynamics` (not ``store``: add each node's terms to ``B`` (upper triangle),
-    ``C qd``, ``G``, which the caller zeroed, and keep no node arrays). ``ws, H, fx``: the
-    scratch of :func:`chain_work`, whose contents on entry do not matter."""
+    ``C qd``, ``G``, which the caller zeroed, and keep no node arrays). ``M``: the stack of
+    :func:`chain_work`, whose contents on entry do not matter."""
     seg_int, seg_f, sigma, w, gravity, K, D, rot = params
     S = seg_int.shape[0]
     Q = sigma.shape[0]
     n = q.shape[0]
-    # the prefix: the previous tip X, its partials, rates and the rates of its partials;
-    # the scratch is rows of ``ws (>= 8 + 4 n + 6, 3, 4)`` (see :func:`chain_work`)
-    X = ws[0]
-    Xd = ws[1]
-    Xdd = ws[2]
-    L = ws[3]
-    Ld = ws[4]
-    Ldd = ws[5]
-    Tn = ws[6]
-    Tddn = ws[7]
-    o = 8
-    dX = ws[o:o + n]
-    dXd = ws[o + n:o + 2 * n]
-    dTn = ws[o + 2 * n:o + 3 * n]
-    dTdn = ws[o + 3 * n:o + 4 * n]
-    o += 4 * n
-    dL = ws[o:o + 3]
-    Hq = ws[o + 3:o + 6]
-    _zero(X, 0)
-    X[0, 0] = X[1, 1] = X[2, 2] = 1.0
+    # rows of the stack: the prefix X (the previous tip), its rates, the local transform's
+    # rates, the node's transform and acceleration, then n rows each of the prefix's
+    # partials and their rates and of the node's partials and their rates, the local
+    # partials' rates Hq_j, and the local jets (pcc.JET_*: L, dL_j, H_jm)
+    X, Xd, Xdd, Ld, Ldd, Tn, Tddn = 0, 1, 2, 3, 4, 5, 6
+    dX = 7
+    dXd = dX + n
+    dTn = dXd + n
+    dTdn = dTn + n
+    Hq = dTdn + n
+    jets = Hq + 3
+    L = jets + JET_L
+    dL = jets + JET_DL
+    H = jets + JET_H
+    _zero(M, X, 0)
+    M[X, 0, 0] = M[X, 1, 1] = M[X, 2, 2] = 1.0
     if store:
         dT[:] = 0.0
         if want_jd:
@@ -173,71 +209,62 @@ def _chain(params, q, qd, store, want_jd, T, dT, Tdd, dTd, B, Cqd, G, ws, H, fx)
             # a node needs only its tracked columns (the position alone for line masses); the
             # tip, which becomes the next prefix, needs the whole transform
             c0 = 0 if (tip or rot != 0 or want_jd) else 3
-            local_jets(dx, dy, dl, s, L0, d, k, L, dL, H, fx, c0)
-            # rates of the local transform along qd (own coordinates)
-            _zero(Ld, c0)
-            _zero(Ldd, c0)
-            for j in range(k):
-                v = qd[start + j]
-                _zero(Hq[j], c0)
-                for m in range(k):
-                    _axpy(qd[start + m], H[j, m], Hq[j], c0)
-                _axpy(v, dL[j], Ld, c0)
-                _axpy(v, Hq[j], Ldd, c0)
+            local_jets(dx, dy, dl, s, L0, d, k, M, jets, c0)
+            _local_rates(M, qd, start, k, dL, H, Hq, Ld, Ldd, c0)
             if i == 0:                 # the prefix is the base: X = I, Xd = Xdd = 0, no dX
-                _copy(L, Tn, c0)
+                _copy(M, L, Tn, c0)
                 for j in range(k):
-                    _copy(dL[j], dTn[j], c0)
-                _copy(Ldd, Tddn, c0)
+                    _copy(M, dL + j, dTn + j, c0)
+                _copy(M, Ldd, Tddn, c0)
                 if want_jd:
                     for j in range(k):
-                        _copy(Hq[j], dTdn[j], c0)
+                        _copy(M, Hq + j, dTdn + j, c0)
             else:
-                _compose(X, L, 1.0, Tn, c0)
+                _compose(M, X, L, 1.0, Tn, c0)
                 for j in range(p):
-                    _compose(dX[j], L, 1.0, dTn[j], c0)
+                    _compose(M, dX + j, L, 1.0, dTn + j, c0)
                 for j in range(k):
-                    _compose(X, dL[j], 0.0, dTn[start + j], c0)
-                _compose(Xdd, L, 1.0, Tddn, c0)
-                _compose_add(Xd, Ld, 0.0, 2.0, Tddn, c0)
-                _compose_add(X, Ldd, 0.0, 1.0, Tddn, c0)
+                    _compose(M, X, dL + j, 0.0, dTn + start + j, c0)
+                _compose(M, Xdd, L, 1.0, Tddn, c0)
+                _compose_add(M, Xd, Ld, 0.0, 2.0, Tddn, c0)
+                _compose_add(M, X, Ldd, 0.0, 1.0, Tddn, c0)
             if want_jd and i > 0:      # rates of the partials: only for C itself
                 for j in range(p):
-                    _compose(dXd[j], L, 1.0, dTdn[j], c0)
-                    _compose_add(dX[j], Ld, 0.0, 1.0, dTdn[j], c0)
+                    _compose(M, dXd + j, L, 1.0, dTdn + j, c0)
+                    _compose_add(M, dX + j, Ld, 0.0, 1.0, dTdn + j, c0)
                 for j in range(k):
-                    _compose(Xd, dL[j], 0.0, dTdn[start + j], c0)
-                    _compose_add(X, Hq[j], 0.0, 1.0, dTdn[start + j], c0)
+                    _compose(M, Xd, dL + j, 0.0, dTdn + start + j, c0)
+                    _compose_add(M, X, Hq + j, 0.0, 1.0, dTdn + start + j, c0)
             if not tip and not store:
-                _add_node_terms(w[i, node], rot, gravity, dTn, Tddn, top, B, Cqd, G)
+                _add_node_terms(w, i, node, rot, gravity, M, dTn, Tddn, top, B, Cqd, G)
             elif not tip:
                 g = i * Q + node
                 for r in range(3):
                     for c in range(c0, 4):
-                        T[g, r, c] = Tn[r, c]
-                        Tdd[g, r, c] = Tddn[r, c]
+                        T[g, r, c] = M[Tn, r, c]
+                        Tdd[g, r, c] = M[Tddn, r, c]
                         for j in range(top):
-                            dT[j, g, r, c] = dTn[j, r, c]
+                            dT[j, g, r, c] = M[dTn + j, r, c]
                         if want_jd:
                             for j in range(top):
-                                dTd[j, g, r, c] = dTdn[j, r, c]
+                                dTd[j, g, r, c] = M[dTdn + j, r, c]
         if not last:                  # the tip becomes the next segment's prefix
             # Xd = d/dt (X L) = Xd L + X Ld, from the old prefix before it changes; Ldd is
             # free now and takes the new Xd
             if i == 0:
-                _copy(Ld, Ldd, 0)
+                _copy(M, Ld, Ldd, 0)
             else:
-                _compose(Xd, L, 1.0, Ldd, 0)
-                _compose_add(X, Ld, 0.0, 1.0, Ldd, 0)
+                _compose(M, Xd, L, 1.0, Ldd, 0)
+                _compose_add(M, X, Ld, 0.0, 1.0, Ldd, 0)
             for r in range(3):
                 for c in range(4):
-                    Xd[r, c] = Ldd[r, c]
-                    X[r, c] = Tn[r, c]
-                    Xdd[r, c] = Tddn[r, c]
+                    M[Xd, r, c] = M[Ldd, r, c]
+                    M[X, r, c] = M[Tn, r, c]
+                    M[Xdd, r, c] = M[Tddn, r, c]
                     for j in range(top):
-                        dX[j, r, c] = dTn[j, r, c]
+                        M[dX + j, r, c] = M[dTn + j, r, c]
                         if want_jd:
-                            dXd[j, r, c] = dTdn[j, r, c]
+                            M[dXd + j, r, c] = M[dTdn + j, r, c]
 
 
 @kernel
@@ -249,17 +276,18 @@ def _scratch(params, n):
 
 @kernel
 def chain_work(n):
-    """Scratch of one chain walk of ``n`` coordinates ``(ws, H, fx)``: allocated once by a
-    caller that evaluates the model many times (:func:`model_work`), else per call."""
-    return np.zeros((14 + 4 * n, 3, 4)), np.zeros((3, 3, 3, 4)), np.zeros(6)
+    """The stack of one chain walk of ``n`` coordinates (rows of (3, 4) matrices, see
+    :func:`_chain`): allocated once by a caller that evaluates the model many times
+    (:func:`model_work`), else per call."""
+    return np.zeros((10 + 4 * n + JET_ROWS, 3, 4))
 
 
 @kernel
 def model_work(n):
     """Scratch of :func:`dynamics_in`, :func:`terms_in` and :func:`accelerations_in` for
-    ``n`` coordinates: ``(ws, H, fx, B, Cqd, G, rhs, L)``; reusable from call to call."""
-    ws, H, fx = chain_work(n)
-    return (ws, H, fx, np.empty((n, n)), np.empty(n), np.empty(n), np.empty(n),
+    ``n`` coordinates: ``(stack, B, Cqd, G, rhs, L, no nodes, no partials)``; reusable from
+    call to call."""
+    return (chain_work(n), np.empty((n, n)), np.empty(n), np.empty(n), np.empty(n),
             np.empty((n, n)), np.empty((0, 3, 4)), np.empty((0, 0, 3, 4)))
 
 
@@ -276,9 +304,8 @@ def dynamics_in(params, q, qd, B, Cqd, G, work):
     B[:] = 0.0
     Cqd[:] = 0.0
     G[:] = 0.0
-    ws, H, fx = work[0], work[1], work[2]
-    nodes, partials = work[8], work[9]
-    _chain(params, q, qd, False, False, nodes, partials, nodes, partials, B, Cqd, G, ws, H, fx)
+    nodes, partials = work[6], work[7]
+    _chain(params, q, qd, False, False, nodes, partials, nodes, partials, B, Cqd, G, work[0])
     n = B.shape[0]
     for j in range(n):
         for m in range(j + 1, n):
@@ -300,12 +327,12 @@ def terms_in(params, q, qd, B, Cqd, G, Kq, Dqd, F, work):
     D = params[6]
     dynamics_in(params, q, qd, B, Cqd, G, work)
     n = q.shape[0]
-    h = work[6]
+    h = work[4]
     for j in range(n):
         Kq[j] = K[j] * q[j]
         Dqd[j] = D[j] * qd[j]
         h[j] = -(Cqd[j] + G[j] + Kq[j] + Dqd[j])
-    return cholesky_solve(B, h, F, work[7])
+    return cholesky_solve(B, h, F, work[5])
 
 
 @kernel
@@ -322,11 +349,11 @@ def accelerations_in(params, q, qd, tau_q, qdd, work):
     K = params[5]
     D = params[6]
     n = q.shape[0]
-    B, Cqd, G, rhs = work[3], work[4], work[5], work[6]
+    B, Cqd, G, rhs = work[1], work[2], work[3], work[4]
     dynamics_in(params, q, qd, B, Cqd, G, work)
     for j in range(n):
         rhs[j] = tau_q[j] - Cqd[j] - G[j] - K[j] * q[j] - D[j] * qd[j]
-    return cholesky_solve(B, rhs, qdd, work[7])
+    return cholesky_solve(B, rhs, qdd, work[5])
 
 
 @kernel(parallel=True)
@@ -406,29 +433,27 @@ def frames(params, q, sigma_out, out):
     tip frames (forward kinematics)."""
     seg_int, seg_f = params[0], params[1]
     S = seg_int.shape[0]
-    L = np.empty((3, 4))
-    dL = np.empty((3, 3, 4))
-    H = np.empty((3, 3, 3, 4))
-    fx = np.empty(6)
-    X = np.empty((3, 4))
-    Xn = np.empty((3, 4))
-    Tn = np.empty((3, 4))
+    # the stack: the local jets (pcc.JET_*), then the prefix X, the next prefix and a node
+    X, Xn, Tn = JET_ROWS, JET_ROWS + 1, JET_ROWS + 2
+    M = np.empty((JET_ROWS + 3, 3, 4))
     for s in range(q.shape[0]):
-        X[:] = 0.0
-        X[0, 0] = X[1, 1] = X[2, 2] = 1.0
+        _zero(M, X, 0)
+        M[X, 0, 0] = M[X, 1, 1] = M[X, 2, 2] = 1.0
         for i in range(S):
             start = seg_int[i, 0]
             k = seg_int[i, 1]
             dl = q[s, start + 2] if k == 3 else 0.0
             for m in range(sigma_out.shape[0]):
                 local_jets(q[s, start], q[s, start + 1], dl, sigma_out[m], seg_f[i, 0],
-                           seg_f[i, 1], k, L, dL, H, fx, 0)
-                _compose(X, L, 1.0, Tn, 0)
-                out[s, i, m, :3, :] = Tn
+                           seg_f[i, 1], k, M, 0, 0)
+                _compose(M, X, JET_L, 1.0, Tn, 0)
+                for r in range(3):
+                    for c in range(4):
+                        out[s, i, m, r, c] = M[Tn, r, c]
                 out[s, i, m, 3, :3] = 0.0
                 out[s, i, m, 3, 3] = 1.0
             if i < S - 1:
                 local_jets(q[s, start], q[s, start + 1], dl, 1.0, seg_f[i, 0], seg_f[i, 1], k,
-                           L, dL, H, fx, 0)
-                _compose(X, L, 1.0, Xn, 0)
-                X[:] = Xn
+                           M, 0, 0)
+                _compose(M, X, JET_L, 1.0, Xn, 0)
+                _copy(M, Xn, X, 0)

@@ -54,9 +54,10 @@ _TAYLOR = _taylor_table()
 
 
 @kernel
-def bend6(x, out):
-    """``out[:] = [f1, f1', f1'', g1, g1', g1'']`` at ``x = theta^2 >= 0``, where
-    ``f1 = (1 - cos r) / x`` and ``g1 = sin r / r`` (``r = sqrt x``), derivatives in ``x``."""
+def bend6(x):
+    """``(f1, f1', f1'', g1, g1', g1'')`` at ``x = theta^2 >= 0``, where
+    ``f1 = (1 - cos r) / x`` and ``g1 = sin r / r`` (``r = sqrt x``), derivatives in ``x``.
+    A tuple, not an output array: no array passes between this and :func:`local_jets`."""
     if x < _X_SERIES:
         # six Horner recurrences side by side, not one after the other: each is a chain of
         # 15 dependent multiply-adds, so interleaved they overlap in the pipeline (the same
@@ -69,13 +70,7 @@ def bend6(x, out):
             g0 = g0 * x + _TAYLOR[3, j]
             g1 = g1 * x + _TAYLOR[4, j]
             g2 = g2 * x + _TAYLOR[5, j]
-        out[0] = f0
-        out[1] = f1
-        out[2] = f2
-        out[3] = g0
-        out[4] = g1
-        out[5] = g2
-        return
+        return f0, f1, f2, g0, g1, g2
     r = np.sqrt(x)
     s = np.sin(r)
     c = np.cos(r)
@@ -84,12 +79,7 @@ def bend6(x, out):
     f1 = (1.0 - c) / x
     g1p = (c - g1) * inv2x
     f1p = (g1 - 2.0 * f1) * inv2x
-    out[0] = f1
-    out[1] = f1p
-    out[2] = (g1p - 4.0 * f1p) * inv2x
-    out[3] = g1
-    out[4] = g1p
-    out[5] = (-0.5 * g1 - 3.0 * g1p) * inv2x
+    return f1, f1p, (g1p - 4.0 * f1p) * inv2x, g1, g1p, (-0.5 * g1 - 3.0 * g1p) * inv2x
 
 
 @kernel
@@ -103,24 +93,34 @@ def _jmul(p0, p1, p2, p3, p4, p5, q0, q1, q2, q3, q4, q5):
             p5 * q0 + 2.0 * p2 * q2 + p0 * q5)
 
 
+#: layout of the stack of (3, 4) matrices that :func:`local_jets` writes from its row ``j0``:
+#: the transform ``L``, the first partials ``dL_j`` and the second partials ``H_jm``
+JET_L = 0
+JET_DL = 1           #: ``dL_j`` at row ``j0 + JET_DL + j``, ``j < 3``
+JET_H = 4            #: ``H_jm`` at row ``j0 + JET_H + 3 j + m``
+JET_ROWS = 13
+
+
 @kernel
-def local_jets(dx, dy, dl, sigma, length, d, k, L, dL, H, fx, c0):
+def local_jets(dx, dy, dl, sigma, length, d, k, J, j0, c0):
     """Transform of the point at arc fraction ``sigma`` and its partials in the coordinates.
 
-    ``k`` is 2 (inextensible: ``dl`` ignored) or 3. Writes ``L (3, 4)``, ``dL (k', 3, 4)`` the
-    first partials in ``(Dx, Dy[, dL])`` and ``H (k', k', 3, 4)`` the second partials
-    (``k' >= k``; only ``[:k]`` is written), in columns ``c0..3``: ``c0 = 0`` for the whole
-    transform, ``3`` for the position alone. ``fx`` is scratch of length 6.
+    ``k`` is 2 (inextensible: ``dl`` ignored) or 3. Writes, into the stack ``J (>= j0 + 13,
+    3, 4)`` from row ``j0`` (layout ``JET_*``), ``L`` the transform, ``dL_j`` its first
+    partials in ``(Dx, Dy[, dL])`` and ``H_jm`` the second partials (only ``j, m < k``), in
+    columns ``c0..3``: ``c0 = 0`` for the whole transform, ``3`` for the position alone. The
+    chain walk (``kernels._chain``) keeps all its matrices in one such stack and addresses
+    them by row.
     """
     a = sigma * dx
     b = sigma * dy
     ell = sigma * (length + (dl if k == 3 else 0.0))
     u = a * a + b * b
     d2 = d * d
-    bend6(u / d2, fx)
+    fx0, fx1, fx2, fx3, fx4, fx5 = bend6(u / d2)
     # F(u), G(u) and their u-derivatives from the functions of x = u / d^2
-    F0, F1, F2 = -fx[0] / d2, -fx[1] / (d2 * d2), -fx[2] / (d2 * d2 * d2)
-    G0, G1, G2 = fx[3] / d, fx[4] / (d2 * d), fx[5] / (d2 * d2 * d)
+    F0, F1, F2 = -fx0 / d2, -fx1 / (d2 * d2), -fx2 / (d2 * d2 * d2)
+    G0, G1, G2 = fx3 / d, fx4 / (d2 * d), fx5 / (d2 * d2 * d)
     # jets in (a, b) of F(u(a, b)), G(u(a, b)): d/da Phi(u) = 2 a Phi'(u)
     jF = (F0, 2.0 * a * F1, 2.0 * b * F1, 2.0 * F1 + 4.0 * a * a * F2, 4.0 * a * b * F2,
           2.0 * F1 + 4.0 * b * b * F2)
@@ -136,6 +136,9 @@ def local_jets(dx, dy, dl, sigma, length, d, k, L, dL, H, fx, c0):
     aaF = _jmul(*ma, *aF)
     abF = _jmul(*mb, *aF)
     bbF = _jmul(*mb, *bF)
+    iL = j0 + JET_L
+    iD = j0 + JET_DL
+    iH = j0 + JET_H
     # rotation entries: (row, col, jet, sign, constant); the l-derivatives vanish
     s2 = sigma * sigma
     for e in range(9 if c0 == 0 else 0):
@@ -165,17 +168,17 @@ def local_jets(dx, dy, dl, sigma, length, d, k, L, dL, H, fx, c0):
             jet = (aaF[0] + bbF[0], aaF[1] + bbF[1], aaF[2] + bbF[2], aaF[3] + bbF[3],
                    aaF[4] + bbF[4], aaF[5] + bbF[5])
             const = 1.0
-        L[r, c] = const + sign * jet[0]
-        dL[0, r, c] = sigma * sign * jet[1]
-        dL[1, r, c] = sigma * sign * jet[2]
-        H[0, 0, r, c] = s2 * sign * jet[3]
-        H[0, 1, r, c] = H[1, 0, r, c] = s2 * sign * jet[4]
-        H[1, 1, r, c] = s2 * sign * jet[5]
+        J[iL, r, c] = const + sign * jet[0]
+        J[iD, r, c] = sigma * sign * jet[1]
+        J[iD + 1, r, c] = sigma * sign * jet[2]
+        J[iH, r, c] = s2 * sign * jet[3]
+        J[iH + 1, r, c] = J[iH + 3, r, c] = s2 * sign * jet[4]
+        J[iH + 4, r, c] = s2 * sign * jet[5]
         if k == 3:
-            dL[2, r, c] = 0.0
-            H[0, 2, r, c] = H[2, 0, r, c] = 0.0
-            H[1, 2, r, c] = H[2, 1, r, c] = 0.0
-            H[2, 2, r, c] = 0.0
+            J[iD + 2, r, c] = 0.0
+            J[iH + 2, r, c] = J[iH + 6, r, c] = 0.0
+            J[iH + 5, r, c] = J[iH + 7, r, c] = 0.0
+            J[iH + 8, r, c] = 0.0
     # translation t = d l [-a F, -b F, G]: linear in l
     dell = d * ell
     for r in range(3):
@@ -188,35 +191,36 @@ def local_jets(dx, dy, dl, sigma, length, d, k, L, dL, H, fx, c0):
         else:
             jet = jG
             sign = 1.0
-        L[r, 3] = dell * sign * jet[0]
-        dL[0, r, 3] = sigma * dell * sign * jet[1]
-        dL[1, r, 3] = sigma * dell * sign * jet[2]
-        H[0, 0, r, 3] = s2 * dell * sign * jet[3]
-        H[0, 1, r, 3] = H[1, 0, r, 3] = s2 * dell * sign * jet[4]
-        H[1, 1, r, 3] = s2 * dell * sign * jet[5]
+        J[iL, r, 3] = dell * sign * jet[0]
+        J[iD, r, 3] = sigma * dell * sign * jet[1]
+        J[iD + 1, r, 3] = sigma * dell * sign * jet[2]
+        J[iH, r, 3] = s2 * dell * sign * jet[3]
+        J[iH + 1, r, 3] = J[iH + 3, r, 3] = s2 * dell * sign * jet[4]
+        J[iH + 4, r, 3] = s2 * dell * sign * jet[5]
         if k == 3:
             # d/d(dL) = sigma d/dl, and d/dl (d l P) = d P
-            dL[2, r, 3] = sigma * d * sign * jet[0]
-            H[0, 2, r, 3] = H[2, 0, r, 3] = s2 * d * sign * jet[1]
-            H[1, 2, r, 3] = H[2, 1, r, 3] = s2 * d * sign * jet[2]
-            H[2, 2, r, 3] = 0.0
+            J[iD + 2, r, 3] = sigma * d * sign * jet[0]
+            J[iH + 2, r, 3] = J[iH + 6, r, 3] = s2 * d * sign * jet[1]
+            J[iH + 5, r, 3] = J[iH + 7, r, 3] = s2 * d * sign * jet[2]
+            J[iH + 8, r, 3] = 0.0
 
 
 @kernel
 def _bend_many(x, out):
     for i in range(x.shape[0]):
-        bend6(x[i], out[:, i])
+        f = bend6(x[i])
+        for r in range(6):
+            out[r, i] = f[r]
 
 
 @kernel
 def _transforms_many(dx, dy, dl, sigma, length, d, out):
-    L = np.empty((3, 4))
-    dL = np.empty((3, 3, 4))
-    H = np.empty((3, 3, 3, 4))
-    fx = np.empty(6)
+    J = np.empty((JET_ROWS, 3, 4))
     for i in range(dx.shape[0]):
-        local_jets(dx[i], dy[i], dl[i], sigma[i], length[i], d[i], 3, L, dL, H, fx, 0)
-        out[i, :3, :] = L
+        local_jets(dx[i], dy[i], dl[i], sigma[i], length[i], d[i], 3, J, 0, 0)
+        for r in range(3):
+            for c in range(4):
+                out[i, r, c] = J[JET_L, r, c]
         out[i, 3, :3] = 0.0
         out[i, 3, 3] = 1.0
 
