@@ -4,6 +4,8 @@ core and for the awkward spellings; importing jit.py costs no numba."""
 from __future__ import annotations
 
 import ast
+import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -64,3 +66,84 @@ def test_importing_jit_loads_no_numba_and_finds_its_cache():
     source, has_marker, numba_loaded = out.stdout.split()
     assert source in ("in-tree", "NUMBA_CACHE_DIR", "XDG_CACHE_HOME", "tmp")
     assert has_marker == "True" and numba_loaded == "False"
+
+
+#: A module of kernels for the child below: two alike sums, one compiled without numba's
+#: runtime, and a kernel that says it allocates nothing but does.
+_NO_NRT_MODULE = '''
+import numpy as np
+from soft_dosmc_ros.core.jit import kernel
+
+
+@kernel(allocates=False)
+def plain(x, out):
+    part = x[1:]                      # slicing is fine without the runtime
+    for i in range(part.shape[0]):
+        out[i] += part[i]
+    return part.shape[0]
+
+
+@kernel
+def counted(x, out):
+    part = x[1:]
+    for i in range(part.shape[0]):
+        out[i] += part[i]
+    return part.shape[0]
+
+
+@kernel
+def caller(n):
+    x = np.arange(n) * 1.0
+    out = np.zeros(n)
+    return plain(x, out), out
+
+
+@kernel(allocates=False)
+def liar(n):
+    scratch = np.empty(n)
+    scratch[:] = 1.0
+    return scratch[0]
+'''
+
+_NO_NRT_CHILD = '''
+import json, sys
+import numpy as np
+import probe_kernels as k
+x = np.array([1.0, 2.0, 3.0])
+out = np.zeros(3)
+report = {"plain": k.plain(x, out), "out": out.tolist(), "counted": k.counted(x, out)}
+count, filled = k.caller(4)
+report["caller"] = [count, filled.tolist()]
+refcounts = {}
+for name in ("plain", "counted"):
+    disp = getattr(k, name)
+    ir = disp.inspect_llvm(disp.signatures[0])
+    refcounts[name] = ir.count("NRT_incref") + ir.count("NRT_decref")
+report["refcounts"] = refcounts
+try:
+    k.liar(3)
+    report["liar"] = "compiled"
+except Exception as err:
+    report["liar"] = str(err)
+print(json.dumps(report))
+'''
+
+
+def test_a_kernel_that_allocates_nothing_compiles_without_reference_counting(tmp_path):
+    # compiled in a fresh process with an empty cache (cached code cannot be inspected)
+    (tmp_path / "probe_kernels.py").write_text(_NO_NRT_MODULE)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"),
+               PYTHONPATH=os.pathsep.join([str(CORE.parents[1]), str(tmp_path)]))
+    done = subprocess.run([sys.executable, "-c", _NO_NRT_CHILD], capture_output=True,
+                          text=True, cwd=str(tmp_path), env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads(done.stdout.splitlines()[-1])
+    assert report["plain"] == 2 and report["out"] == [2.0, 3.0, 0.0]
+    assert report["counted"] == 2
+    assert report["caller"] == [3, [1.0, 2.0, 3.0, 0.0]]      # called from a kernel with NRT
+    # the same body with the runtime counts its array arguments and slice; without, nothing
+    assert report["refcounts"]["counted"] > 0
+    assert report["refcounts"]["plain"] == 0
+    # a kernel that allocates after all is refused when it compiles (numba's message names
+    # the allocation: "Only accept returning of array passed ..." or "NRT required ...")
+    assert report["liar"].startswith("Failed in nopython mode pipeline"), report["liar"]

@@ -317,15 +317,26 @@ def _attach_cache(dispatcher, py_func, options: dict) -> None:
 KERNELS: dict[str, object] = {}
 
 
-def kernel(fn=None, *, parallel: bool = False, inline: bool = False):
+def kernel(fn=None, *, parallel: bool = False, inline: bool = False,
+           allocates: bool = True):
     """Compile ``fn`` with numba in nopython mode, cached on disk (see the module doc).
 
     ``parallel=True`` allows ``numba.prange`` loops (the batch entry points). ``inline=True``
     inlines a small helper into every kernel that calls it (numba IR inlining: no call and no
-    reference counting of the arrays passed, which otherwise costs more than a 3x4 product)."""
+    reference counting of the arrays passed, which otherwise costs more than a 3x4 product).
+
+    ``allocates=False`` compiles a kernel that creates no array (it only reads and writes the
+    arrays it is given, and slices them) without numba's runtime (NRT): numba otherwise
+    increments and decrements, atomically, the reference count of every array argument (each
+    array of a tuple argument too) on entry and exit, and of every slice, which cost about a
+    fifth of a model evaluation in the plant's hot loop. Such a kernel may be called from any
+    other kernel or from Python; one that allocates after all fails to compile (numba's
+    error names the allocation)."""
     def wrap(f):
         options = {"nogil": True, "parallel": parallel,
                    "inline": "always" if inline else "never"}
+        if not allocates:
+            options["_nrt"] = False
         prepare()
         dispatcher = _numba().njit(**options)(f)
         _attach_cache(dispatcher, f, options)

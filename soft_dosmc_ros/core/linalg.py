@@ -13,7 +13,7 @@ import numpy as np
 from .jit import kernel
 
 
-@kernel
+@kernel(allocates=False)
 def cholesky_factor(A, L):
     """Lower Cholesky factor of the SPD ``A`` (n, n) into ``L``; ``False`` if not SPD."""
     n = A.shape[0]
@@ -35,7 +35,7 @@ def cholesky_factor(A, L):
     return True
 
 
-@kernel
+@kernel(allocates=False)
 def cholesky_substitute(L, b, x):
     """``x = (L L^T)^-1 b`` for a factor from :func:`cholesky_factor` (``x`` may be ``b``)."""
     n = L.shape[0]
@@ -51,7 +51,7 @@ def cholesky_substitute(L, b, x):
         x[i] = s / L[i, i]
 
 
-@kernel
+@kernel(allocates=False)
 def cholesky_solve(A, b, x, L):
     """``x = A^-1 b`` for SPD ``A`` with scratch ``L`` (n, n); ``False`` if ``A`` is not SPD."""
     if not cholesky_factor(A, L):

@@ -401,7 +401,7 @@ def bounded_inputs(A, lower, upper, tau, base=0.0, regularization: float = 1e-5)
 # kernels of the per-tick paths
 # --------------------------------------------------------------------------------------------
 
-@kernel
+@kernel(allocates=False)
 def clip_box(x, lo, hi, out):
     """``out = min(max(x, lo), hi)`` element-wise (``out`` may be ``x``); ``False`` and nothing
     written when ``x`` has a non-finite entry."""
@@ -419,7 +419,7 @@ def clip_box(x, lo, hi, out):
     return True
 
 
-@kernel
+@kernel(allocates=False)
 def structured_inputs(tau, base, tau_bounds, s_idx, s_coef, p_idx, p_val, zero_act,
                       in_bounds, clip_inputs, t, p):
     """The closed-form part of :meth:`ActuatorMap.inputs_for`: ``t`` (n,) the clipped

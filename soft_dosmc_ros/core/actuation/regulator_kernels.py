@@ -13,7 +13,7 @@ import numpy as np
 from ..jit import kernel
 
 
-@kernel
+@kernel(allocates=False)
 def sanitize_command(cmd, bounds, out):
     """Clamp ``cmd`` (m,) to ``bounds`` into ``out``; a command with any non-finite entry is
     replaced by 0 Pa in every channel (vent) first. Returns whether it vented."""
@@ -28,7 +28,7 @@ def sanitize_command(cmd, bounds, out):
     return vented
 
 
-@kernel
+@kernel(allocates=False)
 def lag_gain(dt, T):
     """Fraction of the distance to a held command covered in ``dt`` by a first-order lag of
     time constant ``T``: ``1 - exp(-dt / T)`` (by ``expm1``, accurate for small ``dt``), or
@@ -38,7 +38,7 @@ def lag_gain(dt, T):
     return 1.0
 
 
-@kernel
+@kernel(allocates=False)
 def regulator_substep(p, applied, gain, rate, dt, bounds, p_out):
     """Lag toward ``applied`` by ``gain``, rate limit ``rate * dt`` per step, clamp: the
     delivered pressure after ``dt`` into ``p_out`` (which may be ``p``)."""

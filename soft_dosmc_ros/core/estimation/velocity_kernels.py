@@ -40,7 +40,7 @@ DT_HI = 18
 TUNING_COLUMNS = 19
 
 
-@kernel
+@kernel(allocates=False)
 def kalman_gap_gain(ratio, tuning, out):
     """One-step gain (3, m) into ``out`` after a step of ``ratio`` nominal periods.
 

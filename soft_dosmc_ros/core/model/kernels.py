@@ -162,7 +162,7 @@ def node_jets(params, q, qd, T, dT, Tdd, dTd):
            np.empty(0), np.empty(0), chain_work(q.shape[0]))
 
 
-@kernel
+@kernel(allocates=False)
 def _chain(params, q, qd, store, want_jd, T, dT, Tdd, dTd, B, Cqd, G, M):
     """The chain walk of :func:`node_jets` (``store``: write the node arrays) or of
     :func:`dynamics` (not ``store``: add each node's terms to ``B`` (upper triangle),
@@ -297,7 +297,7 @@ def dynamics(params, q, qd, B, Cqd, G):
     dynamics_in(params, q, qd, B, Cqd, G, model_work(q.shape[0]))
 
 
-@kernel
+@kernel(allocates=False)
 def dynamics_in(params, q, qd, B, Cqd, G, work):
     """:func:`dynamics` with the scratch ``work`` of :func:`model_work`: each node's terms are
     added as the chain walk reaches it (no node arrays), in the order of the nodes."""
@@ -320,7 +320,7 @@ def terms(params, q, qd, B, Cqd, G, Kq, Dqd, F):
     return terms_in(params, q, qd, B, Cqd, G, Kq, Dqd, F, model_work(q.shape[0]))
 
 
-@kernel
+@kernel(allocates=False)
 def terms_in(params, q, qd, B, Cqd, G, Kq, Dqd, F, work):
     """:func:`terms` with the scratch ``work`` of :func:`model_work`."""
     K = params[5]
@@ -342,7 +342,7 @@ def accelerations(params, q, qd, tau_q, qdd):
     return accelerations_in(params, q, qd, tau_q, qdd, model_work(q.shape[0]))
 
 
-@kernel
+@kernel(allocates=False)
 def accelerations_in(params, q, qd, tau_q, qdd, work):
     """:func:`accelerations` with the scratch ``work`` of :func:`model_work` (allocated once
     by the plant's integrator for all its substeps)."""

@@ -53,7 +53,7 @@ def _taylor_table() -> np.ndarray:
 _TAYLOR = _taylor_table()
 
 
-@kernel
+@kernel(allocates=False)
 def bend6(x):
     """``(f1, f1', f1'', g1, g1', g1'')`` at ``x = theta^2 >= 0``, where
     ``f1 = (1 - cos r) / x`` and ``g1 = sin r / r`` (``r = sqrt x``), derivatives in ``x``.
@@ -101,7 +101,7 @@ JET_H = 4            #: ``H_jm`` at row ``j0 + JET_H + 3 j + m``
 JET_ROWS = 13
 
 
-@kernel
+@kernel(allocates=False)
 def local_jets(dx, dy, dl, sigma, length, d, k, J, j0, c0):
     """Transform of the point at arc fraction ``sigma`` and its partials in the coordinates.
 

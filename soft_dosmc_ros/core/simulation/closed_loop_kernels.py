@@ -74,7 +74,7 @@ STATUS_PLANT = 6         #: the plant left the model's range or hit a singular i
 STATUS_DT = 7            #: a non-positive control interval
 
 
-@kernel
+@kernel(allocates=False)
 def count_substeps(t, until, internal_dt):
     """Substeps :func:`.plant_kernels.advance` takes from ``t`` to ``until`` (its loop's
     arithmetic, as :meth:`SimulatedPlant.substep_times` counts them)."""

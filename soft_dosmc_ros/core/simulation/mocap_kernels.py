@@ -8,7 +8,7 @@ import math
 from ..jit import kernel
 
 
-@kernel
+@kernel(allocates=False)
 def rotation_from_vector(w, R):
     """Rodrigues' formula: the rotation (3, 3) of rotation vector ``w`` (3,) into ``R``,
     ``I + sin(theta) K + (1 - cos(theta)) K^2`` with ``K`` the cross-product matrix of the

@@ -55,7 +55,7 @@ INFO_T = 0
 INFO_SUBSTEPS = 1
 
 
-@kernel
+@kernel(allocates=False)
 def add_disturbance(kind, params, table, s, stage, t, out):
     """``out += d(t)`` for the disturbance ``(kind, params)`` (or ``table[s, stage]``)."""
     n = out.shape[0]
@@ -98,7 +98,7 @@ def true_accelerations(model, q, qd, tau, t, dist_kind, dist_params, out):
     return True
 
 
-@kernel
+@kernel(allocates=False)
 def in_range(q, qd, dl_index, rest_length):
     """Finite ``q``, ``qd`` and every extensible segment longer than zero."""
     for i in range(q.shape[0]):
@@ -110,7 +110,7 @@ def in_range(q, qd, dl_index, rest_length):
     return True
 
 
-@kernel
+@kernel(allocates=False)
 def _qdd(model, q, qd, tau, t, dist_kind, dist_params, dist_table, s, stage, dl_index,
          rest_length, out, work):
     """True acceleration plus disturbance at ``(q, qd)`` into ``out``: ``OK``; ``SINGULAR``
