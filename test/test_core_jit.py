@@ -103,6 +103,13 @@ def liar(n):
     scratch = np.empty(n)
     scratch[:] = 1.0
     return scratch[0]
+
+
+@kernel
+def honest(n):
+    scratch = np.empty(n)
+    scratch[:] = 1.0
+    return scratch[0]
 '''
 
 _NO_NRT_CHILD = '''
@@ -120,6 +127,7 @@ for name in ("plain", "counted"):
     ir = disp.inspect_llvm(disp.signatures[0])
     refcounts[name] = ir.count("NRT_incref") + ir.count("NRT_decref")
 report["refcounts"] = refcounts
+report["honest"] = k.honest(3)
 try:
     k.liar(3)
     report["liar"] = "compiled"
@@ -145,5 +153,7 @@ def test_a_kernel_that_allocates_nothing_compiles_without_reference_counting(tmp
     assert report["refcounts"]["counted"] > 0
     assert report["refcounts"]["plain"] == 0
     # a kernel that allocates after all is refused when it compiles (numba's message names
-    # the allocation: "Only accept returning of array passed ..." or "NRT required ...")
+    # the allocation: "Only accept returning of array passed ..." or "NRT required ..."),
+    # while the same body with the runtime runs
+    assert report["honest"] == 1.0
     assert report["liar"].startswith("Failed in nopython mode pipeline"), report["liar"]

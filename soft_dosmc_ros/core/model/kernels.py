@@ -31,6 +31,12 @@ from ..linalg import cholesky_solve
 from .pcc import JET_DL, JET_H, JET_L, JET_ROWS, local_jets
 
 
+#: the stack's layout (see :func:`_chain`): seven single matrices first (the prefix, its
+#: rates, the local rates, the node's transform and acceleration), then 4 n partials, the
+#: local partials' rates (3 rows) and the local jets (``pcc.JET_ROWS``)
+_SINGLE_ROWS = 7
+_HQ_ROWS = 3
+
 # The chain's matrices are rows of one stack ``M (rows, 3, 4)`` (see :func:`_chain`) and the
 # helpers below take row indices. Each reads a row's inputs into registers before it writes
 # the row: written through a possibly aliasing output, the compiled product reloaded its
@@ -177,12 +183,12 @@ def _chain(params, q, qd, store, want_jd, T, dT, Tdd, dTd, B, Cqd, G, M):
     # partials and their rates and of the node's partials and their rates, the local
     # partials' rates Hq_j, and the local jets (pcc.JET_*: L, dL_j, H_jm)
     X, Xd, Xdd, Ld, Ldd, Tn, Tddn = 0, 1, 2, 3, 4, 5, 6
-    dX = 7
+    dX = _SINGLE_ROWS
     dXd = dX + n
     dTn = dXd + n
     dTdn = dTn + n
     Hq = dTdn + n
-    jets = Hq + 3
+    jets = Hq + _HQ_ROWS
     L = jets + JET_L
     dL = jets + JET_DL
     H = jets + JET_H
@@ -279,7 +285,7 @@ def chain_work(n):
     """The stack of one chain walk of ``n`` coordinates (rows of (3, 4) matrices, see
     :func:`_chain`): allocated once by a caller that evaluates the model many times
     (:func:`model_work`), else per call."""
-    return np.zeros((10 + 4 * n + JET_ROWS, 3, 4))
+    return np.zeros((_SINGLE_ROWS + 4 * n + _HQ_ROWS + JET_ROWS, 3, 4))
 
 
 @kernel
