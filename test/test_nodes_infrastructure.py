@@ -62,6 +62,55 @@ def test_joint_state_round_trip_and_reorder():
         joint_state(["a"], 0, position=[1.0, 2.0])
 
 
+def test_from_joint_state_converts_only_the_fields_asked_for():
+    from soft_dosmc_ros.nodes.conversions import JointStateError, from_joint_state, joint_state
+
+    msg = joint_state(["a", "b"], 0, position=[1.0, 2.0], velocity=[3.0, 4.0], effort=[5.0, 6.0])
+    out = from_joint_state(msg, ["b", "a"], ("effort",))
+    assert out.position is None and out.velocity is None
+    np.testing.assert_array_equal(out.effort, [6.0, 5.0])
+    msg.velocity = [3.0]          # malformed, though not asked for: the message is refused
+    with pytest.raises(JointStateError, match="velocity has 1 values") as error:
+        from_joint_state(msg, ["a", "b"], ("effort",))
+    assert error.value.reason == "wrong_length"
+
+
+FLOATS = [0.0, -0.0, 1.0, -2.5, 1e6, -1e6, 1e6 * (1 + 1e-15), 1e7, 1e200, -1e308, 1.7e308,
+          math.nan, math.inf, -math.inf, 5e-324]
+
+
+@pytest.mark.parametrize("size", [0, 1, 2, 3, 6])
+def test_check_values_and_finite_agree_with_numpy_on_every_mix(size):
+    """The Python-float fast paths of the boundary checks against numpy's definition, on every
+    combination of ordinary, boundary, huge (squares and sums overflow) and non-finite values."""
+    import itertools
+
+    from soft_dosmc_ros.nodes.common import InputRejected, check_values, finite
+    from soft_dosmc_ros.nodes.common.rejects import MAX_ABS
+
+    rng = np.random.default_rng(size)
+    combos = itertools.product(FLOATS, repeat=size) if size <= 3 else \
+        (rng.choice(FLOATS, size) for _ in range(3000))
+    for combo in combos:
+        values = np.array(combo, dtype=float)
+        assert finite(values) == bool(np.isfinite(values).all()), values
+        if not np.isfinite(values).all():
+            expected = "non_finite"
+        elif values.size and np.max(np.abs(values)) > MAX_ABS:
+            expected = "out_of_range"
+        else:
+            expected = None
+        try:
+            check_values("x", values)
+            got = None
+        except InputRejected as error:
+            got = error.reason
+            assert str(error).startswith(f"{got}: x: ")
+        assert got == expected, values
+    view = np.arange(16.0).reshape(4, 4)[:3, 3]       # a strided view, as ik_node passes
+    check_values("position", view)
+
+
 def test_pose_matrix_round_trip_and_normalisation():
     from geometry_msgs.msg import Pose, PoseStamped, TransformStamped
     from soft_dosmc_ros.nodes.conversions import (float_array, from_float_array, matrix_to_pose,
@@ -205,6 +254,38 @@ def test_soft_arm_node_parameters_in_process(ros_domain):
             assert not bad.successful and "demo.gain" in bad.reason
             assert node.take_pending_params("demo") is None
             assert node.get_parameter("demo.gain").value == 2.0
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_now_ns_is_the_node_clock_on_wall_and_on_simulated_time(ros_domain):
+    """``SoftArmNode.now_ns`` skips rclpy's ``Time``: on the system clock it must still read
+    what ``get_clock().now()`` reads, and the simulated clock once ``use_sim_time`` is on."""
+    import rclpy
+    from builtin_interfaces.msg import Time
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+    from rosgraph_msgs.msg import Clock
+    from soft_dosmc_ros.nodes.demo_echo_node import DemoEchoNode
+
+    context = Context()
+    rclpy.init(context=context, domain_id=ros_domain, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = DemoEchoNode(context=context, parameter_overrides=[
+            Parameter("arm.segments", value=["seg1"])])
+        try:
+            before = node.get_clock().now().nanoseconds
+            now = node.now_ns()
+            after = node.get_clock().now().nanoseconds
+            assert before <= now <= after
+            assert node.set_parameters([Parameter("use_sim_time", value=True)])[0].successful
+            node._time_source.clock_callback(Clock(clock=Time(sec=42, nanosec=7)))
+            assert node.now_ns() == node.get_clock().now().nanoseconds == 42_000_000_007
+            assert node.set_parameters([Parameter("use_sim_time", value=False)])[0].successful
+            assert abs(node.now_ns() - node.get_clock().now().nanoseconds) < 1e9
         finally:
             node.destroy_node()
     finally:

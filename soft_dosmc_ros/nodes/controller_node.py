@@ -34,7 +34,8 @@ Outputs, all stamped ``t_k``: ``topics.control_input`` (``/soft_arm/control_inpu
 applied ``u``, velocity = unsaturated ``u_c``; published first, the observer needs it before the
 next measurement), ``topics.generalized_forces`` (``/soft_arm/generalized_forces``, effort =
 ``tau``), ``topics.saturation_law`` (``/soft_arm/saturation_law``, position = ``zeta`` used this
-tick, velocity = ``zeta`` after the update, effort = ``Delta_u``; zeros for laws without (16)).
+tick, velocity = ``zeta`` after the update, effort = ``Delta_u``; zeros for laws without (16);
+built and published only while somebody subscribes: nothing of the loop reads it).
 
 Parameters: ``controller`` (dosmc | dosmc_nosat | gc_pid | ismc, start-up only); gains of every
 law, ``dosmc.*``, ``gc_pid.*``, ``ismc.*`` (the laws' ``PARAMS``, vectors of the controlled size;
@@ -62,7 +63,7 @@ from ..core.control.dosmc import resolve_gain_rules
 from ..core.control.factory import GAIN_SECTIONS, LAWS, make_gains, make_law
 from ..core.errors import ConfigError
 from .common import OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
-from .common import InputRejected, read_joint_state
+from .common import InputRejected, finite, read_joint_state
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
@@ -202,15 +203,18 @@ class ControllerNode(SoftArmNode):
                 self.counts["dropped_incomplete"] += 1
         return entry
 
-    def _latency(self, watch_name: str, stamp: int) -> None:
-        ewma_latency(self.watches[watch_name], (self.get_clock().now().nanoseconds - stamp) * 1e-9)
+    def _latency(self, watch_name: str, stamp: int) -> int:
+        """Fold the input's latency into its watch; returns the node clock it read (ns)."""
+        now = self.now_ns()
+        ewma_latency(self.watches[watch_name], (now - stamp) * 1e-9)
+        return now
 
     def _on_state(self, msg: JointState) -> None:
         self.fault.check()
         stamp = stamp_to_ns(msg.header.stamp)
-        self._latency("joint_states", stamp)
+        now = self._latency("joint_states", stamp)
         arrays = self.read_stamped("joint_states", msg, self.names, ("position", "velocity"),
-                                   stamp)
+                                   stamp, now)
         if arrays is None:
             self.counts["bad_state"] += 1
             self.ticks.pop(stamp, None)
@@ -223,8 +227,9 @@ class ControllerNode(SoftArmNode):
 
     def _on_d_hat(self, msg: JointState) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
-        self._latency("disturbance_estimate", stamp)
-        arrays = self.read_stamped("disturbance_estimate", msg, self.names, ("effort",), stamp)
+        now = self._latency("disturbance_estimate", stamp)
+        arrays = self.read_stamped("disturbance_estimate", msg, self.names, ("effort",), stamp,
+                                   now)
         if arrays is None:
             self.counts["bad_d_hat"] += 1
             self.ticks.pop(stamp, None)
@@ -299,8 +304,7 @@ class ControllerNode(SoftArmNode):
         terms = self.model.terms(q, qd)
         out, new_state = self.law.step(self.law_state, dt=dt, q=q, qd=qd, reference=reference,
                                        terms=terms, d_hat=entry["d_hat"])
-        if not (np.isfinite(out.tau).all() and np.isfinite(out.u).all()
-                and np.isfinite(out.u_c).all()):
+        if not (finite(out.tau) and finite(out.u) and finite(out.u_c)):
             self.counts["bad_output"] += 1
             return
         self.law_state = new_state
@@ -313,14 +317,15 @@ class ControllerNode(SoftArmNode):
         zeta_next = np.asarray(out.extras.get("zeta_next", zeta), dtype=float)
         self.pub_u.publish(joint_state(self.names, header, velocity=out.u_c, effort=out.u))
         self.pub_tau.publish(joint_state(self.names, header, effort=out.tau))
-        self.pub_zeta.publish(joint_state(self.names, header, position=zeta, velocity=zeta_next,
-                                          effort=out.delta_u))
+        if self.pub_zeta.get_subscription_count():     # a diagnostic topic: built when heard
+            self.pub_zeta.publish(joint_state(self.names, header, position=zeta,
+                                              velocity=zeta_next, effort=out.delta_u))
         self.zeta = zeta_next
         self.counts["ticks"] += 1
-        if out.saturated.any():
+        if any(out.saturated.tolist()):
             self.counts["saturated_ticks"] += 1
         self.compute_s = time.perf_counter() - start
-        self.tick_latency_s = (self.get_clock().now().nanoseconds - stamp) * 1e-9
+        self.tick_latency_s = (self.now_ns() - stamp) * 1e-9
 
     def _diag(self):
         values = dict(self.counts)

@@ -25,7 +25,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 __all__ = [
-    "JointArrays", "JointStateError", "joint_state", "from_joint_state", "pose_to_matrix",
+    "JointArrays", "JointStateError", "JOINT_FIELDS", "joint_state", "from_joint_state",
+    "pose_to_matrix",
     "matrix_to_pose",
     "transform_to_matrix", "quaternion_to_matrix", "matrix_to_quaternion", "float_array",
     "from_float_array", "stamp_to_ns", "ns_to_stamp",
@@ -116,25 +117,24 @@ def joint_state(names: Sequence[str], stamp, position=None, velocity=None, effor
     return msg
 
 
-def _field(msg_names, values, order, field: str) -> Optional[np.ndarray]:
-    if len(values) == 0:
-        return None
-    if len(values) != len(msg_names):
-        raise JointStateError("wrong_length", f"from_joint_state: {field} has {len(values)} "
-                              f"values for {len(msg_names)} names")
-    array = np.array(values, dtype=float)
-    return array if order is None else array[order]
+#: the array fields of a ``JointState``, in message order
+JOINT_FIELDS = ("position", "velocity", "effort")
 
 
-def from_joint_state(msg: JointState, names: Sequence[str]) -> JointArrays:
+def from_joint_state(msg: JointState, names: Sequence[str],
+                     fields: Sequence[str] = JOINT_FIELDS) -> JointArrays:
     """Extract position/velocity/effort in the order of ``names``.
 
     Extra names in the message are ignored; missing or repeated ones, and a field whose length
     is not the number of names, raise :class:`JointStateError` (a ``ValueError``) naming them.
-    The common case (message already in the requested order) costs no index look-ups.
+    Only the fields named in ``fields`` are converted (the others come back None, their length
+    still checked): a node reads one or two of the three on the 100 Hz path. The common case
+    (message already in the requested order) costs no index look-ups.
     """
     msg_names = msg.name
-    if len(msg_names) == len(names) and all(a == b for a, b in zip(msg_names, names)):
+    # a message in the requested order: one list comparison (in C) when ``names`` is a list
+    if len(msg_names) == len(names) and (msg_names == names
+                                         or all(a == b for a, b in zip(msg_names, names))):
         order = None
     else:
         index = {name: i for i, name in enumerate(msg_names)}
@@ -147,34 +147,45 @@ def from_joint_state(msg: JointState, names: Sequence[str]) -> JointArrays:
             raise JointStateError("missing_name", "from_joint_state: missing joint name(s) "
                                   + ", ".join(missing) + f" (message has {list(msg_names)})")
         order = np.fromiter((index[name] for name in names), dtype=np.intp, count=len(names))
-    return JointArrays(_field(msg_names, msg.position, order, "position"),
-                       _field(msg_names, msg.velocity, order, "velocity"),
-                       _field(msg_names, msg.effort, order, "effort"))
+    size = len(msg_names)
+    out = [None, None, None]
+    for i, field in enumerate(JOINT_FIELDS):
+        values = getattr(msg, field)
+        if len(values) == 0:
+            continue
+        if len(values) != size:
+            raise JointStateError("wrong_length", f"from_joint_state: {field} has {len(values)} "
+                                  f"values for {size} names")
+        if field in fields:
+            array = np.array(values, dtype=float)
+            out[i] = array if order is None else array[order]
+    return JointArrays(*out)
 
 
 # --------------------------------------------------------------------------------------------
 # rotations
 
 
-def quaternion_to_matrix(x: float, y: float, z: float, w: float,
-                         out: Optional[np.ndarray] = None) -> np.ndarray:
-    """Unit rotation matrix of a quaternion (normalised here); ``out`` is a (3, 3) view or None."""
+def _rotation_rows(x: float, y: float, z: float, w: float) -> tuple:
+    """The rows of the unit rotation matrix of a quaternion (normalised here), as floats."""
     norm = math.sqrt(x * x + y * y + z * z + w * w)
     if not norm > 1e-12 or not math.isfinite(norm):
         raise ValueError(f"quaternion: expected a non-zero finite quaternion, got "
                          f"({x}, {y}, {z}, {w})")
     x, y, z, w = x / norm, y / norm, z / norm, w / norm
-    r = np.empty((3, 3)) if out is None else out
-    r[0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    r[0, 1] = 2.0 * (x * y - z * w)
-    r[0, 2] = 2.0 * (x * z + y * w)
-    r[1, 0] = 2.0 * (x * y + z * w)
-    r[1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    r[1, 2] = 2.0 * (y * z - x * w)
-    r[2, 0] = 2.0 * (x * z - y * w)
-    r[2, 1] = 2.0 * (y * z + x * w)
-    r[2, 2] = 1.0 - 2.0 * (x * x + y * y)
-    return r
+    return ((1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)),
+            (2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)),
+            (2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)))
+
+
+def quaternion_to_matrix(x: float, y: float, z: float, w: float,
+                         out: Optional[np.ndarray] = None) -> np.ndarray:
+    """Unit rotation matrix of a quaternion (normalised here); ``out`` is a (3, 3) view or None."""
+    rows = _rotation_rows(x, y, z, w)
+    if out is None:
+        return np.array(rows)
+    out[...] = rows
+    return out
 
 
 def matrix_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
@@ -211,14 +222,15 @@ def matrix_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, flo
 
 
 def _homogeneous(px, py, pz, q, out: Optional[np.ndarray]) -> np.ndarray:
-    t = np.empty((4, 4)) if out is None else out
-    quaternion_to_matrix(q.x, q.y, q.z, q.w, out=t[:3, :3])
-    t[0, 3] = px
-    t[1, 3] = py
-    t[2, 3] = pz
-    t[3, 0] = t[3, 1] = t[3, 2] = 0.0
-    t[3, 3] = 1.0
-    return t
+    # built from Python floats in one array call: on the mocap path, per pose, element-wise
+    # writes into a numpy view cost more than the arithmetic
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rotation_rows(q.x, q.y, q.z, q.w)
+    values = [r00, r01, r02, float(px), r10, r11, r12, float(py), r20, r21, r22, float(pz),
+              0.0, 0.0, 0.0, 1.0]
+    if out is None:
+        return np.array(values).reshape(4, 4)
+    out[...] = np.reshape(values, (4, 4))
+    return out
 
 
 def pose_to_matrix(pose, out: Optional[np.ndarray] = None) -> np.ndarray:

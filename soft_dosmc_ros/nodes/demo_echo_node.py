@@ -255,6 +255,8 @@ class RelayNode(SoftArmNode):
             return
         self.last_ns = ns
         for publisher, out_stamp, msg in self.outputs:
+            if not publisher.get_subscription_count():
+                continue                # nobody hears it (volatile): as controller_node does
             if out_stamp is not None:
                 out_stamp.sec, out_stamp.nanosec = stamp.sec, stamp.nanosec
             publisher.publish(msg)

@@ -73,7 +73,7 @@ from ..core.estimation.configuration import ConfigurationEstimator
 from ..core.model import arm_from_section
 from ..core.simulation.scenario import MOCAP_INPUT_TYPES, MocapInput
 from .common import OUTPUT_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
-from .common import InputRejected, check_stamp, check_values
+from .common import InputRejected, check_stamp, check_values, finite
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns, transform_to_matrix
 
@@ -180,11 +180,15 @@ def _import_message(kind: str):
 
 
 class _Frame:
-    __slots__ = ("poses", "have")
+    """The poses of one stamp so far: a row is written when its segment's pose arrives (NaN
+    for an unusable one), and the frame is used once ``missing`` is 0."""
+
+    __slots__ = ("poses", "have", "missing")
 
     def __init__(self, nseg: int) -> None:
-        self.poses = np.full((nseg, 4, 4), np.nan)
-        self.have = np.zeros(nseg, dtype=bool)
+        self.poses = np.empty((nseg, 4, 4))
+        self.have = [False] * nseg
+        self.missing = nseg
 
 
 class IkNode(SoftArmNode):
@@ -230,7 +234,7 @@ class IkNode(SoftArmNode):
         self.last_ns = None
         self.counts = {"frames": 0, "dropped_incomplete": 0, "late": 0, "rejected": 0,
                        "bad_pose": 0, "ignored_bodies": 0}
-        self.residual = 0.0
+        self.residual = np.zeros(0)         # of the last frame (its maximum on /diagnostics)
         self.compute_s = 0.0
         # one watch per segment, in index order (a list look-up on the hot path)
         timeout_s = max(0.1, 5.0 / self.rate_hz)
@@ -295,7 +299,7 @@ class IkNode(SoftArmNode):
         mocap world, None for an unusable one (the frame then completes and is rejected);
         ``frame_id`` the frame the message says it is in."""
         self.fault.check()
-        now = self.get_clock().now().nanoseconds
+        now = self.now_ns()
         ewma_latency(self.segment_watches[index], (now - stamp) * 1e-9)
         try:
             if self.mocap_frames is not None and frame_id not in self.mocap_frames:
@@ -323,10 +327,12 @@ class IkNode(SoftArmNode):
             self.reject("mocap", InputRejected("bad_quaternion", f"segment {index}, stamp {stamp}"))
         else:
             frame.poses[index] = matrix
-        frame.have[index] = True
+        if not frame.have[index]:
+            frame.have[index] = True
+            frame.missing -= 1
         if self.newest_ns is None or stamp > self.newest_ns:
             self.newest_ns = stamp
-        if frame.have.all():
+        if not frame.missing:
             self._complete(stamp, frame)
         self._prune()
 
@@ -361,19 +367,20 @@ class IkNode(SoftArmNode):
         if estimate is None:
             self.counts["rejected"] += 1
             return
-        if not (np.isfinite(estimate.q).all() and np.isfinite(estimate.qd).all()):
+        if not (finite(estimate.q) and finite(estimate.qd)):
             self.counts["rejected"] += 1
             return
         self.last_ns = stamp
         self.pub.publish(joint_state(self.names, ns_to_stamp(stamp), position=estimate.q,
                                      velocity=estimate.qd))
         self.counts["frames"] += 1
-        self.residual = float(np.max(estimate.residual)) if estimate.residual.size else 0.0
+        self.residual = estimate.residual
         self.compute_s = time.perf_counter() - start
 
     def _diag(self):
         values = dict(self.counts)
-        values.update({"pending_frames": len(self.frames), "ik_residual_max": f"{self.residual:.3g}",
+        values.update({"pending_frames": len(self.frames), "ik_residual_max":
+                       f"{float(np.max(self.residual)) if self.residual.size else 0.0:.3g}",
                        "compute_ms": f"{self.compute_s * 1e3:.3f}",
                        "rate_hz_expected": self.rate_hz,
                        "joint_states.subscribers": self.pub.get_subscription_count()})

@@ -57,7 +57,7 @@ from sensor_msgs.msg import JointState
 from ..core.errors import ConfigError
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
 from .common import OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
-from .common import InputRejected
+from .common import InputRejected, finite
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, stamp_to_ns
 
@@ -152,10 +152,10 @@ class ObserverNode(SoftArmNode):
     def _on_state(self, msg: JointState) -> None:
         self.fault.check()
         stamp = stamp_to_ns(msg.header.stamp)
-        ewma_latency(self.watches["joint_states"],
-                      (self.get_clock().now().nanoseconds - stamp) * 1e-9)
+        now = self.now_ns()
+        ewma_latency(self.watches["joint_states"], (now - stamp) * 1e-9)
         arrays = self.read_stamped("joint_states", msg, self.names, ("position", "velocity"),
-                                   stamp)
+                                   stamp, now)
         if arrays is None:
             self.counts["bad_measurement"] += 1
             return
@@ -223,7 +223,7 @@ class ObserverNode(SoftArmNode):
         dt = 1.0 / self.rate_hz if self.last_ns is None else (stamp - self.last_ns) * 1e-9
         terms = self.model.terms(q, qd)
         out, state = self.observer.step(self.state, dt=dt, qd=qd, F=terms.F, u=u)
-        if not (np.isfinite(out.d_hat).all() and np.isfinite(out.qd_hat).all()):
+        if not (finite(out.d_hat) and finite(out.qd_hat)):
             self.counts["bad_output"] += 1          # the state is not advanced
             return
         self.state = state

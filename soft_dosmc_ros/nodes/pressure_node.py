@@ -49,7 +49,7 @@ from std_msgs.msg import Float64MultiArray
 from ..core.actuation.mapper import PressureMapper
 from ..core.params import ParamSpec
 from .common import OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
-from .common import InputRejected, read_joint_state
+from .common import InputRejected, finite, read_joint_state
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import float_array, stamp_to_ns
 
@@ -111,7 +111,7 @@ class PressureNode(SoftArmNode):
 
     # ------------------------------------------------------------------ output
     def _publish(self, command: np.ndarray) -> None:
-        if command.shape != (self.mapper.m,) or not np.isfinite(command).all():
+        if command.shape != (self.mapper.m,) or not finite(command):
             self.counts["non_finite_blocked"] += 1
             command = self.vent
         self.pub.publish(float_array(command))
@@ -127,7 +127,7 @@ class PressureNode(SoftArmNode):
         self.fault.check()
         now = time.monotonic_ns()
         watch = self.watches["generalized_forces"]
-        latency = (self.get_clock().now().nanoseconds - stamp_to_ns(msg.header.stamp)) * 1e-9
+        latency = (self.now_ns() - stamp_to_ns(msg.header.stamp)) * 1e-9
         if math.isfinite(latency):
             watch.latency_s = latency if watch.latency_s is None else \
                 watch.latency_s + watch.alpha * (latency - watch.latency_s)
@@ -143,7 +143,7 @@ class PressureNode(SoftArmNode):
             self._publish(self.vent)          # never let a bad request reach a valve
             return
         command, vented = self.mapper.inputs(tau)
-        if vented or not np.isfinite(command).all():
+        if vented or not finite(command):
             self.counts["invalid_tau"] += 1
             self.counts["vented_invalid"] += 1
             self.last_command = None
@@ -177,7 +177,7 @@ class PressureNode(SoftArmNode):
             return False
         if (now - self.last_valid_ns) - (stamp - self.last_valid_stamp) <= self.timeout_ns:
             return False
-        age = self.get_clock().now().nanoseconds - stamp
+        age = self.now_ns() - stamp
         if not self.timeout_ns < age < BACKLOG_AGE_MAX_S * 1e9:
             return False
         self.counts["stale_tau"] += 1

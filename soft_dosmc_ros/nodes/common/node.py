@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 import threading
+import time
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -255,6 +256,17 @@ class SoftArmNode(Node):
         if source._clock_sub is not None:            # noqa: SLF001 - made in Node.__init__
             source._clock_sub.callback = guarded_callback
 
+    def now_ns(self) -> int:
+        """The node's clock in integer ns: ``get_clock().now().nanoseconds`` (ROS time: the
+        simulated clock under ``use_sim_time``, the system clock otherwise) for a tenth of its
+        cost. With simulated time off, ROS time is the system clock (rcl reads
+        ``CLOCK_REALTIME``, as ``time.time_ns`` does), read here without building an rclpy
+        ``Time``; the chain's nodes read their clock several times per tick (input latency,
+        stamps ahead of the clock)."""
+        if self._time_source.ros_time_is_active:
+            return self.get_clock().now().nanoseconds
+        return time.time_ns()
+
     def negative_clock(self, msg, count: bool = True) -> bool:
         """Whether a ``rosgraph_msgs/Clock`` is before the epoch (``sec < 0``, not a time);
         counted as ``rejects.clock.negative_time`` when ``count``."""
@@ -305,13 +317,14 @@ class SoftArmNode(Node):
             self.get_logger().warn(f"{input_name}: dropped ({error}) (x{total})")
 
     def read_stamped(self, input_name: str, msg, names: Sequence[str], need: Sequence[str],
-                     stamp_ns: int) -> Optional[JointArrays]:
+                     stamp_ns: int, now_ns: Optional[int] = None) -> Optional[JointArrays]:
         """The checked fields of a stamped ``JointState`` input (:func:`read_joint_state`,
         and a stamp not ahead of the node's clock: :func:`check_stamp`), or None when it is
-        dropped; a drop is counted by reason (:meth:`reject`)."""
+        dropped; a drop is counted by reason (:meth:`reject`). ``now_ns`` is the node clock
+        (:meth:`now_ns`) the caller already read in this callback, read here when None."""
         try:
             arrays = read_joint_state(msg, names, need=need)
-            check_stamp(stamp_ns, self.get_clock().now().nanoseconds)
+            check_stamp(stamp_ns, self.now_ns() if now_ns is None else now_ns)
         except InputRejected as error:
             self.reject(input_name, error)
             return None

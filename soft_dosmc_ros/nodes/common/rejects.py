@@ -31,6 +31,7 @@ Nodes keep their older counters (``bad_state``, ``late``, ...) beside these.
 """
 from __future__ import annotations
 
+import math
 from typing import Optional, Sequence
 
 import numpy as np
@@ -71,12 +72,28 @@ class Rejects:
 
 
 def check_values(what: str, values: np.ndarray) -> None:
-    """Raise :class:`InputRejected` unless every value is finite and within ``MAX_ABS``."""
-    if not np.isfinite(values).all():
-        raise InputRejected("non_finite", f"{what}: expected finite values, got {values.tolist()}")
-    if values.size and float(np.max(np.abs(values))) > MAX_ABS:
-        raise InputRejected("out_of_range", f"{what}: expected |value| <= {MAX_ABS:g}, got "
-                            f"{values.tolist()}")
+    """Raise :class:`InputRejected` unless every value of the 1-D ``values`` is finite and
+    within ``MAX_ABS``.
+
+    Every input of every node passes here, several times per tick, on arrays of a few values,
+    where numpy's per-call cost is most of the work: the values are checked as Python floats.
+    A finite sum means every value is finite (a NaN or an inf makes any sum NaN or inf); a sum
+    that is not finite (a non-finite value, or finite values beyond ``MAX_ABS`` summing past
+    the float range) is judged value by value, which names the reason."""
+    listed = values.tolist()
+    if math.isfinite(sum(listed)):
+        if not listed or max(map(abs, listed)) <= MAX_ABS:
+            return
+    elif not all(map(math.isfinite, listed)):
+        raise InputRejected("non_finite", f"{what}: expected finite values, got {listed}")
+    raise InputRejected("out_of_range", f"{what}: expected |value| <= {MAX_ABS:g}, got {listed}")
+
+
+def finite(values: np.ndarray) -> bool:
+    """Whether every value of the 1-D ``values`` is finite: the nodes' last check of what
+    they computed before they publish it (as :func:`check_values`, on Python floats)."""
+    listed = values.tolist()
+    return math.isfinite(sum(listed)) or all(map(math.isfinite, listed))
 
 
 def read_joint_state(msg, names: Sequence[str], need: Sequence[str],
@@ -85,7 +102,7 @@ def read_joint_state(msg, names: Sequence[str], need: Sequence[str],
     present, every field of ``need`` and ``optional`` (when present) finite and in range.
     Raises :class:`InputRejected` with the reason otherwise."""
     try:
-        arrays = from_joint_state(msg, names)
+        arrays = from_joint_state(msg, names, (*need, *optional))
     except JointStateError as error:
         raise InputRejected(error.reason, str(error)) from None
     for field in need:
