@@ -79,13 +79,14 @@ FLOATS = [0.0, -0.0, 1.0, -2.5, 1e6, -1e6, 1e6 * (1 + 1e-15), 1e7, 1e200, -1e308
           math.nan, math.inf, -math.inf, 5e-324]
 
 
-@pytest.mark.parametrize("size", [0, 1, 2, 3, 6])
-def test_check_values_and_finite_agree_with_numpy_on_every_mix(size):
+@pytest.mark.parametrize("size", [0, 1, 2, 3, 6, 100])
+def test_check_values_and_all_finite_agree_with_numpy_on_every_mix(size):
     """The Python-float fast paths of the boundary checks against numpy's definition, on every
     combination of ordinary, boundary, huge (squares and sums overflow) and non-finite values."""
     import itertools
 
-    from soft_dosmc_ros.nodes.common import InputRejected, check_values, finite
+    from soft_dosmc_ros.core.arrays import all_finite
+    from soft_dosmc_ros.nodes.common import InputRejected, check_values
     from soft_dosmc_ros.nodes.common.rejects import MAX_ABS
 
     rng = np.random.default_rng(size)
@@ -93,7 +94,8 @@ def test_check_values_and_finite_agree_with_numpy_on_every_mix(size):
         (rng.choice(FLOATS, size) for _ in range(3000))
     for combo in combos:
         values = np.array(combo, dtype=float)
-        assert finite(values) == bool(np.isfinite(values).all()), values
+        assert all_finite(values) == bool(np.isfinite(values).all()), values
+        assert all_finite(values.reshape(-1, 1)) == all_finite(values)
         if not np.isfinite(values).all():
             expected = "non_finite"
         elif values.size and np.max(np.abs(values)) > MAX_ABS:

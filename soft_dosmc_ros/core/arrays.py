@@ -4,10 +4,13 @@ laws' ``step``), in one place.
 A step is called 100-1000 times a second with float64 vectors of the right length; those pass
 through :func:`is_f64_vector` (type, dtype, ``ndim`` and ``len``: no ``np.asarray`` call and no
 shape tuple) and anything else goes through :func:`as_vector`, which converts it or raises a
-:class:`~.errors.DimensionError` naming the argument. Finiteness is not checked here: every
-input flows into the step's result, which the kernel checks once.
+:class:`~.errors.DimensionError` naming the argument. Finiteness is not checked on the way in:
+every input flows into the step's result, which the kernel checks once; :func:`all_finite` is
+the Python-level check where one is needed (a result, a pose, an output of a node).
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -15,6 +18,23 @@ from .errors import DimensionError
 
 _NDARRAY = np.ndarray
 _F64 = np.dtype(np.float64)
+
+
+#: above this many values :func:`all_finite` asks numpy (its per-call cost no longer dominates)
+_PYTHON_FLOATS_MAX = 64
+
+
+def all_finite(x: np.ndarray) -> bool:
+    """Whether every value of the float array ``x`` is finite.
+
+    A tick's arrays hold a few values, where numpy's per-call cost is most of the work, so
+    they are checked as Python floats: a finite sum means every value is finite (a NaN or an
+    inf makes any sum NaN or inf); a sum that is not finite (a non-finite value, or finite
+    values summing past the float range) is judged value by value."""
+    if x.size > _PYTHON_FLOATS_MAX:
+        return bool(np.isfinite(x).all())
+    values = x.ravel().tolist()
+    return math.isfinite(sum(values)) or all(map(math.isfinite, values))
 
 
 def is_f64_vector(value, n: int) -> bool:

@@ -58,12 +58,13 @@ import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
 
+from ..core.arrays import all_finite
 from ..core.control.common import Reference
 from ..core.control.dosmc import resolve_gain_rules
 from ..core.control.factory import GAIN_SECTIONS, LAWS, make_gains, make_law
 from ..core.errors import ConfigError
 from .common import OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
-from .common import InputRejected, finite, read_joint_state
+from .common import InputRejected, read_joint_state
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, ns_to_stamp, stamp_to_ns
 
@@ -304,7 +305,7 @@ class ControllerNode(SoftArmNode):
         terms = self.model.terms(q, qd)
         out, new_state = self.law.step(self.law_state, dt=dt, q=q, qd=qd, reference=reference,
                                        terms=terms, d_hat=entry["d_hat"])
-        if not (finite(out.tau) and finite(out.u) and finite(out.u_c)):
+        if not (all_finite(out.tau) and all_finite(out.u) and all_finite(out.u_c)):
             self.counts["bad_output"] += 1
             return
         self.law_state = new_state

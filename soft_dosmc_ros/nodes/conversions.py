@@ -121,6 +121,37 @@ def joint_state(names: Sequence[str], stamp, position=None, velocity=None, effor
 JOINT_FIELDS = ("position", "velocity", "effort")
 
 
+#: (message names, requested names) -> the message index of each requested name, or None
+#: when the message is in the requested order: a node reads the same few name lists at
+#: every tick (the observer and the controller take 2 of ik_node's 4 coordinates)
+_ORDERS: dict = {}
+_ORDERS_MAX = 64
+
+
+def _order(msg_names, names) -> Optional[tuple]:
+    key = (tuple(msg_names), tuple(names))
+    order = _ORDERS.get(key, False)
+    if order is not False:
+        return order
+    if key[0] == key[1]:
+        order = None
+    else:
+        index = {name: i for i, name in enumerate(key[0])}
+        if len(index) != len(key[0]):
+            repeated = sorted({name for name in key[0] if key[0].count(name) > 1})
+            raise JointStateError("duplicate_name", "from_joint_state: joint name(s) "
+                                  + ", ".join(repeated) + " given more than once")
+        missing = [name for name in names if name not in index]
+        if missing:
+            raise JointStateError("missing_name", "from_joint_state: missing joint name(s) "
+                                  + ", ".join(missing) + f" (message has {list(msg_names)})")
+        order = tuple(index[name] for name in names)
+    if len(_ORDERS) >= _ORDERS_MAX:
+        _ORDERS.clear()
+    _ORDERS[key] = order
+    return order
+
+
 def from_joint_state(msg: JointState, names: Sequence[str],
                      fields: Sequence[str] = JOINT_FIELDS) -> JointArrays:
     """Extract position/velocity/effort in the order of ``names``.
@@ -128,25 +159,11 @@ def from_joint_state(msg: JointState, names: Sequence[str],
     Extra names in the message are ignored; missing or repeated ones, and a field whose length
     is not the number of names, raise :class:`JointStateError` (a ``ValueError``) naming them.
     Only the fields named in ``fields`` are converted (the others come back None, their length
-    still checked): a node reads one or two of the three on the 100 Hz path. The common case
-    (message already in the requested order) costs no index look-ups.
+    still checked): a node reads one or two of the three on the 100 Hz path. Where each name
+    sits in a message is worked out once per pair of name lists.
     """
     msg_names = msg.name
-    # a message in the requested order: one list comparison (in C) when ``names`` is a list
-    if len(msg_names) == len(names) and (msg_names == names
-                                         or all(a == b for a, b in zip(msg_names, names))):
-        order = None
-    else:
-        index = {name: i for i, name in enumerate(msg_names)}
-        if len(index) != len(msg_names):
-            repeated = sorted({name for name in msg_names if list(msg_names).count(name) > 1})
-            raise JointStateError("duplicate_name", "from_joint_state: joint name(s) "
-                                  + ", ".join(repeated) + " given more than once")
-        missing = [name for name in names if name not in index]
-        if missing:
-            raise JointStateError("missing_name", "from_joint_state: missing joint name(s) "
-                                  + ", ".join(missing) + f" (message has {list(msg_names)})")
-        order = np.fromiter((index[name] for name in names), dtype=np.intp, count=len(names))
+    order = None if msg_names == names else _order(msg_names, names)
     size = len(msg_names)
     out = [None, None, None]
     for i, field in enumerate(JOINT_FIELDS):
@@ -157,8 +174,8 @@ def from_joint_state(msg: JointState, names: Sequence[str],
             raise JointStateError("wrong_length", f"from_joint_state: {field} has {len(values)} "
                                   f"values for {size} names")
         if field in fields:
-            array = np.array(values, dtype=float)
-            out[i] = array if order is None else array[order]
+            out[i] = np.array(values if order is None else [values[j] for j in order],
+                              dtype=float)
     return JointArrays(*out)
 
 

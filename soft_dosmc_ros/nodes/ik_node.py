@@ -67,13 +67,14 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from sensor_msgs.msg import JointState
 
+from ..core.arrays import all_finite
 from ..core.config import Section
 from ..core.errors import ConfigError
 from ..core.estimation.configuration import ConfigurationEstimator
 from ..core.model import arm_from_section
 from ..core.simulation.scenario import MOCAP_INPUT_TYPES, MocapInput
 from .common import OUTPUT_QOS, SENSOR_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
-from .common import InputRejected, check_stamp, check_values, finite
+from .common import InputRejected, check_stamp, check_values
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, ns_to_stamp, pose_to_matrix, stamp_to_ns, transform_to_matrix
 
@@ -367,7 +368,7 @@ class IkNode(SoftArmNode):
         if estimate is None:
             self.counts["rejected"] += 1
             return
-        if not (finite(estimate.q) and finite(estimate.qd)):
+        if not (all_finite(estimate.q) and all_finite(estimate.qd)):
             self.counts["rejected"] += 1
             return
         self.last_ns = stamp

@@ -54,10 +54,11 @@ import time
 import numpy as np
 from sensor_msgs.msg import JointState
 
+from ..core.arrays import all_finite
 from ..core.errors import ConfigError
 from ..core.observer import PARAMS as OBSERVER_PARAMS, ObserverGains, SlidingModeObserver
 from .common import OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, ewma_latency, reject_unknown_groups
-from .common import InputRejected, finite
+from .common import InputRejected
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import joint_state, stamp_to_ns
 
@@ -223,7 +224,7 @@ class ObserverNode(SoftArmNode):
         dt = 1.0 / self.rate_hz if self.last_ns is None else (stamp - self.last_ns) * 1e-9
         terms = self.model.terms(q, qd)
         out, state = self.observer.step(self.state, dt=dt, qd=qd, F=terms.F, u=u)
-        if not (finite(out.d_hat) and finite(out.qd_hat)):
+        if not (all_finite(out.d_hat) and all_finite(out.qd_hat)):
             self.counts["bad_output"] += 1          # the state is not advanced
             return
         self.state = state

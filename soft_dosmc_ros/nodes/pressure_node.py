@@ -47,9 +47,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from ..core.actuation.mapper import PressureMapper
+from ..core.arrays import all_finite
 from ..core.params import ParamSpec
 from .common import OUTPUT_QOS, Diagnostics, SoftArmNode, run_node, reject_unknown_groups
-from .common import InputRejected, finite, read_joint_state
+from .common import InputRejected, read_joint_state
 from .common.faults import FAULT_GROUP, CallbackFault
 from .conversions import float_array, stamp_to_ns
 
@@ -111,7 +112,7 @@ class PressureNode(SoftArmNode):
 
     # ------------------------------------------------------------------ output
     def _publish(self, command: np.ndarray) -> None:
-        if command.shape != (self.mapper.m,) or not finite(command):
+        if command.shape != (self.mapper.m,) or not all_finite(command):
             self.counts["non_finite_blocked"] += 1
             command = self.vent
         self.pub.publish(float_array(command))
@@ -143,7 +144,7 @@ class PressureNode(SoftArmNode):
             self._publish(self.vent)          # never let a bad request reach a valve
             return
         command, vented = self.mapper.inputs(tau)
-        if vented or not finite(command):
+        if vented or not all_finite(command):
             self.counts["invalid_tau"] += 1
             self.counts["vented_invalid"] += 1
             self.last_command = None

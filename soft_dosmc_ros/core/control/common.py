@@ -23,7 +23,7 @@ from typing import Callable, NoReturn
 import numpy as np
 
 from ..actuation.chambers import saturation_box  # noqa: F401  (the laws import it from here)
-from ..arrays import as_vector, is_f64_vector  # noqa: F401  (the laws import them from here)
+from ..arrays import all_finite, as_vector, is_f64_vector  # noqa: F401  (the laws use them)
 from ..errors import DimensionError
 from . import kernels as K
 from .kernels import PHI_MIN, SAT_ATOL, SAT_RTOL  # noqa: F401  (defined beside the kernels)
@@ -63,15 +63,6 @@ def sig(x: np.ndarray, power: float | np.ndarray, phi: float | np.ndarray = 0.0)
 
 
 # --------------------------------------------------------------------------- input checks
-_ALL = np.logical_and.reduce
-
-
-def all_finite(x: np.ndarray) -> bool:
-    """``np.isfinite(x).all()`` without the ``ndarray.all`` Python wrapper (a dozen of these
-    run per control tick)."""
-    return bool(_ALL(np.isfinite(x), axis=None))
-
-
 def check_vector(name: str, value, n: int) -> np.ndarray:
     """A finite float vector of shape (n,), else DimensionError / ValueError naming ``name``."""
     arr = as_vector(name, value, n)

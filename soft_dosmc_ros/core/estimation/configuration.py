@@ -8,17 +8,16 @@ of corrupting ``qd``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple, Optional
 
 import numpy as np
 
+from ..arrays import all_finite
 from ..model import Arm
 from .velocity import make_velocity_estimator
 
 
-@dataclass(frozen=True)
-class ConfigurationEstimate:
+class ConfigurationEstimate(NamedTuple):
     """``stamp`` (s), ``q`` and ``qd`` (n,), and the IK ``residual`` per segment."""
 
     stamp: float
@@ -27,12 +26,14 @@ class ConfigurationEstimate:
     residual: np.ndarray
 
 
-@dataclass(frozen=True)
-class EstimatorState:
+class EstimatorState(NamedTuple):
+    """What :meth:`ConfigurationEstimator.update` carries from frame to frame (a new one per
+    frame: a tuple, the cheapest immutable record on the per-frame path)."""
+
     velocity: Any = None
-    stamp: float | None = None
+    stamp: Optional[float] = None
     rejected: int = 0
-    q: np.ndarray | None = None            # last estimate: keeps IK on its branch past pi
+    q: Optional[np.ndarray] = None         # last estimate: keeps IK on its branch past pi
 
 
 class ConfigurationEstimator:
@@ -56,7 +57,7 @@ class ConfigurationEstimator:
     def update(self, state: EstimatorState, stamp: float, poses_world: np.ndarray,
                valid: np.ndarray | None = None):
         poses_world = np.asarray(poses_world, dtype=float)
-        complete = (valid is None or bool(np.all(valid))) and bool(np.isfinite(poses_world).all())
+        complete = (valid is None or bool(np.all(valid))) and all_finite(poses_world)
         if not complete or (state.stamp is not None and not stamp > state.stamp):
             return None, EstimatorState(state.velocity, state.stamp, state.rejected + 1, state.q)
         ik = self.arm.inverse_kinematics_from_mocap(poses_world, iterations=self.ik_iterations,

@@ -36,7 +36,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from ..actuation import PressureRegulator, RegulatorParams, RegulatorState
-from ..control.common import all_finite
+from ..arrays import all_finite
 from ..errors import DimensionError, SimulationError
 from ..model import Arm
 from . import plant_kernels as _pk

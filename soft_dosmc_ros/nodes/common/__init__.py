@@ -70,7 +70,7 @@ from .parameters import _ParamGroup, read_only_except, reject_unknown_groups  # 
 from .process import TEARDOWN_TIMEOUT_S, make_executor, run_node, run_nodes
 from .qos import CONTROL_QOS, OUTPUT_QOS, SENSOR_QOS
 from .rejects import (InputRejected, Rejects, check_command, check_stamp, check_values,
-                      finite, read_joint_state)
+                      read_joint_state)
 from .watch import InputWatch, ewma_latency
 
 __all__ = [
@@ -79,5 +79,5 @@ __all__ = [
     "resolve_executable", "NODE_MODULES", "matched_counts", "MatchGate", "MATCHED_PUBLISHERS",
     "MATCHED_SUBSCRIBERS", "ewma_latency", "read_only_except", "reject_unknown_groups",
     "TEARDOWN_TIMEOUT_S", "InputRejected", "Rejects", "check_command", "check_stamp",
-    "check_values", "finite", "read_joint_state",
+    "check_values", "read_joint_state",
 ]

@@ -89,13 +89,6 @@ def check_values(what: str, values: np.ndarray) -> None:
     raise InputRejected("out_of_range", f"{what}: expected |value| <= {MAX_ABS:g}, got {listed}")
 
 
-def finite(values: np.ndarray) -> bool:
-    """Whether every value of the 1-D ``values`` is finite: the nodes' last check of what
-    they computed before they publish it (as :func:`check_values`, on Python floats)."""
-    listed = values.tolist()
-    return math.isfinite(sum(listed)) or all(map(math.isfinite, listed))
-
-
 def read_joint_state(msg, names: Sequence[str], need: Sequence[str],
                      optional: Sequence[str] = ()) -> JointArrays:
     """The fields of ``msg`` in the order of ``names``, checked: every field of ``need``
