@@ -15,11 +15,14 @@ Every valid ``tau`` is mapped and published at once (event-driven, no added dela
   valid ``tau`` has been seen, if none arrives for ``pressure.watchdog_timeout_s`` (0.08 s)
   the node publishes the safe command (``pressure.on_stale``: ``vent`` = zeros, default, or
   ``hold`` = the last valid command) immediately and then every ``1 / scenario.rate_hz``
-  (to the check's granularity) until valid ``tau`` returns. The check runs every
-  ``min(1 / scenario.rate_hz, timeout / 16)`` (5 ms at 100 Hz with the default timeout, never
-  under 0.1 ms), so the safe command follows the last valid ``tau`` within ``timeout +
-  check`` (85 ms). A check every quarter period, as this node first did, cost 400 wake-ups a
-  second at 100 Hz and 2000 at 500 Hz for a deadline that the timeout sets anyway.
+  until valid ``tau`` returns. The watchdog wakes only when it has something to do: a
+  deadline timer of period ``timeout``, restarted by every valid ``tau`` (``Timer.reset``,
+  2 us), fires ``timeout`` after the last one, and while stale a second timer repeats the
+  safe command at the control rate. So the safe command follows the last valid ``tau`` after
+  ``timeout`` (plus the executor's timer latency), and in normal operation the watchdog
+  costs no wake-up at all: a periodic check every ``min(1 / rate, timeout / 16)``, as this
+  node did before, woke it 200 times a second at 100 Hz, about 100 us of CPU each on this
+  machine (2 % of a core, and a frame that arrived meanwhile waited for it).
   Before the first valid ``tau`` nothing is
   published (the pressure driver starts vented and has its own watchdog; unsolicited commands
   would also confuse a lockstep simulation);
@@ -103,8 +106,13 @@ class PressureNode(SoftArmNode):
         self.published = None
         self.counts = {"commands": 0, "invalid_tau": 0, "vented_invalid": 0, "stale_events": 0,
                        "safe_commands": 0, "non_finite_blocked": 0, "stale_tau": 0}
-        self.check_ns = max(min(self.period_ns, self.timeout_ns // 16), 100_000)
-        self.every(self.check_ns * 1e-9, self._watchdog, steady=True, name="watchdog")
+        # the watchdog's two timers (module doc): armed by the first valid tau
+        self.deadline = self.every(self.timeout_ns * 1e-9, self._watchdog, steady=True,
+                                   name="watchdog deadline")
+        self.deadline.cancel()
+        self.repeat = self.every(self.period_ns * 1e-9, self._watchdog, steady=True,
+                                 name="watchdog repeat")
+        self.repeat.cancel()
         self.diagnostics = Diagnostics(self)
         self.diagnostics.add_watch(self.watches["generalized_forces"])
         self.diagnostics.add_task(self._diag)
@@ -156,9 +164,11 @@ class PressureNode(SoftArmNode):
         self.last_valid_ns = now
         self.last_valid_stamp = stamp
         self.last_command = command
+        self.deadline.reset()                 # the watchdog fires timeout after this tau
         if self.stale:
             self.get_logger().info("generalized forces back: resuming commands")
             self.stale = False
+            self.repeat.cancel()
         self._publish(command)
         self.counts["commands"] += 1
 
@@ -198,8 +208,9 @@ class PressureNode(SoftArmNode):
             self.get_logger().warn(f"no valid generalized forces for "
                                    f"{(now - self.last_valid_ns) * 1e-9:.3f} s: "
                                    f"{'holding' if self.hold else 'venting'}")
-        elif now - self.last_safe_ns < self.period_ns - self.check_ns // 2:
-            return                  # repeat at the control rate, to the check's granularity
+            self.repeat.reset()               # then at the control rate until tau returns
+        elif now - self.last_safe_ns < self.period_ns * 3 // 4:
+            return                  # the deadline timer too, less than a period after a repeat
         self.last_safe_ns = now
         self._publish(self._safe_command())
         self.counts["safe_commands"] += 1
