@@ -21,8 +21,9 @@ Every valid ``tau`` is mapped and published at once (event-driven, no added dela
   safe command at the control rate. So the safe command follows the last valid ``tau`` after
   ``timeout`` (plus the executor's timer latency), and in normal operation the watchdog
   costs no wake-up at all: a periodic check every ``min(1 / rate, timeout / 16)``, as this
-  node did before, woke it 200 times a second at 100 Hz, about 100 us of CPU each on this
-  machine (2 % of a core, and a frame that arrived meanwhile waited for it).
+  node did before, woke it 200 times a second at 100 Hz (``benchmarks/timer_wakeup.py``: a
+  bare 5 ms timer costs 94 us of CPU per wake-up here, 1.9 % of a core), and a frame that
+  arrived meanwhile waited for it.
   Before the first valid ``tau`` nothing is
   published (the pressure driver starts vented and has its own watchdog; unsolicited commands
   would also confuse a lockstep simulation);
