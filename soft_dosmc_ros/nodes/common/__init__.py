@@ -35,7 +35,8 @@ Process contract (``run_node``):
   2 configuration error (``ValueError`` such as ``ConfigError``, or an rclpy parameter
   exception) while constructing the node - one log line, no traceback.
 
-Clocks: message stamps use the node clock (``use_sim_time`` honoured). Watchdogs
+Clocks: message stamps use the node clock (``use_sim_time`` honoured; ``SoftArmNode.now_ns``
+reads it in integer ns without an rclpy ``Time`` on the per-tick paths). Watchdogs
 (``InputWatch``), the diagnostics timer and ``every(..., steady=True)`` run on the steady wall
 clock on purpose: a stopped simulation clock must not hide a dead input, and with
 ``use_sim_time`` and no ``/clock`` ROS-time timers never fire.
