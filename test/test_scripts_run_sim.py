@@ -113,10 +113,6 @@ def test_realtime_ctrl_c_stops_every_node(script_env, tmp_path):
         assert "shutdown requested by SIGTERM" in (logs / f"{node}.log").read_text(), node
 
 
-def _hangup_default() -> None:
-    signal.signal(signal.SIGHUP, signal.SIG_DFL)
-
-
 def _start_realtime(script_env, logs):
     """run_sim.sh in realtime for 60 s, its stderr in a file read while it runs; returns the
     process and name -> pid of every node once the plant is READY."""
@@ -124,11 +120,15 @@ def _start_realtime(script_env, logs):
     err_path = logs.parent / "script.err"
     err = open(err_path, "w")
     # SIGHUP at its default, as in a terminal: a shell started with it ignored (under nohup,
-    # by some CI runners) cannot trap it (POSIX), and the hangup test would hang
-    proc = subprocess.Popen(["bash", str(SCRIPT), str(SCENARIO), "--duration", "60",
-                             "--log-dir", str(logs)], env=script_env, cwd=str(REPO),
-                            stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
-                            preexec_fn=_hangup_default)
+    # by some CI runners) cannot trap it (POSIX), and the hangup test would hang. The child
+    # inherits the disposition (no preexec_fn: not safe beside threads)
+    hangup = signal.signal(signal.SIGHUP, signal.SIG_DFL)
+    try:
+        proc = subprocess.Popen(["bash", str(SCRIPT), str(SCENARIO), "--duration", "60",
+                                 "--log-dir", str(logs)], env=script_env, cwd=str(REPO),
+                                stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    finally:
+        signal.signal(signal.SIGHUP, hangup)
     err.close()
 
     def started():

@@ -140,7 +140,7 @@ class ControllerNode(SoftArmNode):
         self.counts = {"ticks": 0, "bad_state": 0, "bad_d_hat": 0, "bad_reference": 0,
                        "bad_output": 0, "late": 0, "dropped_incomplete": 0, "no_reference": 0,
                        "reference_late": 0, "saturated_ticks": 0, "gain_updates": 0}
-        self.zeta = np.zeros(n)
+        self.extras: dict = {}               # the last tick's law extras (zeta on /diagnostics)
         self.compute_s = 0.0
         self.tick_latency_s = None
         if self.sync:
@@ -314,25 +314,30 @@ class ControllerNode(SoftArmNode):
             del self.ticks[older]
             self.counts["dropped_incomplete"] += 1
         header = ns_to_stamp(stamp)
-        zeta = np.asarray(out.extras.get("zeta", np.zeros(self.n)), dtype=float)
-        zeta_next = np.asarray(out.extras.get("zeta_next", zeta), dtype=float)
         self.pub_u.publish(joint_state(self.names, header, velocity=out.u_c, effort=out.u))
         self.pub_tau.publish(joint_state(self.names, header, effort=out.tau))
         if self.pub_zeta.get_subscription_count():     # a diagnostic topic: built when heard
+            zeta, zeta_next = self._zeta(out.extras)
             self.pub_zeta.publish(joint_state(self.names, header, position=zeta,
                                               velocity=zeta_next, effort=out.delta_u))
-        self.zeta = zeta_next
+        self.extras = out.extras
         self.counts["ticks"] += 1
         if any(out.saturated.tolist()):
             self.counts["saturated_ticks"] += 1
         self.compute_s = time.perf_counter() - start
         self.tick_latency_s = (self.now_ns() - stamp) * 1e-9
 
+    def _zeta(self, extras: dict) -> tuple[np.ndarray, np.ndarray]:
+        """``(zeta used this tick, zeta after the update)`` of a law's extras; zeros for a law
+        without the saturation law."""
+        zeta = np.asarray(extras.get("zeta", np.zeros(self.n)), dtype=float)
+        return zeta, np.asarray(extras.get("zeta_next", zeta), dtype=float)
+
     def _diag(self):
         values = dict(self.counts)
         values.update({"controller": self.controller, "sync_reference": str(self.sync).lower(),
                        "pending_ticks": len(self.ticks), "compute_ms": f"{self.compute_s * 1e3:.3f}",
-                       "zeta": np.array2string(self.zeta, precision=4)})
+                       "zeta": np.array2string(self._zeta(self.extras)[1], precision=4)})
         values["control_input.subscribers"] = self.pub_u.get_subscription_count()
         values["generalized_forces.subscribers"] = self.pub_tau.get_subscription_count()
         if self.tick_latency_s is not None:

@@ -31,11 +31,11 @@ Nodes keep their older counters (``bad_state``, ``late``, ...) beside these.
 """
 from __future__ import annotations
 
-import math
 from typing import Optional, Sequence
 
 import numpy as np
 
+from ...core.arrays import all_finite
 from ..conversions import JointArrays, JointStateError, from_joint_state
 
 #: largest magnitude accepted in any input value (SI units)
@@ -76,17 +76,14 @@ def check_values(what: str, values: np.ndarray) -> None:
     within ``MAX_ABS``.
 
     Every input of every node passes here, several times per tick, on arrays of a few values,
-    where numpy's per-call cost is most of the work: the values are checked as Python floats.
-    A finite sum means every value is finite (a NaN or an inf makes any sum NaN or inf); a sum
-    that is not finite (a non-finite value, or finite values beyond ``MAX_ABS`` summing past
-    the float range) is judged value by value, which names the reason."""
+    where numpy's per-call cost is most of the work: both checks run on Python floats
+    (:func:`~soft_dosmc_ros.core.arrays.all_finite`, then the largest magnitude)."""
+    if not all_finite(values):
+        raise InputRejected("non_finite", f"{what}: expected finite values, got {values.tolist()}")
     listed = values.tolist()
-    if math.isfinite(sum(listed)):
-        if not listed or max(map(abs, listed)) <= MAX_ABS:
-            return
-    elif not all(map(math.isfinite, listed)):
-        raise InputRejected("non_finite", f"{what}: expected finite values, got {listed}")
-    raise InputRejected("out_of_range", f"{what}: expected |value| <= {MAX_ABS:g}, got {listed}")
+    if listed and max(map(abs, listed)) > MAX_ABS:
+        raise InputRejected("out_of_range", f"{what}: expected |value| <= {MAX_ABS:g}, got "
+                            f"{listed}")
 
 
 def read_joint_state(msg, names: Sequence[str], need: Sequence[str],
